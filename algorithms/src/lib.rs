@@ -1,0 +1,13 @@
+//! d2q's algorithm plugins, registered by name: `td3`.
+//!
+//! Each algorithm is one file that reads top to bottom, CleanRL-style, and cites the equations it
+//! implements. They share the deterministic actor ([`actor::Actor`]) and the framework's critics.
+
+pub mod actor;
+pub mod td3;
+
+/// Makes sure this crate's registrations are linked into a binary.
+///
+/// The linker drops a crate that nothing references, and its `inventory` registrations with it;
+/// a binary that selects algorithms by name calls this once.
+pub fn link() {}

@@ -1,0 +1,134 @@
+//! The `d2q` binary end to end: bad input gives one line on stderr and a non-zero exit, never a
+//! panic; a small run writes a complete run directory.
+
+use std::fs;
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn d2q(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).output().expect("d2q starts")
+}
+
+/// Asserts a failed run: exit code 1, exactly one line on stderr starting with `error:` and
+/// containing every `needle`, no panic.
+fn assert_one_line_error(out: &Output, needles: &[&str]) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace"), "no panic: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{stderr}");
+    for needle in needles {
+        assert!(lines[0].contains(needle), "`{needle}` in: {stderr}");
+    }
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let path = dir.join(name);
+    fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
+
+#[test]
+fn unknown_algorithm_lists_the_known_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["train", "--algo", "td4", "--env", "Pendulum-v1"], dir.path());
+    assert_one_line_error(&out, &["--algo td4", "unknown algorithm `td4`", "known: ", "td3"]);
+    assert!(!dir.path().join("runs").exists(), "nothing written");
+}
+
+#[test]
+fn unknown_env_lists_the_known_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["train", "--env", "Pendulum-v9"], dir.path());
+    assert_one_line_error(&out, &["unknown env `Pendulum-v9`", "Pendulum-v1"]);
+}
+
+#[test]
+fn unknown_config_key_names_the_key_and_its_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write(dir.path(), "c.toml", "algo = \"td3\"\nsteps = 100\n\n[agent]\nlr = 0.001\nbatch_sise = 64\n");
+    let out = d2q(&["train", "--config", &config], dir.path());
+    assert_one_line_error(&out, &[&format!("{config}:6:"), "agent.batch_sise", "unknown field `batch_sise`", "batch_size"]);
+    let config = write(dir.path(), "d.toml", "stepz = 100\n");
+    assert_one_line_error(&d2q(&["train", "--config", &config], dir.path()), &[&format!("{config}:1:"), "unknown field `stepz`"]);
+}
+
+#[test]
+fn missing_config_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["train", "--config", "no/such.toml"], dir.path());
+    assert_one_line_error(&out, &["config file no/such.toml not found"]);
+}
+
+#[test]
+fn malformed_toml_shows_line_and_column() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write(dir.path(), "bad.toml", "steps = 100\nseed = = 3\n");
+    assert_one_line_error(&d2q(&["train", "--config", &config], dir.path()), &[&format!("{config}:2:"), "invalid TOML"]);
+}
+
+#[test]
+fn negative_batch_size_in_file_and_in_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write(dir.path(), "c.toml", "[agent]\nbatch_size = -5\n");
+    assert_one_line_error(&d2q(&["train", "--config", &config], dir.path()), &[&format!("{config}:2:"), "agent.batch_size", "non-negative integer"]);
+    let out = d2q(&["train", "--set", "agent.batch_size=-5"], dir.path());
+    assert_one_line_error(&out, &["--set agent.batch_size=-5", "non-negative integer"]);
+    let out = d2q(&["train", "--set", "agent.batch_size=0"], dir.path());
+    assert_one_line_error(&out, &["--set agent.batch_size=0", "at least 1"]);
+}
+
+#[test]
+fn set_with_a_value_of_the_wrong_type() {
+    let dir = tempfile::tempdir().unwrap();
+    assert_one_line_error(&d2q(&["train", "--set", "steps=many"], dir.path()), &["--set steps=many", "invalid type: string \"many\""]);
+    assert_one_line_error(&d2q(&["train", "--set", "agent.lr=fast"], dir.path()), &["--set agent.lr=fast", "expected a number"]);
+    assert_one_line_error(&d2q(&["train", "--set", "agent.tau=2.0"], dir.path()), &["--set agent.tau=2.0", "(0, 1]"]);
+}
+
+#[test]
+fn list_names_every_shipped_plugin() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["list"], dir.path());
+    assert!(out.status.success());
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    for name in ["td3", "mlp", "uniform", "Pendulum-v1"] {
+        assert!(stdout.lines().any(|l| l.trim_start().starts_with(&format!("{name} "))), "{name} in:\n{stdout}");
+    }
+}
+
+#[test]
+fn a_small_run_writes_a_complete_run_directory_and_refuses_to_overwrite_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "train", "--algo", "td3", "--env", "Pendulum-v1", "--steps", "300", "--seed", "3", "--run-dir", "run", "--quiet",
+        "--set", "start_steps=100", "--set", "eval_every=200", "--set", "eval_episodes=2", "--set", "log_every=100",
+        "--set", "agent.hidden=[32, 32]",
+    ];
+    let out = d2q(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let run = dir.path().join("run");
+    let config: toml::Table = toml::from_str(&fs::read_to_string(run.join("config.toml")).unwrap()).unwrap();
+    assert_eq!(config["steps"].as_integer(), Some(300));
+    assert_eq!(config["seed"].as_integer(), Some(3));
+    assert_eq!(config["agent"]["batch_size"].as_integer(), Some(100), "defaults are written out");
+    assert_eq!(config["agent"]["hidden"].as_array().unwrap().len(), 2);
+
+    let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
+    let steps: Vec<&str> = eval.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(steps, ["0", "200", "300"], "evaluations before training, every eval_every, and at the end");
+    let metrics = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let train_rows: Vec<&str> = metrics.lines().filter(|l| l.contains("\"kind\":\"train\"")).collect();
+    assert_eq!(train_rows.len(), 3);
+    assert!(train_rows[2].contains("\"critic_loss\"") && train_rows[2].contains("\"steps_per_sec\""), "{}", train_rows[2]);
+    assert!(!train_rows[0].contains("critic_loss"), "no updates during start_steps");
+    for file in ["actor", "critic", "actor_target", "critic_target"] {
+        assert!(run.join(format!("{file}.safetensors")).metadata().unwrap().len() > 0);
+    }
+
+    let before = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let out = d2q(&args, dir.path());
+    assert_one_line_error(&out, &["already holds a run", "--force"]);
+    assert_eq!(fs::read_to_string(run.join("metrics.jsonl")).unwrap(), before, "nothing overwritten");
+}

@@ -1,0 +1,13 @@
+//! d2q's native environments, each registered by its Gymnasium id.
+//!
+//! Environment code speaks plain `f64` slices through [`d2q_framework::Env`] and uses no tensors.
+
+pub mod pendulum;
+
+pub use pendulum::Pendulum;
+
+/// Makes sure this crate's env registrations are linked into a binary.
+///
+/// The linker drops a crate that nothing references, and its `inventory` registrations with it;
+/// a binary that selects envs by name calls this once.
+pub fn link() {}

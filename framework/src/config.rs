@@ -1,0 +1,412 @@
+//! The run configuration: a TOML file, command-line overrides, and errors that point at the line.
+//!
+//! Run-level keys sit at the top of the file; the algorithm's hyperparameters live under
+//! `[agent]` and are parsed by the algorithm plugin itself ([`crate::AlgorithmPlugin::resolve`]);
+//! env constructor options live under `[env_options]`.
+//!
+//! ```toml
+//! algo = "td3"
+//! env = "Pendulum-v1"
+//! steps = 20000
+//!
+//! [agent]
+//! batch_size = 100
+//! ```
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::agent::AlgorithmPlugin;
+use crate::env::EnvPlugin;
+use crate::registry;
+
+/// Run-level settings: what to train, on what, for how long, and how to evaluate.
+///
+/// Defaults follow the D2Q paper's protocol where it has one (evaluation every 5000 steps,
+/// deterministic policy) and the TD3 reference code elsewhere.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Algorithm plugin name. Default `"td3"`.
+    pub algo: String,
+    /// Env plugin name. Default `"Pendulum-v1"`.
+    pub env: String,
+    /// Environment steps to train for. Default 1,000,000 (the paper).
+    pub steps: u64,
+    /// Seed of everything random in the run: network init, env resets, noise, replay sampling.
+    /// Default 0.
+    pub seed: u64,
+    /// Steps of uniformly random actions before the policy acts and updates begin.
+    /// Default 10,000 (the TD3 paper's value; its code later used 25,000).
+    pub start_steps: u64,
+    /// Evaluate the deterministic policy every this many steps (and once before training).
+    /// Default 5000 (the paper).
+    pub eval_every: u64,
+    /// Episodes per evaluation. Default 10 (the TD3 reference code).
+    pub eval_episodes: u64,
+    /// Write averaged update metrics to `metrics.jsonl` every this many steps. Default 1000.
+    pub log_every: u64,
+    /// libtorch intra-op threads. Default 1: with any other load on the machine, 2 threads ran
+    /// ten times slower than 1 here.
+    pub threads: usize,
+    /// Options passed to the env's constructor (for example `g = 9.81` for Pendulum-v1).
+    pub env_options: toml::Table,
+    /// The algorithm's hyperparameters, parsed by the algorithm plugin.
+    pub agent: toml::Table,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            algo: "td3".into(),
+            env: "Pendulum-v1".into(),
+            steps: 1_000_000,
+            seed: 0,
+            start_steps: 10_000,
+            eval_every: 5000,
+            eval_episodes: 10,
+            log_every: 1000,
+            threads: 1,
+            env_options: toml::Table::new(),
+            agent: toml::Table::new(),
+        }
+    }
+}
+
+impl RunConfig {
+    /// Checks the values serde cannot: ranges and relations between keys.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let positive = |key: &str, v: u64| if v == 0 { Err(ConfigError::new(key, "must be at least 1")) } else { Ok(()) };
+        positive("steps", self.steps)?;
+        positive("eval_every", self.eval_every)?;
+        positive("eval_episodes", self.eval_episodes)?;
+        positive("log_every", self.log_every)?;
+        positive("threads", self.threads as u64)?;
+        Ok(())
+    }
+
+    /// The config as TOML text, `[agent]` last.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a RunConfig always serialises")
+    }
+}
+
+/// A config value that is wrong, with the dotted path of its key (`agent.batch_size`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ConfigError {
+    /// Dotted key path; empty for the whole document.
+    pub path: String,
+    /// What is wrong and, where it helps, what would be right.
+    pub message: String,
+}
+
+impl ConfigError {
+    /// An error about the key at `path`.
+    pub fn new(path: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { path: path.into(), message: message.into() }
+    }
+
+    /// The same error with its path placed under `prefix` (`batch_size` to `agent.batch_size`).
+    pub fn under(mut self, prefix: &str) -> Self {
+        self.path = if self.path.is_empty() { prefix.to_owned() } else { format!("{prefix}.{}", self.path) };
+        self
+    }
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.path.is_empty() {
+            write!(f, "{}", self.message)
+        } else {
+            write!(f, "`{}`: {}", self.path, self.message)
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// Deserialises a table into `T`, reporting the path of the offending key on failure.
+///
+/// `T` should be `#[serde(deny_unknown_fields, default)]` so that typos are caught and absent
+/// keys take their documented defaults. Paths in errors are relative to `table`.
+pub fn parse_table<T: DeserializeOwned>(table: &toml::Table) -> Result<T, ConfigError> {
+    let value = toml::Value::Table(table.clone());
+    serde_path_to_error::deserialize(value).map_err(|err| {
+        let path = err.path().to_string();
+        let path = if path == "." { String::new() } else { path };
+        ConfigError::new(path, friendly_serde_message(&err.inner().to_string()))
+    })
+}
+
+/// `Ok` if `ok`, else an error about `key`: a validation step that reads as one line.
+pub fn ensure(ok: bool, key: &str, message: impl Into<String>) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::new(key, message))
+    }
+}
+
+/// Serialises a typed config section back to a table (to write the resolved config).
+///
+/// # Panics
+/// If `T` does not serialise to a TOML table (a programming error in the section's type).
+pub fn to_table<T: Serialize>(section: &T) -> toml::Table {
+    toml::Table::try_from(section).expect("config sections serialise to TOML tables")
+}
+
+/// serde's messages name Rust types (`expected usize`); say what a TOML author would write.
+fn friendly_serde_message(message: &str) -> String {
+    let message = message.lines().next().unwrap_or(message).trim().to_owned();
+    [
+        ("expected usize", "expected a non-negative integer"),
+        ("expected u64", "expected a non-negative integer"),
+        ("expected u32", "expected a non-negative integer"),
+        ("expected i64", "expected an integer"),
+        ("expected f64", "expected a number"),
+        ("expected f32", "expected a number"),
+        ("expected a string", "expected a string (in quotes)"),
+    ]
+    .iter()
+    .fold(message, |m, (from, to)| m.replace(from, to))
+}
+
+/// A `--set key.path=value` override from the command line.
+///
+/// The value is read as a TOML value (`256`, `1e-3`, `true`, `[400, 300]`, `"x"`); anything that
+/// is not valid TOML is taken as a plain string, so `--set env=Hopper-v5` needs no quotes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Override {
+    /// Dotted key path.
+    pub key: String,
+    /// The parsed value.
+    pub value: toml::Value,
+    /// How the user wrote it, for messages (`--set agent.lr=1e-3`).
+    pub origin: String,
+}
+
+impl Override {
+    /// An override with a known value; `origin` is how it was written on the command line.
+    pub fn new(key: &str, value: toml::Value, origin: impl Into<String>) -> Self {
+        Self { key: key.to_owned(), value, origin: origin.into() }
+    }
+}
+
+impl FromStr for Override {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        let (key, raw) = s
+            .split_once('=')
+            .ok_or_else(|| format!("`{s}` is not KEY=VALUE (for example agent.batch_size=256)"))?;
+        let key = key.trim();
+        if key.is_empty() || key.split('.').any(|part| part.is_empty()) {
+            return Err(format!("`{s}`: the key must be a dotted path like agent.batch_size"));
+        }
+        let raw = raw.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+        Ok(Self::new(key, value, format!("--set {key}={raw}")))
+    }
+}
+
+/// Sets `key` (dotted) in `table` to `value`, creating intermediate tables.
+fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<(), String> {
+    let mut parts: Vec<&str> = key.split('.').collect();
+    let last = parts.pop().expect("split yields at least one part");
+    let mut current = table;
+    for (depth, part) in parts.iter().enumerate() {
+        let entry = current.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        current = entry
+            .as_table_mut()
+            .ok_or_else(|| format!("`{}` is a value, not a table", parts[..=depth].join(".")))?;
+    }
+    current.insert(last.to_owned(), value);
+    Ok(())
+}
+
+/// A fully resolved configuration: run-level keys with defaults filled in and `[agent]`
+/// completed by the algorithm plugin.
+#[derive(Clone, Debug)]
+pub struct ResolvedConfig {
+    /// Every key, defaults included.
+    pub run: RunConfig,
+    /// The algorithm the config names.
+    pub algorithm: &'static AlgorithmPlugin,
+}
+
+/// Where a config came from, to point errors at the right line.
+struct Source<'a> {
+    file: Option<&'a Path>,
+    text: &'a str,
+    overrides: &'a [Override],
+}
+
+impl Source<'_> {
+    /// Turns an error about `path` into a one-line message naming the file and line, or the
+    /// command-line override that set the key.
+    fn locate(&self, err: ConfigError) -> anyhow::Error {
+        if let Some(o) = self.overrides.iter().rev().find(|o| err.path == o.key || err.path.starts_with(&format!("{}.", o.key))) {
+            return anyhow::anyhow!("{}: {}", o.origin, err.message);
+        }
+        match self.file {
+            Some(file) => match line_of_key(self.text, &err.path) {
+                Some(line) => anyhow::anyhow!("{}:{line}: {err}", file.display()),
+                None => anyhow::anyhow!("{}: {err}", file.display()),
+            },
+            None => anyhow::anyhow!("{err}"),
+        }
+    }
+}
+
+/// 1-based line of the key at a dotted `path` in TOML `text`, or of its nearest existing parent.
+fn line_of_key(text: &str, path: &str) -> Option<usize> {
+    let doc = toml_edit::Document::parse(text.to_owned()).ok()?;
+    let mut table: &dyn toml_edit::TableLike = doc.as_table();
+    let mut line = None;
+    for part in path.split('.').filter(|p| !p.is_empty()) {
+        let Some((key, item)) = table.get_key_value(part) else { break };
+        if let Some(span) = key.span() {
+            line = Some(text[..span.start].matches('\n').count() + 1);
+        }
+        match item.as_table_like() {
+            Some(inner) => table = inner,
+            None => break,
+        }
+    }
+    line
+}
+
+/// Reads a config: the file (if any), then the overrides in order, then defaults and validation
+/// of the run-level keys and of `[agent]` by the named algorithm.
+///
+/// Every error is one line naming the file and line of the bad key, or the override that set it.
+pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<ResolvedConfig> {
+    let text = match file {
+        Some(path) => read_config_file(path)?,
+        None => String::new(),
+    };
+    let mut table: toml::Table = toml::from_str(&text).map_err(|err| {
+        let file = file.map(|f| f.display().to_string()).unwrap_or_default();
+        let at = err.span().map(|span| {
+            let before = &text[..span.start];
+            let line = before.matches('\n').count() + 1;
+            let column = before.len() - before.rfind('\n').map_or(0, |i| i + 1) + 1;
+            format!(":{line}:{column}")
+        });
+        anyhow::anyhow!("{file}{}: invalid TOML: {}", at.unwrap_or_default(), err.message().trim())
+    })?;
+    for o in overrides {
+        set_path(&mut table, &o.key, o.value.clone()).map_err(|e| anyhow::anyhow!("{}: {e}", o.origin))?;
+    }
+    let source = Source { file, text: &text, overrides };
+    let mut run: RunConfig = parse_table(&table).map_err(|e| source.locate(e))?;
+    run.validate().map_err(|e| source.locate(e))?;
+    registry::find::<EnvPlugin>(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
+    let algorithm = registry::find::<AlgorithmPlugin>(&run.algo).map_err(|e| source.locate(ConfigError::new("algo", e.to_string())))?;
+    run.agent = (algorithm.resolve)(&run.agent).map_err(|e| source.locate(e.under("agent")))?;
+    Ok(ResolvedConfig { run, algorithm })
+}
+
+fn read_config_file(path: &Path) -> anyhow::Result<String> {
+    std::fs::read_to_string(path).map_err(|err| match err.kind() {
+        std::io::ErrorKind::NotFound => anyhow::anyhow!("config file {} not found (configs/ has examples)", path.display()),
+        _ => anyhow::anyhow!("cannot read config file {}: {err}", path.display()),
+    })
+}
+
+/// The default run directory for a config: `runs/<algo>-<env>-seed<seed>`, with `-2`, `-3`, ...
+/// appended when that folder already exists, so earlier runs are never overwritten.
+pub fn default_run_dir(run: &RunConfig) -> PathBuf {
+    let base = format!("{}-{}-seed{}", run.algo, run.env.replace([':', '/'], "_"), run.seed);
+    let root = Path::new("runs");
+    let mut candidate = root.join(&base);
+    let mut n = 2;
+    while candidate.exists() {
+        candidate = root.join(format!("{base}-{n}"));
+        n += 1;
+    }
+    candidate
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields, default)]
+    struct Toy {
+        batch_size: usize,
+        lr: f64,
+    }
+
+    impl Default for Toy {
+        fn default() -> Self {
+            Self { batch_size: 100, lr: 1e-3 }
+        }
+    }
+
+    fn table(text: &str) -> toml::Table {
+        toml::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn parse_table_fills_defaults_and_names_bad_keys() {
+        assert_eq!(parse_table::<Toy>(&table("lr = 0.5")).unwrap(), Toy { batch_size: 100, lr: 0.5 });
+        let err = parse_table::<Toy>(&table("batch_sise = 5")).unwrap_err();
+        assert_eq!(err.path, "batch_sise");
+        assert!(err.message.contains("unknown field `batch_sise`"), "{}", err.message);
+        let err = parse_table::<Toy>(&table("batch_size = -5")).unwrap_err();
+        assert_eq!(err.path, "batch_size");
+        assert!(err.message.contains("expected a non-negative integer"), "{}", err.message);
+    }
+
+    #[test]
+    fn overrides_parse_toml_values_or_fall_back_to_strings() {
+        let o: Override = "agent.batch_size=256".parse().unwrap();
+        assert_eq!((o.key.as_str(), o.value), ("agent.batch_size", toml::Value::Integer(256)));
+        let o: Override = "agent.hidden=[64, 64]".parse().unwrap();
+        assert_eq!(o.value, toml::Value::Array(vec![64.into(), 64.into()]));
+        let o: Override = "env=Hopper-v5".parse().unwrap();
+        assert_eq!(o.value, toml::Value::String("Hopper-v5".into()));
+        assert!("agent.lr".parse::<Override>().is_err());
+        assert!("agent..lr=1".parse::<Override>().is_err());
+    }
+
+    #[test]
+    fn set_path_creates_tables_and_refuses_to_descend_into_values() {
+        let mut t = table("steps = 5");
+        set_path(&mut t, "agent.lr", 0.1.into()).unwrap();
+        assert_eq!(t["agent"]["lr"].as_float(), Some(0.1));
+        assert!(set_path(&mut t, "steps.x", 1.into()).unwrap_err().contains("`steps` is a value"));
+    }
+
+    #[test]
+    fn line_of_key_finds_nested_keys() {
+        let text = "algo = \"td3\"\n\n[agent]\nlr = 1\nbatch_sise = 3\n";
+        assert_eq!(line_of_key(text, "algo"), Some(1));
+        assert_eq!(line_of_key(text, "agent.batch_sise"), Some(5));
+        assert_eq!(line_of_key(text, "agent.missing"), Some(3), "falls back to the parent table");
+        assert_eq!(line_of_key("[agent]\nx = { a = 1 }\n", "agent.x.a"), Some(2));
+    }
+
+    #[test]
+    fn run_config_validation() {
+        let run = RunConfig { eval_every: 0, ..RunConfig::default() };
+        assert_eq!(run.validate().unwrap_err().path, "eval_every");
+        assert!(RunConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn resolved_config_round_trips_through_toml() {
+        let run = RunConfig { steps: 7, ..RunConfig::default() };
+        let back: RunConfig = toml::from_str(&run.to_toml()).unwrap();
+        assert_eq!(back, run);
+    }
+}

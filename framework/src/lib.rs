@@ -1,0 +1,31 @@
+//! d2q's framework: the traits every plugin implements ([`Env`], [`Critic`], [`Agent`],
+//! [`ReplayBuffer`]), the registry that finds plugins by name, the run configuration, and the
+//! off-policy training loop.
+//!
+//! Dependencies point one way: algorithm and environment crates depend on this one, never the
+//! reverse. Environments speak plain `f64` slices ([`Env`]); only critics, agents and replay
+//! buffers see `tch` tensors.
+
+pub mod agent;
+pub mod config;
+pub mod critic;
+pub mod env;
+pub mod layers;
+pub mod registry;
+pub mod replay_buffer;
+pub mod run_dir;
+pub mod space;
+pub mod target_network;
+pub mod trainer;
+
+pub use agent::{ActMode, Agent, AgentContext, AlgorithmPlugin, Metrics, ReplaySettings};
+pub use config::{ConfigError, Override, RunConfig};
+pub use critic::{Critic, CriticOutput, CriticPlugin, CriticSpec, MlpCritic};
+pub use env::{Env, EnvError, EnvPlugin, Step};
+pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferPlugin, Transition, UniformReplayBuffer};
+pub use space::BoxSpace;
+
+/// Re-exported so plugin crates register with the same `inventory` version as the registry.
+pub use inventory;
+/// Re-exported so plugin crates build networks against the same `tch` as the framework.
+pub use tch;

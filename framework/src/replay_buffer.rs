@@ -1,0 +1,226 @@
+//! Experience replay: the store of past transitions that off-policy agents learn from.
+
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64;
+use tch::Tensor;
+
+/// One transition `(s, a, r, s', terminated)` as the trainer pushes it.
+///
+/// Actions are the agent's, in `[-1, 1]^n` (before the env's rescaling). Only `terminated` is
+/// stored: a truncated transition bootstraps like any other.
+#[derive(Clone, Copy, Debug)]
+pub struct Transition<'a> {
+    /// Observation before the action.
+    pub obs: &'a [f32],
+    /// Action taken, in the agent's `[-1, 1]` units.
+    pub action: &'a [f32],
+    /// Reward received.
+    pub reward: f32,
+    /// Observation after the action.
+    pub next_obs: &'a [f32],
+    /// Whether `next_obs` is terminal.
+    pub terminated: bool,
+}
+
+/// A sampled minibatch, each field a float32 tensor with the batch on dimension 0.
+#[derive(Debug)]
+pub struct Batch {
+    /// `[batch, obs_dim]`
+    pub obs: Tensor,
+    /// `[batch, act_dim]`
+    pub action: Tensor,
+    /// `[batch, 1]`
+    pub reward: Tensor,
+    /// `[batch, obs_dim]`
+    pub next_obs: Tensor,
+    /// `[batch, 1]`, 1.0 where `next_obs` is terminal, else 0.0.
+    pub terminated: Tensor,
+}
+
+/// A replay buffer.
+pub trait ReplayBuffer {
+    /// Stores a transition, evicting according to the buffer's policy when full.
+    fn push(&mut self, transition: Transition<'_>);
+    /// Number of transitions stored.
+    fn len(&self) -> usize;
+    /// Whether nothing is stored yet.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Maximum number of transitions held.
+    fn capacity(&self) -> usize;
+    /// Samples `batch_size` transitions.
+    ///
+    /// # Panics
+    /// If the buffer is empty.
+    fn sample(&mut self, batch_size: usize) -> Batch;
+}
+
+/// Registration of a replay buffer under a name; submit one with `inventory::submit!`.
+#[derive(Debug)]
+pub struct ReplayBufferPlugin {
+    /// The name a config uses (`agent.replay_buffer = "uniform"`).
+    pub name: &'static str,
+    /// One line shown by `d2q list`.
+    pub description: &'static str,
+    /// Builds a buffer for `capacity` transitions of the given dimensions; `seed` seeds sampling.
+    pub build: fn(capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Box<dyn ReplayBuffer>,
+}
+
+inventory::collect!(ReplayBufferPlugin);
+
+/// A ring buffer of fixed capacity sampled uniformly with replacement, as in the TD3 reference
+/// code (`np.random.randint(0, size, batch_size)`).
+///
+/// Storage is preallocated flat `f32` arrays; sampling gathers rows into reused host buffers and
+/// makes one tensor per field.
+pub struct UniformReplayBuffer {
+    obs_dim: usize,
+    act_dim: usize,
+    capacity: usize,
+    len: usize,
+    next: usize,
+    obs: Vec<f32>,
+    action: Vec<f32>,
+    reward: Vec<f32>,
+    next_obs: Vec<f32>,
+    terminated: Vec<f32>,
+    rng: Pcg64,
+}
+
+impl UniformReplayBuffer {
+    /// An empty buffer for `capacity` transitions; `seed` seeds the sampling generator.
+    ///
+    /// # Panics
+    /// If `capacity` is zero.
+    pub fn new(capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
+        assert!(capacity > 0, "replay buffer capacity must be positive");
+        Self {
+            obs_dim,
+            act_dim,
+            capacity,
+            len: 0,
+            next: 0,
+            obs: vec![0.0; capacity * obs_dim],
+            action: vec![0.0; capacity * act_dim],
+            reward: vec![0.0; capacity],
+            next_obs: vec![0.0; capacity * obs_dim],
+            terminated: vec![0.0; capacity],
+            rng: Pcg64::seed_from_u64(seed),
+        }
+    }
+}
+
+/// Copies rows `indices` of a row-major `[_, width]` array into one `[indices.len(), width]` tensor.
+fn gather_rows(data: &[f32], width: usize, indices: &[usize]) -> Tensor {
+    let mut rows = Vec::with_capacity(indices.len() * width);
+    for &i in indices {
+        rows.extend_from_slice(&data[i * width..(i + 1) * width]);
+    }
+    Tensor::from_slice(&rows).view([indices.len() as i64, width as i64])
+}
+
+impl ReplayBuffer for UniformReplayBuffer {
+    fn push(&mut self, t: Transition<'_>) {
+        assert_eq!(t.obs.len(), self.obs_dim, "observation length differs from the buffer's");
+        assert_eq!(t.action.len(), self.act_dim, "action length differs from the buffer's");
+        let i = self.next;
+        self.obs[i * self.obs_dim..(i + 1) * self.obs_dim].copy_from_slice(t.obs);
+        self.next_obs[i * self.obs_dim..(i + 1) * self.obs_dim].copy_from_slice(t.next_obs);
+        self.action[i * self.act_dim..(i + 1) * self.act_dim].copy_from_slice(t.action);
+        self.reward[i] = t.reward;
+        self.terminated[i] = if t.terminated { 1.0 } else { 0.0 };
+        self.next = (self.next + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    fn len(&self) -> usize {
+        self.len
+    }
+
+    fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    fn sample(&mut self, batch_size: usize) -> Batch {
+        assert!(self.len > 0, "cannot sample from an empty replay buffer");
+        let indices: Vec<usize> = (0..batch_size).map(|_| self.rng.random_range(0..self.len)).collect();
+        Batch {
+            obs: gather_rows(&self.obs, self.obs_dim, &indices),
+            action: gather_rows(&self.action, self.act_dim, &indices),
+            reward: gather_rows(&self.reward, 1, &indices),
+            next_obs: gather_rows(&self.next_obs, self.obs_dim, &indices),
+            terminated: gather_rows(&self.terminated, 1, &indices),
+        }
+    }
+}
+
+inventory::submit! {
+    ReplayBufferPlugin {
+        name: "uniform",
+        description: "fixed-capacity ring buffer, uniform sampling with replacement (TD3 reference)",
+        build: |capacity, obs_dim, act_dim, seed| Box::new(UniformReplayBuffer::new(capacity, obs_dim, act_dim, seed)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn push_numbered(buffer: &mut UniformReplayBuffer, k: f32) {
+        buffer.push(Transition { obs: &[k, -k], action: &[k / 10.0], reward: k, next_obs: &[k + 1.0, 0.0], terminated: k == 2.0 });
+    }
+
+    #[test]
+    fn sampled_rows_stay_together() {
+        let mut buffer = UniformReplayBuffer::new(10, 2, 1, 0);
+        for k in 0..5 {
+            push_numbered(&mut buffer, k as f32);
+        }
+        let batch = buffer.sample(64);
+        assert_eq!(batch.obs.size(), vec![64, 2]);
+        assert_eq!(batch.action.size(), vec![64, 1]);
+        assert_eq!(batch.reward.size(), vec![64, 1]);
+        assert_eq!(batch.terminated.size(), vec![64, 1]);
+        let obs = Vec::<f32>::try_from(batch.obs.flatten(0, -1)).unwrap();
+        let reward = Vec::<f32>::try_from(batch.reward.flatten(0, -1)).unwrap();
+        let action = Vec::<f32>::try_from(batch.action.flatten(0, -1)).unwrap();
+        let next = Vec::<f32>::try_from(batch.next_obs.flatten(0, -1)).unwrap();
+        let done = Vec::<f32>::try_from(batch.terminated.flatten(0, -1)).unwrap();
+        for i in 0..64 {
+            let k = reward[i];
+            assert!((0.0..5.0).contains(&k), "only stored rows are sampled");
+            assert_eq!([obs[2 * i], obs[2 * i + 1]], [k, -k]);
+            assert_eq!(action[i], k / 10.0);
+            assert_eq!(next[2 * i], k + 1.0);
+            assert_eq!(done[i], if k == 2.0 { 1.0 } else { 0.0 });
+        }
+    }
+
+    #[test]
+    fn ring_overwrites_oldest_when_full() {
+        let mut buffer = UniformReplayBuffer::new(3, 2, 1, 1);
+        for k in 0..5 {
+            push_numbered(&mut buffer, k as f32);
+        }
+        assert_eq!(buffer.len(), 3);
+        let rewards = Vec::<f32>::try_from(buffer.sample(200).reward.flatten(0, -1)).unwrap();
+        for k in [0.0, 1.0] {
+            assert!(!rewards.contains(&k), "transition {k} was evicted");
+        }
+        for k in [2.0, 3.0, 4.0] {
+            assert!(rewards.contains(&k), "transition {k} is still stored and gets sampled");
+        }
+    }
+
+    #[test]
+    fn same_seed_same_samples() {
+        let mut a = UniformReplayBuffer::new(100, 2, 1, 7);
+        let mut b = UniformReplayBuffer::new(100, 2, 1, 7);
+        for k in 0..50 {
+            push_numbered(&mut a, k as f32);
+            push_numbered(&mut b, k as f32);
+        }
+        assert_eq!(a.sample(32).reward, b.sample(32).reward);
+    }
+}

@@ -1,0 +1,60 @@
+//! Target networks: slowly moving copies of the online networks (Lillicrap et al. 2015).
+
+use tch::nn::VarStore;
+
+/// Polyak averaging `target <- tau * online + (1 - tau) * target` for every variable.
+///
+/// Variables are matched by name, so `online` and `target` must be built by the same code.
+///
+/// # Panics
+/// If a variable of `target` has no namesake in `online` (a programming error).
+pub fn soft_update(target: &VarStore, online: &VarStore, tau: f64) {
+    let online_vars = online.variables();
+    tch::no_grad(|| {
+        for (name, mut t) in target.variables() {
+            let o = online_vars.get(&name).unwrap_or_else(|| panic!("soft_update: no online variable named {name}"));
+            // In place, so optimizers and views that hold `t` see the new values.
+            let _ = t.g_mul_scalar_(1.0 - tau);
+            let _ = t.g_add_(&(o * tau));
+        }
+    });
+}
+
+/// Copies every variable of `online` into `target` (`soft_update` with tau = 1).
+pub fn hard_update(target: &mut VarStore, online: &VarStore) {
+    target.copy(online).expect("hard_update: target and online networks differ in structure");
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::{Device, Tensor};
+
+    fn store_with(value: &[f32]) -> VarStore {
+        let vs = VarStore::new(Device::Cpu);
+        let w = vs.root().zeros("w", &[value.len() as i64]);
+        tch::no_grad(|| w.shallow_clone().copy_(&Tensor::from_slice(value)));
+        vs
+    }
+
+    #[test]
+    fn soft_update_is_polyak_averaging() {
+        let online = store_with(&[1.0, 2.0]);
+        let target = store_with(&[3.0, -2.0]);
+        soft_update(&target, &online, 0.25);
+        // 0.25 * 1 + 0.75 * 3 = 2.5;  0.25 * 2 + 0.75 * (-2) = -1.0
+        let w = Vec::<f32>::try_from(&target.variables()["w"]).unwrap();
+        assert_eq!(w, vec![2.5, -1.0]);
+        let w_online = Vec::<f32>::try_from(&online.variables()["w"]).unwrap();
+        assert_eq!(w_online, vec![1.0, 2.0], "online network is untouched");
+    }
+
+    #[test]
+    fn hard_update_copies() {
+        let online = store_with(&[1.0, 2.0]);
+        let mut target = store_with(&[3.0, -2.0]);
+        hard_update(&mut target, &online);
+        let w = Vec::<f32>::try_from(&target.variables()["w"]).unwrap();
+        assert_eq!(w, vec![1.0, 2.0]);
+    }
+}
