@@ -1,0 +1,725 @@
+//! D2Q: Decorrelated Double Q-learning (Section 3 of the paper in `shared/paper/`), built on
+//! TD3's twin critics, target networks and target policy smoothing.
+//!
+//! Per update, on a batch `(s, a, r, s', d)` (`d` = terminated):
+//!
+//! ```text
+//! corr = mean_batch cosine(f_q1(s, a), f_q2(s, a))          Eq. (coveff): last-hidden-layer features
+//! beta = corr, detached                                    Section 3.2 ("we set beta = corr")
+//! Q(s, a) = q1(s, a) - beta (q2(s, a) - E[q2(s, a)])        Eq. (dqlearning)
+//! a'  = clip(pi'(s') + clip(eps, -c, c), -1, 1)             target policy smoothing, as TD3
+//! y   = r + gamma (1 - d) min(Q'(s', a'), q2'(s', a'))      Eq. (tgtvalue), Q' from the target critics
+//! L   = MSE(q1(s, a), y) + MSE(q2(s, a), y) + lambda corr^2  Eq. (qdloss)
+//! every `policy_delay` updates:
+//!   L_pi = -mean(Q(s, pi(s)))                              Algorithm 1: the actor maximises Q
+//!   theta' <- tau theta + (1 - tau) theta'                 actor and both critics
+//! ```
+//!
+//! `E[q2(s, a)]` is estimated by the target critic `q2'(s, a)` by default, as the paper does in
+//! its experiments (Section 3.1). On the target side that makes the control variate vanish:
+//! `Q'(s', a') = q1' - beta (q2' - q2') = q1'`, so `y` is TD3's clipped double-Q target; the
+//! control variate stays active in the actor objective, where `q2(s, pi(s))` (online) and
+//! `q2'(s, pi(s))` (target) differ. The `expectation` knob offers two other estimators, a batch
+//! mean and a running mean, under which it is active on both sides.
+//!
+//! Every choice the ablations need is a config field ([`D2qConfig`]); with `lambda = 0`,
+//! `beta = "zero"`, `target_min = "q1-q2"` and `actor_objective = "q1"` D2Q is TD3 exactly.
+
+use std::path::Path;
+
+use d2q_framework::config::{ensure, parse_table, to_table};
+use d2q_framework::critic::CriticOutput;
+use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use tch::{Kind, Reduction, Tensor};
+
+use crate::hyperparameters::{non_negative, Shared};
+use crate::networks::{self, gaussian_tensor, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
+use crate::td3::smoothed_target_action;
+
+/// How `beta`, the control-variate coefficient of Eq. (dqlearning), is set.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Beta {
+    /// `beta = corr(q1, q2)` of the batch, detached (Section 3.2; the paper's choice).
+    Corr,
+    /// `beta = cov(q1, q2) / var(q1)` over the batch, detached: the control-variate optimum as
+    /// the paper writes it (Section 3.2). Not clipped, so it can leave [0, 1].
+    Cov,
+    /// `beta = 0`: no control variate, `Q = q1`.
+    Zero,
+    /// A fixed number in [0, 1].
+    Fixed(f64),
+}
+
+impl Serialize for Beta {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Beta::Corr => serializer.serialize_str("corr"),
+            Beta::Cov => serializer.serialize_str("cov"),
+            Beta::Zero => serializer.serialize_str("zero"),
+            Beta::Fixed(value) => serializer.serialize_f64(*value),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Beta {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Integer(i64),
+            Name(String),
+        }
+        let expected = "\"corr\", \"cov\", \"zero\" or a number in [0, 1]";
+        match Raw::deserialize(deserializer).map_err(|_| serde::de::Error::custom(format!("expected {expected}")))? {
+            Raw::Name(name) => match name.as_str() {
+                "corr" => Ok(Beta::Corr),
+                "cov" => Ok(Beta::Cov),
+                "zero" => Ok(Beta::Zero),
+                other => Err(serde::de::Error::custom(format!("unknown beta `{other}`, expected {expected}"))),
+            },
+            Raw::Number(value) => Ok(Beta::Fixed(value)),
+            Raw::Integer(value) => Ok(Beta::Fixed(value as f64)),
+        }
+    }
+}
+
+/// How `E[q2(s, a)]` in Eq. (dqlearning) is estimated.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Expectation {
+    /// The target critic at the same point, `q2'(s, a)` (the paper's experiments).
+    #[serde(rename = "target")]
+    Target,
+    /// The mean of `q2` over the batch, detached.
+    #[serde(rename = "batch-mean")]
+    BatchMean,
+    /// An exponential running mean of the batch means of `q2(s, a)`, rate `running_mean_rate`.
+    #[serde(rename = "running-mean")]
+    RunningMean,
+}
+
+/// What `corr(q1, q2)` in Eq. (qdloss) measures.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum CorrFeatures {
+    /// Cosine similarity of the critics' last-hidden-layer features for the same `(s, a)`,
+    /// averaged over the batch (Section 3.2, Eq. (coveff)).
+    #[serde(rename = "last-hidden")]
+    LastHidden,
+    /// Pearson correlation of the two critics' Q values over the batch.
+    #[serde(rename = "q-values")]
+    QValues,
+}
+
+/// What the actor maximises.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ActorObjective {
+    /// `Q(s, pi(s))` of Eq. (dqlearning) (Algorithm 1).
+    #[serde(rename = "Q")]
+    Q,
+    /// `q1(s, pi(s))`, as TD3.
+    #[serde(rename = "q1")]
+    Q1,
+}
+
+/// Which two values the target takes the minimum of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum TargetMin {
+    /// `min(Q'(s', a'), q2'(s', a'))`, Eq. (tgtvalue).
+    #[serde(rename = "Q-q2")]
+    QAndQ2,
+    /// `min(q1'(s', a'), q2'(s', a'))`, TD3's clipped double Q.
+    #[serde(rename = "q1-q2")]
+    Q1AndQ2,
+}
+
+/// D2Q's hyperparameters (`[agent]`), defaults from the paper's Section 4.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct D2qConfig {
+    /// Hidden widths of the actor and of each critic. Default `[400, 300]`: the paper says it
+    /// uses "the same networks as TD3", which are 400-300 (its text also writes [400, 300, 300]).
+    pub hidden: Vec<i64>,
+    /// Critic plugin name. Default `"mlp"`.
+    pub critic: String,
+    /// Adam learning rate of actor and critics. Default 1e-3 (paper).
+    pub lr: f64,
+    /// Transitions per update. Default 100 (paper).
+    pub batch_size: usize,
+    /// Replay capacity. Default 1,000,000 (paper).
+    pub buffer_size: usize,
+    /// Replay buffer plugin name. Default `"uniform"`.
+    pub replay_buffer: String,
+    /// Discount. Default 0.99.
+    pub gamma: f64,
+    /// Target averaging rate. Default 0.005 (paper).
+    pub tau: f64,
+    /// Std of the Gaussian exploration noise (fraction of the action half-range). Default 0.1 (paper).
+    pub exploration_noise: f64,
+    /// Std of the target policy smoothing noise. Default 0.2 (paper).
+    pub policy_noise: f64,
+    /// Clip of the smoothing noise. Default 0.5 (TD3; the paper is silent).
+    pub noise_clip: f64,
+    /// Critic updates per actor and target update. Default 2: the paper is silent, and it builds
+    /// on TD3 (its networks, target smoothing and baselines); Algorithm 1 is a summary that omits
+    /// the smoothing noise too, so it is not read as a schedule. Set 1 for Algorithm 1 literally.
+    pub policy_delay: u64,
+    /// `lambda`, weight of the decorrelation term in Eq. (qdloss). Default 2 (paper), >= 0.
+    pub lambda: f64,
+    /// `beta` of Eq. (dqlearning): "corr" (default), "cov", "zero" or a number in [0, 1].
+    pub beta: Beta,
+    /// Estimator of `E[q2]`: "target" (default), "batch-mean" or "running-mean".
+    pub expectation: Expectation,
+    /// Rate of the running mean when `expectation = "running-mean"`. Default 0.005 (= tau).
+    pub running_mean_rate: f64,
+    /// What `corr` measures: "last-hidden" (default) or "q-values".
+    pub corr_features: CorrFeatures,
+    /// What the actor maximises: "Q" (default) or "q1".
+    pub actor_objective: ActorObjective,
+    /// The target's minimum: "Q-q2" (default) or "q1-q2".
+    pub target_min: TargetMin,
+}
+
+impl Default for D2qConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![400, 300],
+            critic: "mlp".into(),
+            lr: 1e-3,
+            batch_size: 100,
+            buffer_size: 1_000_000,
+            replay_buffer: "uniform".into(),
+            gamma: 0.99,
+            tau: 0.005,
+            exploration_noise: 0.1,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_delay: 2,
+            lambda: 2.0,
+            beta: Beta::Corr,
+            expectation: Expectation::Target,
+            running_mean_rate: 0.005,
+            corr_features: CorrFeatures::LastHidden,
+            actor_objective: ActorObjective::Q,
+            target_min: TargetMin::QAndQ2,
+        }
+    }
+}
+
+impl D2qConfig {
+    /// The hyperparameters every actor-critic algorithm shares.
+    pub fn shared(&self) -> Shared<'_> {
+        Shared {
+            hidden: &self.hidden,
+            critic: &self.critic,
+            lr: self.lr,
+            batch_size: self.batch_size,
+            buffer_size: self.buffer_size,
+            replay_buffer: &self.replay_buffer,
+            gamma: self.gamma,
+            tau: self.tau,
+            exploration_noise: self.exploration_noise,
+        }
+    }
+
+    /// Checks ranges and plugin names.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.shared().validate()?;
+        non_negative("policy_noise", self.policy_noise)?;
+        non_negative("noise_clip", self.noise_clip)?;
+        ensure(self.policy_delay >= 1, "policy_delay", "must be at least 1")?;
+        non_negative("lambda", self.lambda)?;
+        if let Beta::Fixed(b) = self.beta {
+            ensure((0.0..=1.0).contains(&b), "beta", format!("a fixed beta must be in [0, 1], got {b}"))?;
+        }
+        ensure(self.running_mean_rate > 0.0 && self.running_mean_rate <= 1.0, "running_mean_rate", format!("must be in (0, 1], got {}", self.running_mean_rate))
+    }
+}
+
+/// `corr(q1, q2)` of a batch, a scalar that carries gradient to both critics.
+///
+/// `LastHidden`: the batch mean of the per-sample cosine similarity of the features (Eq. (coveff)).
+/// `QValues`: the Pearson correlation of the two Q columns over the batch.
+pub fn correlation(kind: CorrFeatures, out1: &CriticOutput, out2: &CriticOutput) -> Tensor {
+    match kind {
+        CorrFeatures::LastHidden => Tensor::cosine_similarity(&out1.features, &out2.features, 1, 1e-8).mean(Kind::Float),
+        CorrFeatures::QValues => {
+            let d1 = &out1.q - out1.q.mean(Kind::Float);
+            let d2 = &out2.q - out2.q.mean(Kind::Float);
+            let cov = (&d1 * &d2).mean(Kind::Float);
+            cov / ((d1.square().mean(Kind::Float) * d2.square().mean(Kind::Float)).sqrt() + 1e-8)
+        }
+    }
+}
+
+/// `beta` for a batch, as a detached scalar tensor (it carries no gradient).
+pub fn beta_coefficient(beta: &Beta, corr: &Tensor, q1: &Tensor, q2: &Tensor) -> Tensor {
+    let value = match beta {
+        Beta::Corr => corr.detach(),
+        Beta::Cov => {
+            let d1 = q1 - q1.mean(Kind::Float);
+            let d2 = q2 - q2.mean(Kind::Float);
+            (&d1 * &d2).mean(Kind::Float) / (d1.square().mean(Kind::Float) + 1e-8)
+        }
+        Beta::Zero => Tensor::from(0f32),
+        Beta::Fixed(b) => Tensor::from(*b as f32),
+    };
+    value.detach()
+}
+
+/// Eq. (dqlearning): `Q = q1 - beta (q2 - E[q2])`.
+pub fn decorrelated_q(q1: &Tensor, q2: &Tensor, expected_q2: &Tensor, beta: &Tensor) -> Tensor {
+    q1 - beta * (q2 - expected_q2)
+}
+
+/// Eq. (tgtvalue): `y = r + gamma (1 - d) min(Q', q2')`, or TD3's `min(q1', q2')`.
+pub fn d2q_target(reward: &Tensor, terminated: &Tensor, next: &NextValues, target_min: TargetMin, gamma: f64) -> Tensor {
+    let first = match target_min {
+        TargetMin::QAndQ2 => &next.q,
+        TargetMin::Q1AndQ2 => &next.q1,
+    };
+    reward + (1.0 - terminated) * gamma * first.minimum(&next.q2)
+}
+
+/// The target critics' values at `(s', a')`.
+#[derive(Debug)]
+pub struct NextValues {
+    /// `q1'(s', a')`.
+    pub q1: Tensor,
+    /// `q2'(s', a')`.
+    pub q2: Tensor,
+    /// `Q'(s', a') = q1' - beta (q2' - E[q2'])`.
+    pub q: Tensor,
+}
+
+/// The three terms of Eq. (qdloss).
+#[derive(Debug)]
+pub struct CriticLoss {
+    /// `MSE(q1, y)`.
+    pub q1: Tensor,
+    /// `MSE(q2, y)`.
+    pub q2: Tensor,
+    /// `lambda corr^2`.
+    pub decorrelation: Tensor,
+}
+
+impl CriticLoss {
+    /// The terms for current values `q1`, `q2`, target `y` and batch correlation `corr`.
+    pub fn new(q1: &Tensor, q2: &Tensor, y: &Tensor, corr: &Tensor, lambda: f64) -> Self {
+        Self { q1: q1.mse_loss(y, Reduction::Mean), q2: q2.mse_loss(y, Reduction::Mean), decorrelation: corr.square() * lambda }
+    }
+
+    /// Their sum, the loss both critics minimise.
+    pub fn total(&self) -> Tensor {
+        &self.q1 + &self.q2 + &self.decorrelation
+    }
+}
+
+/// The D2Q agent: actor, twin critics, their targets, two Adam optimizers.
+pub struct D2q {
+    config: D2qConfig,
+    act_dim: usize,
+    actor: ActorNetworks,
+    critics: CriticNetworks,
+    rng: Pcg64,
+    updates: u64,
+    /// Running mean of `q2` for `expectation = "running-mean"`; `None` before the first batch.
+    running_q2: Option<f64>,
+}
+
+impl D2q {
+    /// Builds the networks (initialised from torch's global generator: seed it first with
+    /// `tch::manual_seed`) and copies them into the targets.
+    pub fn new(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr };
+        let (actor, critics) = networks::build(ctx, spec)?;
+        Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, running_q2: None, config, actor, critics })
+    }
+
+    /// The hyperparameters.
+    pub fn config(&self) -> &D2qConfig {
+        &self.config
+    }
+
+    /// The actor with its target and optimizer.
+    pub fn actor(&self) -> &ActorNetworks {
+        &self.actor
+    }
+
+    /// The twin critics with their targets and optimizer.
+    pub fn critics(&self) -> &CriticNetworks {
+        &self.critics
+    }
+
+    /// `E[q2]` at points where the online critic gives `q2` and the target critic (evaluated
+    /// lazily, only for `Expectation::Target`) gives `q2_target()`.
+    fn expected_q2(&self, q2: &Tensor, q2_target: impl FnOnce() -> Tensor) -> Tensor {
+        match self.config.expectation {
+            Expectation::Target => q2_target(),
+            Expectation::BatchMean => q2.mean(Kind::Float).detach(),
+            Expectation::RunningMean => Tensor::from(self.running_q2.unwrap_or(0.0) as f32),
+        }
+    }
+}
+
+impl Agent for D2q {
+    fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
+        self.actor.act(obs, mode, self.config.exploration_noise, &mut self.rng)
+    }
+
+    fn update(&mut self, batch: &Batch) -> Metrics {
+        self.updates += 1;
+        let c = self.config.clone();
+        let (q1, q2) = (&self.critics.online[0], &self.critics.online[1]);
+        let (q1_target, q2_target) = (&self.critics.target[0], &self.critics.target[1]);
+
+        // Current estimates, their correlation and beta (Section 3.2).
+        let out1 = q1.forward(&batch.obs, &batch.action);
+        let out2 = q2.forward(&batch.obs, &batch.action);
+        let corr = correlation(c.corr_features, &out1, &out2);
+        let beta = beta_coefficient(&c.beta, &corr, &out1.q, &out2.q);
+        let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
+        self.running_q2 = Some(match self.running_q2 {
+            Some(m) => (1.0 - c.running_mean_rate) * m + c.running_mean_rate * q2_batch_mean,
+            None => q2_batch_mean,
+        });
+
+        // Target, Eq. (tgtvalue), from the target networks with smoothed target actions.
+        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise);
+        let y = tch::no_grad(|| {
+            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
+            let q1_next = q1_target.forward(&batch.next_obs, &next_action).q;
+            let q2_next = q2_target.forward(&batch.next_obs, &next_action).q;
+            // E[q2'(s', a')]: the target critic estimates itself here, so "target" gives Q' = q1'.
+            let expected = self.expected_q2(&q2_next, || q2_next.shallow_clone());
+            let q_next = decorrelated_q(&q1_next, &q2_next, &expected, &beta);
+            d2q_target(&batch.reward, &batch.terminated, &NextValues { q1: q1_next, q2: q2_next, q: q_next }, c.target_min, c.gamma)
+        });
+
+        // Q(s, a) for the log only.
+        let q_value = tch::no_grad(|| {
+            let expected = self.expected_q2(&out2.q, || q2_target.forward(&batch.obs, &batch.action).q);
+            decorrelated_q(&out1.q, &out2.q, &expected, &beta)
+        });
+
+        // Eq. (qdloss): both critics and the decorrelation penalty, one Adam step.
+        let loss = CriticLoss::new(&out1.q, &out2.q, &y, &corr, c.lambda);
+        let critic_loss = loss.total();
+        self.critics.opt.backward_step(&critic_loss);
+
+        let scalar = |t: &Tensor| t.double_value(&[]);
+        let mut metrics = vec![
+            ("critic_loss", scalar(&critic_loss)),
+            ("q1_loss", scalar(&loss.q1)),
+            ("q2_loss", scalar(&loss.q2)),
+            ("decorrelation_loss", scalar(&loss.decorrelation)),
+            ("corr", scalar(&corr)),
+            ("beta", scalar(&beta)),
+            ("q1_mean", scalar(&out1.q.mean(Kind::Float))),
+            ("q2_mean", scalar(&out2.q.mean(Kind::Float))),
+            ("Q_mean", scalar(&q_value.mean(Kind::Float))),
+            ("target_mean", scalar(&y.mean(Kind::Float))),
+        ];
+
+        // Algorithm 1: the actor maximises Q(s, pi(s)); then the targets follow.
+        if self.updates % c.policy_delay == 0 {
+            let (q1, q2, q2_target) = (&self.critics.online[0], &self.critics.online[1], &self.critics.target[1]);
+            let action = self.actor.online.forward(&batch.obs);
+            let q1_pi = q1.forward(&batch.obs, &action).q;
+            let objective = match c.actor_objective {
+                ActorObjective::Q1 => q1_pi,
+                ActorObjective::Q => {
+                    let q2_pi = q2.forward(&batch.obs, &action).q;
+                    // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed,
+                    // the gradient reaches the actor through the action.
+                    let expected = self.expected_q2(&q2_pi, || q2_target.forward(&batch.obs, &action).q);
+                    decorrelated_q(&q1_pi, &q2_pi, &expected, &beta)
+                }
+            };
+            let actor_loss = -objective.mean(Kind::Float);
+            self.actor.opt.backward_step(&actor_loss);
+            self.critics.soft_update(c.tau);
+            self.actor.soft_update(c.tau);
+            metrics.push(("actor_loss", scalar(&actor_loss)));
+        }
+        metrics
+    }
+
+    fn replay_settings(&self) -> ReplaySettings {
+        self.config.shared().replay_settings()
+    }
+
+    fn save(&self, dir: &Path) -> anyhow::Result<()> {
+        networks::save(dir, &self.actor, &self.critics)
+    }
+
+    fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
+        networks::load(dir, &mut self.actor, &mut self.critics)
+    }
+}
+
+fn resolve(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
+    let config: D2qConfig = parse_table(agent)?;
+    config.validate()?;
+    Ok(to_table(&config))
+}
+
+fn build(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
+    Ok(Box::new(D2q::new(ctx, parse_table(agent)?)?))
+}
+
+d2q_framework::inventory::submit! {
+    AlgorithmPlugin { name: "d2q", description: "D2Q (Decorrelated Double Q-learning): control-variate Q and decorrelated twin critics", resolve, build }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::networks::gaussian;
+    use crate::td3::{Td3, Td3Config};
+    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
+    use d2q_framework::critic::{Critic, CriticSpec, MlpCritic};
+    use tch::nn::VarStore;
+    use tch::Device;
+
+    fn close(got: f64, want: f64) {
+        assert!((got - want).abs() < 1e-5, "got {got}, want {want}");
+    }
+
+    fn close_all(got: &Tensor, want: &[f32]) {
+        let got = values(got);
+        assert_eq!(got.len(), want.len());
+        assert!(got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-5), "got {got:?}, want {want:?}");
+    }
+
+    /// Two hand-set critics over 1-d states and actions with 2 hidden features:
+    /// q1: f1 = (relu(s), relu(a)),     q1 = f1_0 + f1_1
+    /// q2: f2 = (relu(s), relu(s + a)), q2 = 2 f2_0 + f2_1
+    fn hand_set_critics(vs: &VarStore) -> (MlpCritic, MlpCritic) {
+        let spec = CriticSpec { obs_dim: 1, act_dim: 1, hidden: vec![2] };
+        let q1 = MlpCritic::new(&(vs.root() / "q1"), &spec);
+        let q2 = MlpCritic::new(&(vs.root() / "q2"), &spec);
+        let set = |name: &str, v: &[f32]| {
+            let mut var = vs.variables()[name].shallow_clone();
+            let shape = var.size();
+            tch::no_grad(|| var.copy_(&Tensor::from_slice(v).view(shape.as_slice())));
+        };
+        set("q1.hidden.0.weight", &[1.0, 0.0, 0.0, 1.0]);
+        set("q2.hidden.0.weight", &[1.0, 0.0, 1.0, 1.0]);
+        set("q1.out.weight", &[1.0, 1.0]);
+        set("q2.out.weight", &[2.0, 1.0]);
+        for name in ["q1.hidden.0.bias", "q2.hidden.0.bias", "q1.out.bias", "q2.out.bias"] {
+            let n = vs.variables()[name].numel();
+            set(name, &vec![0.0; n]);
+        }
+        (q1, q2)
+    }
+
+    /// The 4-sample batch (s, a) = (1, 0), (0, 1), (1, 1), (2, 1). By hand:
+    ///   f1 = (1,0) (0,1) (1,1) (2,1);  f2 = (1,1) (0,1) (1,2) (2,3)
+    ///   q1 = 1, 1, 2, 3;               q2 = 3, 1, 4, 7
+    ///   cosine = 1/sqrt2, 1, 3/sqrt10, 7/sqrt65 = 0.707107, 1, 0.948683, 0.868243
+    fn hand_outputs(q1: &MlpCritic, q2: &MlpCritic) -> (CriticOutput, CriticOutput) {
+        let s = column(&[1.0, 0.0, 1.0, 2.0]);
+        let a = column(&[0.0, 1.0, 1.0, 1.0]);
+        (q1.forward(&s, &a), q2.forward(&s, &a))
+    }
+
+    #[test]
+    fn hand_set_critics_give_the_hand_computed_values() {
+        let vs = VarStore::new(Device::Cpu);
+        let (q1, q2) = hand_set_critics(&vs);
+        let (out1, out2) = hand_outputs(&q1, &q2);
+        close_all(&out1.q, &[1.0, 1.0, 2.0, 3.0]);
+        close_all(&out2.q, &[3.0, 1.0, 4.0, 7.0]);
+        close_all(&out2.features, &[1.0, 1.0, 0.0, 1.0, 1.0, 2.0, 2.0, 3.0]);
+    }
+
+    #[test]
+    fn correlation_and_beta_by_hand() {
+        let vs = VarStore::new(Device::Cpu);
+        let (q1, q2) = hand_set_critics(&vs);
+        let (out1, out2) = hand_outputs(&q1, &q2);
+        // mean cosine = (0.707107 + 1 + 0.948683 + 0.868243) / 4 = 0.881008
+        let corr = correlation(CorrFeatures::LastHidden, &out1, &out2);
+        close(corr.double_value(&[]), 0.881_008);
+        // Pearson of q1 = (1,1,2,3), q2 = (3,1,4,7): means 1.75, 3.75; cov = 6.75/4 = 1.6875;
+        // var1 = 2.75/4 = 0.6875; var2 = 18.75/4 = 4.6875; r = 1.6875 / sqrt(0.6875 * 4.6875) = 0.940019
+        close(correlation(CorrFeatures::QValues, &out1, &out2).double_value(&[]), 0.940_019);
+
+        let beta = |b: Beta| beta_coefficient(&b, &corr, &out1.q, &out2.q);
+        close(beta(Beta::Corr).double_value(&[]), 0.881_008);
+        close(beta(Beta::Cov).double_value(&[]), 1.6875 / 0.6875); // 2.454545
+        close(beta(Beta::Zero).double_value(&[]), 0.0);
+        close(beta(Beta::Fixed(0.25)).double_value(&[]), 0.25);
+        assert!(corr.requires_grad(), "corr carries gradient to the critics");
+        for b in [Beta::Corr, Beta::Cov] {
+            assert!(!beta(b).requires_grad(), "beta carries no gradient");
+        }
+    }
+
+    #[test]
+    fn loss_terms_by_hand() {
+        let vs = VarStore::new(Device::Cpu);
+        let (q1, q2) = hand_set_critics(&vs);
+        let (out1, out2) = hand_outputs(&q1, &q2);
+        let corr = correlation(CorrFeatures::LastHidden, &out1, &out2);
+        let y = column(&[2.0, 0.0, 2.0, 4.0]);
+        let loss = CriticLoss::new(&out1.q, &out2.q, &y, &corr, 2.0);
+        // MSE(q1, y) = (1 + 1 + 0 + 1) / 4 = 0.75;  MSE(q2, y) = (1 + 1 + 4 + 9) / 4 = 3.75
+        // lambda corr^2 = 2 * 0.881008^2 = 1.552351
+        close(loss.q1.double_value(&[]), 0.75);
+        close(loss.q2.double_value(&[]), 3.75);
+        close(loss.decorrelation.double_value(&[]), 1.552_351);
+        close(loss.total().double_value(&[]), 0.75 + 3.75 + 1.552_351);
+    }
+
+    #[test]
+    fn decorrelation_gradient_reaches_both_critics_hidden_layers() {
+        let vs = VarStore::new(Device::Cpu);
+        let (q1, q2) = hand_set_critics(&vs);
+        let (out1, out2) = hand_outputs(&q1, &q2);
+        let corr = correlation(CorrFeatures::LastHidden, &out1, &out2);
+        let loss = CriticLoss::new(&out1.q, &out2.q, &column(&[0.0; 4]), &corr, 2.0);
+        loss.decorrelation.backward();
+        let vars = vs.variables();
+        for name in ["q1.hidden.0.weight", "q2.hidden.0.weight"] {
+            let grad = vars[name].grad();
+            assert!(grad.defined() && grad.abs().sum(Kind::Float).double_value(&[]) > 1e-3, "{name} gets gradient from the penalty");
+        }
+        let out_grad = vars["q1.out.weight"].grad();
+        assert!(!out_grad.defined() || out_grad.abs().sum(Kind::Float).double_value(&[]) == 0.0, "the penalty does not touch the output layer");
+    }
+
+    #[test]
+    fn decorrelated_q_and_targets_by_hand() {
+        // Q = q1 - beta (q2 - E): beta 0.5, q1 = (1,1,2,3), q2 = (3,1,4,7), E = (2,1,5,6)
+        //   = (1 - 0.5, 1 - 0, 2 + 0.5, 3 - 0.5) = (0.5, 1, 2.5, 2.5)
+        let q = decorrelated_q(&column(&[1.0, 1.0, 2.0, 3.0]), &column(&[3.0, 1.0, 4.0, 7.0]), &column(&[2.0, 1.0, 5.0, 6.0]), &Tensor::from(0.5f32));
+        close_all(&q, &[0.5, 1.0, 2.5, 2.5]);
+
+        // r = (1, 0, -1, 2), d = (0, 1, 0, 0), gamma = 0.5, Q' = (4, 2, -2, 3), q2' = (3, 5, -1, 6), q1' = (5, 1, 0, 2)
+        let next = NextValues { q1: column(&[5.0, 1.0, 0.0, 2.0]), q2: column(&[3.0, 5.0, -1.0, 6.0]), q: column(&[4.0, 2.0, -2.0, 3.0]) };
+        let (r, d) = (column(&[1.0, 0.0, -1.0, 2.0]), column(&[0.0, 1.0, 0.0, 0.0]));
+        // min(Q', q2') = (3, 2, -2, 3): y = (1 + 1.5, 0 (terminal), -1 - 1, 2 + 1.5)
+        close_all(&d2q_target(&r, &d, &next, TargetMin::QAndQ2, 0.5), &[2.5, 0.0, -2.0, 3.5]);
+        // min(q1', q2') = (3, 1, -1, 2): y = (2.5, 0, -1.5, 3)
+        close_all(&d2q_target(&r, &d, &next, TargetMin::Q1AndQ2, 0.5), &[2.5, 0.0, -1.5, 3.0]);
+    }
+
+    fn tiny(config: D2qConfig) -> D2q {
+        tch::manual_seed(0);
+        let config = D2qConfig { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, ..config };
+        D2q::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0 }, config).unwrap()
+    }
+
+    #[test]
+    fn one_update_logs_the_loss_of_eq_qdloss() {
+        let mut agent = tiny(D2qConfig { policy_delay: 1000, ..D2qConfig::default() });
+        let batch = tiny_batch(3, 2);
+        let (q1, q2) = (&agent.critics.online[0], &agent.critics.online[1]);
+        let (out1, out2) = (q1.forward(&batch.obs, &batch.action), q2.forward(&batch.obs, &batch.action));
+        let corr = correlation(CorrFeatures::LastHidden, &out1, &out2).detach();
+        let noise = Tensor::from_slice(&gaussian(&mut Pcg64::seed_from_u64(NOISE_SEED), 8, 0.2)).view([4, 2]);
+        let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, 0.5);
+        let q1n = agent.critics.target[0].forward(&batch.next_obs, &next_action).q.detach();
+        let q2n = agent.critics.target[1].forward(&batch.next_obs, &next_action).q.detach();
+        // expectation "target": Q' = q1' - beta (q2' - q2') = q1'
+        let y = d2q_target(&batch.reward, &batch.terminated, &NextValues { q: q1n.shallow_clone(), q1: q1n, q2: q2n }, TargetMin::QAndQ2, 0.99);
+        let want = CriticLoss::new(&out1.q.detach(), &out2.q.detach(), &y, &corr, 2.0);
+
+        let metrics = agent.update(&batch);
+        let get = |name: &str| metrics.iter().find(|(n, _)| *n == name).unwrap().1;
+        close(get("q1_loss"), want.q1.double_value(&[]));
+        close(get("q2_loss"), want.q2.double_value(&[]));
+        close(get("decorrelation_loss"), want.decorrelation.double_value(&[]));
+        close(get("critic_loss"), want.total().double_value(&[]));
+        close(get("corr"), corr.double_value(&[]));
+        close(get("beta"), corr.double_value(&[]));
+        close(get("target_mean"), y.mean(Kind::Float).double_value(&[]));
+    }
+
+    #[test]
+    fn reduced_d2q_is_td3() {
+        let reduced = D2qConfig {
+            hidden: vec![16, 16],
+            lambda: 0.0,
+            beta: Beta::Zero,
+            target_min: TargetMin::Q1AndQ2,
+            actor_objective: ActorObjective::Q1,
+            policy_delay: 2,
+            ..D2qConfig::default()
+        };
+        let ctx = AgentContext { obs_dim: 3, act_dim: 2, seed: 5 };
+        let mut d2q = D2q::new(&ctx, reduced).unwrap();
+        let mut td3 = Td3::new(&ctx, Td3Config { hidden: vec![16, 16], ..Td3Config::default() }).unwrap();
+        // The same initial weights (through files: tests share torch's global generator, so
+        // seeding it twice would race with other tests).
+        let dir = tempfile::tempdir().unwrap();
+        d2q.save(dir.path()).unwrap();
+        td3.load(dir.path()).unwrap();
+        let batches: Vec<Batch> = (0..7).map(|_| tiny_batch(3, 2)).collect();
+        let start = snapshot(&td3.critics().vs);
+        for batch in &batches {
+            d2q.update(batch);
+            td3.update(batch);
+        }
+        assert!(changed(&start, &td3.critics().vs), "the networks did learn");
+        let pairs = [
+            (&d2q.actor.vs, &td3.actor().vs),
+            (&d2q.actor.target_vs, &td3.actor().target_vs),
+            (&d2q.critics.vs, &td3.critics().vs),
+            (&d2q.critics.target_vs, &td3.critics().target_vs),
+        ];
+        for (a, b) in pairs {
+            let b = b.variables();
+            for (name, t) in a.variables() {
+                assert!(t.allclose(&b[&name], 1e-5, 1e-7, false), "{name} differs between reduced D2Q and TD3");
+            }
+        }
+        assert_eq!(d2q.act(&[0.1, 0.2, 0.3], ActMode::Explore), td3.act(&[0.1, 0.2, 0.3], ActMode::Explore), "same noise stream");
+    }
+
+    #[test]
+    fn every_knob_runs_an_update_with_finite_metrics() {
+        for expectation in [Expectation::Target, Expectation::BatchMean, Expectation::RunningMean] {
+            for corr_features in [CorrFeatures::LastHidden, CorrFeatures::QValues] {
+                for beta in [Beta::Corr, Beta::Cov, Beta::Fixed(0.5)] {
+                    let mut agent = tiny(D2qConfig { expectation, corr_features, beta: beta.clone(), policy_delay: 1, ..D2qConfig::default() });
+                    let metrics = agent.update(&tiny_batch(3, 2));
+                    assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{expectation:?} {corr_features:?} {beta:?}: {metrics:?}");
+                    assert!(metrics.iter().any(|(n, _)| *n == "actor_loss"));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn config_accepts_every_beta_form_and_names_bad_values() {
+        let parse = |text: &str| -> Result<D2qConfig, ConfigError> {
+            let config: D2qConfig = parse_table(&toml::from_str(text).unwrap())?;
+            config.validate().map(|()| config)
+        };
+        assert_eq!(parse("beta = \"corr\"").unwrap().beta, Beta::Corr);
+        assert_eq!(parse("beta = \"cov\"").unwrap().beta, Beta::Cov);
+        assert_eq!(parse("beta = \"zero\"").unwrap().beta, Beta::Zero);
+        assert_eq!(parse("beta = 0.5").unwrap().beta, Beta::Fixed(0.5));
+        assert_eq!(parse("beta = 0").unwrap().beta, Beta::Fixed(0.0));
+        let err = parse("beta = \"corelation\"").unwrap_err();
+        assert_eq!(err.path, "beta");
+        assert!(err.message.contains("unknown beta `corelation`"), "{}", err.message);
+        assert_eq!(parse("beta = 1.5").unwrap_err().path, "beta");
+        assert_eq!(parse("lambda = -1.0").unwrap_err().path, "lambda");
+        let err = parse("expectation = \"mean\"").unwrap_err();
+        assert_eq!(err.path, "expectation");
+        assert!(err.message.contains("batch-mean"), "{}", err.message);
+        let parsed = parse("target_min = \"q1-q2\"\nactor_objective = \"q1\"\ncorr_features = \"q-values\"").unwrap();
+        assert_eq!((parsed.target_min, parsed.actor_objective, parsed.corr_features), (TargetMin::Q1AndQ2, ActorObjective::Q1, CorrFeatures::QValues));
+        // The resolved table round-trips.
+        let table = to_table(&D2qConfig { beta: Beta::Fixed(0.25), ..D2qConfig::default() });
+        assert_eq!(parse_table::<D2qConfig>(&table).unwrap().beta, Beta::Fixed(0.25));
+    }
+}

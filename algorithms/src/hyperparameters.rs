@@ -1,0 +1,57 @@
+//! Checks of the hyperparameters that TD3, D2Q and DDPG share (same names, same meaning, as in
+//! Stable-Baselines3 every algorithm uses the same names).
+
+use d2q_framework::config::ensure;
+use d2q_framework::critic::CriticPlugin;
+use d2q_framework::registry;
+use d2q_framework::replay_buffer::ReplayBufferPlugin;
+use d2q_framework::{ConfigError, ReplaySettings};
+
+/// A view of the shared hyperparameters of an algorithm's config.
+#[derive(Clone, Copy, Debug)]
+pub struct Shared<'a> {
+    /// Hidden widths of actor and critics.
+    pub hidden: &'a [i64],
+    /// Critic plugin name.
+    pub critic: &'a str,
+    /// Adam learning rate.
+    pub lr: f64,
+    /// Transitions per update.
+    pub batch_size: usize,
+    /// Replay capacity.
+    pub buffer_size: usize,
+    /// Replay buffer plugin name.
+    pub replay_buffer: &'a str,
+    /// Discount.
+    pub gamma: f64,
+    /// Target averaging rate.
+    pub tau: f64,
+    /// Std of the exploration noise.
+    pub exploration_noise: f64,
+}
+
+impl Shared<'_> {
+    /// Checks ranges and plugin names; error paths are the key names (`tau`, `critic`, ...).
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        ensure(!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), "hidden", "must be a non-empty list of positive widths, like [400, 300]")?;
+        ensure(self.lr > 0.0 && self.lr.is_finite(), "lr", format!("must be a positive number, got {}", self.lr))?;
+        ensure(self.batch_size > 0, "batch_size", "must be at least 1")?;
+        ensure(self.buffer_size >= self.batch_size, "buffer_size", format!("must be at least batch_size ({})", self.batch_size))?;
+        ensure((0.0..1.0).contains(&self.gamma), "gamma", format!("must be in [0, 1), got {}", self.gamma))?;
+        ensure(self.tau > 0.0 && self.tau <= 1.0, "tau", format!("must be in (0, 1], got {}", self.tau))?;
+        non_negative("exploration_noise", self.exploration_noise)?;
+        registry::find::<CriticPlugin>(self.critic).map_err(|e| ConfigError::new("critic", e.to_string()))?;
+        registry::find::<ReplayBufferPlugin>(self.replay_buffer).map_err(|e| ConfigError::new("replay_buffer", e.to_string()))?;
+        Ok(())
+    }
+
+    /// The replay buffer these settings ask for.
+    pub fn replay_settings(&self) -> ReplaySettings {
+        ReplaySettings { buffer: self.replay_buffer.to_owned(), capacity: self.buffer_size, batch_size: self.batch_size }
+    }
+}
+
+/// `Ok` if `value` is a finite number >= 0.
+pub fn non_negative(key: &str, value: f64) -> Result<(), ConfigError> {
+    ensure(value >= 0.0 && value.is_finite(), key, format!("must be a non-negative number, got {value}"))
+}
