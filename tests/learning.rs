@@ -1,35 +1,60 @@
-//! TD3 learns Pendulum-v1 with a fixed seed and a small budget.
+//! Each algorithm learns Pendulum-v1 with a fixed seed and a small budget.
 //!
 //! Budget: 8000 env steps, the first 1000 random, then one update per step at the paper's
-//! network size (400-300). With seed 0 the deterministic policy goes from about -1250 (untrained)
-//! to about -160 over 10 evaluation episodes; a random policy scores about -1200. The thresholds
-//! leave room for libtorch's numerics across machines but fail for any broken update rule.
+//! network size (400-300). A random or untrained policy scores about -1250 over the 10
+//! evaluation episodes; the thresholds below leave room for libtorch's numerics across machines
+//! but fail for a broken update rule. Measured with seed 0 on this project's machines (final
+//! evaluation): TD3 -158, D2Q -157, DDPG -151.
+//!
+//! The runs share torch's global generator and thread pool, so they take turns.
+
+use std::sync::Mutex;
 
 use d2q_framework::config::{self, Override};
 use d2q_framework::trainer::{self, TrainOptions};
 
-fn set(entry: &str) -> Override {
-    entry.parse().unwrap()
+static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
+
+/// Trains `algo` on Pendulum-v1 with the budget above; returns the first and last evaluation.
+fn train_pendulum(algo: &str) -> (f64, f64) {
+    let _turn = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    d2q_cli::link_plugins();
+    let overrides: Vec<Override> = [
+        format!("algo={algo}"),
+        "env=Pendulum-v1".into(),
+        "seed=0".into(),
+        "steps=8000".into(),
+        "start_steps=1000".into(),
+        "eval_every=4000".into(),
+        "eval_episodes=10".into(),
+    ]
+    .iter()
+    .map(|entry| entry.parse().unwrap())
+    .collect();
+    let resolved = config::load(None, &overrides).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let summary = trainer::train(&resolved, &dir.path().join("run"), &TrainOptions::default()).unwrap();
+    (summary.evals.first().unwrap().return_mean, summary.final_eval().return_mean)
+}
+
+fn assert_learns(algo: &str, threshold: f64, margin: f64) {
+    let (first, last) = train_pendulum(algo);
+    assert!(first < -900.0, "{algo}: the untrained policy is poor: {first}");
+    assert!(last > threshold, "{algo} reaches a return above {threshold} on Pendulum-v1 in 8000 steps, got {last}");
+    assert!(last - first > margin, "{algo} improves the evaluation return by more than {margin}: {first} -> {last}");
 }
 
 #[test]
 fn td3_learns_pendulum() {
-    d2q_cli::link_plugins();
-    let overrides = [
-        set("algo=td3"),
-        set("env=Pendulum-v1"),
-        set("seed=0"),
-        set("steps=8000"),
-        set("start_steps=1000"),
-        set("eval_every=4000"),
-        set("eval_episodes=10"),
-    ];
-    let resolved = config::load(None, &overrides).unwrap();
-    let dir = tempfile::tempdir().unwrap();
-    let summary = trainer::train(&resolved, &dir.path().join("run"), &TrainOptions::default()).unwrap();
-    let first = summary.evals.first().unwrap().return_mean;
-    let last = summary.final_eval().return_mean;
-    assert!(first < -900.0, "the untrained policy is poor: {first}");
-    assert!(last > -400.0, "TD3 reaches a return above -400 on Pendulum-v1 in 8000 steps, got {last}");
-    assert!(last - first > 700.0, "TD3 improves the evaluation return by more than 700: {first} -> {last}");
+    assert_learns("td3", -400.0, 700.0);
+}
+
+#[test]
+fn d2q_learns_pendulum() {
+    assert_learns("d2q", -400.0, 700.0);
+}
+
+#[test]
+fn ddpg_learns_pendulum() {
+    assert_learns("ddpg", -400.0, 700.0);
 }

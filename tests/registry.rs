@@ -6,12 +6,12 @@ use d2q_framework::{AlgorithmPlugin, CriticPlugin, EnvPlugin, ReplayBufferPlugin
 #[test]
 fn registry_holds_every_expected_plugin() {
     d2q_cli::link_plugins();
-    assert!(names::<AlgorithmPlugin>().contains(&"td3"), "{:?}", names::<AlgorithmPlugin>());
+    assert_eq!(names::<AlgorithmPlugin>(), ["d2q", "ddpg", "td3"]);
     assert!(names::<CriticPlugin>().contains(&"mlp"));
     assert!(names::<ReplayBufferPlugin>().contains(&"uniform"));
     assert!(names::<EnvPlugin>().contains(&"Pendulum-v1"));
     let listing = registry::listing();
-    for name in ["td3", "mlp", "uniform", "Pendulum-v1"] {
+    for name in ["td3", "d2q", "ddpg", "mlp", "uniform", "Pendulum-v1"] {
         assert!(listing.lines().any(|l| l.trim_start().starts_with(name)), "`d2q list` shows {name}:\n{listing}");
     }
 }

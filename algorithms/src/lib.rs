@@ -1,10 +1,11 @@
-//! d2q's algorithm plugins, registered by name: `td3`, `d2q`.
+//! d2q's algorithm plugins, registered by name: `td3`, `d2q`, `ddpg`.
 //!
 //! Each algorithm is one file that reads top to bottom, CleanRL-style, and cites the equations it
 //! implements. They share the deterministic actor ([`actor::Actor`]) and the framework's critics.
 
 pub mod actor;
 pub mod d2q;
+pub mod ddpg;
 pub mod hyperparameters;
 pub mod networks;
 pub mod td3;

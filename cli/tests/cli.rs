@@ -38,6 +38,13 @@ fn unknown_algorithm_lists_the_known_ones() {
 }
 
 #[test]
+fn unknown_critic_lists_the_known_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["train", "--algo", "d2q", "--set", "agent.critic=layernorm-mlp"], dir.path());
+    assert_one_line_error(&out, &["--set agent.critic=layernorm-mlp", "unknown critic `layernorm-mlp`", "known: mlp"]);
+}
+
+#[test]
 fn unknown_env_lists_the_known_ones() {
     let dir = tempfile::tempdir().unwrap();
     let out = d2q(&["train", "--env", "Pendulum-v9"], dir.path());
@@ -93,7 +100,7 @@ fn list_names_every_shipped_plugin() {
     let out = d2q(&["list"], dir.path());
     assert!(out.status.success());
     let stdout = String::from_utf8(out.stdout).unwrap();
-    for name in ["td3", "mlp", "uniform", "Pendulum-v1"] {
+    for name in ["td3", "d2q", "ddpg", "mlp", "uniform", "Pendulum-v1"] {
         assert!(stdout.lines().any(|l| l.trim_start().starts_with(&format!("{name} "))), "{name} in:\n{stdout}");
     }
 }

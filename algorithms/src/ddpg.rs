@@ -1,0 +1,216 @@
+//! DDPG: Deep Deterministic Policy Gradient (Lillicrap et al. 2015, "Continuous control with
+//! deep reinforcement learning") in the TD3 paper's "our DDPG" form (`OurDDPG.py` of the TD3
+//! reference code): one critic over `concat(s, a)`, no target policy smoothing, the actor and
+//! the targets updated every step; defaults from the D2Q paper's Section 4.
+//!
+//! Per update, on a batch `(s, a, r, s', d)` (`d` = terminated):
+//!
+//! ```text
+//! y    = r + gamma (1 - d) q'(s', pi'(s'))       one-step TD target from the target networks
+//! L_q  = MSE(q(s, a), y)
+//! L_pi = -mean(q(s, pi(s)))                      deterministic policy gradient (Silver et al. 2014)
+//! theta' <- tau theta + (1 - tau) theta'         actor and critic, every update
+//! ```
+
+use std::path::Path;
+
+use d2q_framework::config::{parse_table, to_table};
+use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
+use tch::{Kind, Reduction, Tensor};
+
+use crate::hyperparameters::Shared;
+use crate::networks::{self, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
+
+/// DDPG's hyperparameters (`[agent]`), with the D2Q paper's settings as defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DdpgConfig {
+    /// Hidden widths of the actor and of the critic. Default `[400, 300]` (TD3 paper's DDPG).
+    pub hidden: Vec<i64>,
+    /// Critic plugin name. Default `"mlp"`.
+    pub critic: String,
+    /// Adam learning rate of actor and critic. Default 1e-3 (paper).
+    pub lr: f64,
+    /// Transitions per update. Default 100 (paper).
+    pub batch_size: usize,
+    /// Replay capacity. Default 1,000,000 (paper).
+    pub buffer_size: usize,
+    /// Replay buffer plugin name. Default `"uniform"`.
+    pub replay_buffer: String,
+    /// Discount. Default 0.99.
+    pub gamma: f64,
+    /// Target averaging rate. Default 0.005 (paper).
+    pub tau: f64,
+    /// Std of the Gaussian exploration noise (fraction of the action half-range). Default 0.1
+    /// (paper; the TD3 paper's DDPG also uses Gaussian rather than Ornstein-Uhlenbeck noise).
+    pub exploration_noise: f64,
+}
+
+impl Default for DdpgConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![400, 300],
+            critic: "mlp".into(),
+            lr: 1e-3,
+            batch_size: 100,
+            buffer_size: 1_000_000,
+            replay_buffer: "uniform".into(),
+            gamma: 0.99,
+            tau: 0.005,
+            exploration_noise: 0.1,
+        }
+    }
+}
+
+impl DdpgConfig {
+    /// The hyperparameters every actor-critic algorithm shares.
+    pub fn shared(&self) -> Shared<'_> {
+        Shared {
+            hidden: &self.hidden,
+            critic: &self.critic,
+            lr: self.lr,
+            batch_size: self.batch_size,
+            buffer_size: self.buffer_size,
+            replay_buffer: &self.replay_buffer,
+            gamma: self.gamma,
+            tau: self.tau,
+            exploration_noise: self.exploration_noise,
+        }
+    }
+}
+
+/// The one-step TD target `y = r + gamma (1 - terminated) q'(s', pi'(s'))`.
+pub fn td_target(reward: &Tensor, terminated: &Tensor, q_next: &Tensor, gamma: f64) -> Tensor {
+    reward + (1.0 - terminated) * gamma * q_next
+}
+
+/// The DDPG agent: actor, one critic, their targets, two Adam optimizers.
+pub struct Ddpg {
+    config: DdpgConfig,
+    actor: ActorNetworks,
+    critics: CriticNetworks,
+    rng: Pcg64,
+}
+
+impl Ddpg {
+    /// Builds the networks (initialised from torch's global generator: seed it first with
+    /// `tch::manual_seed`) and copies them into the targets.
+    pub fn new(ctx: &AgentContext, config: DdpgConfig) -> Result<Self, ConfigError> {
+        config.shared().validate()?;
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 1, lr: config.lr };
+        let (actor, critics) = networks::build(ctx, spec)?;
+        Ok(Self { rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), config, actor, critics })
+    }
+
+    /// The hyperparameters.
+    pub fn config(&self) -> &DdpgConfig {
+        &self.config
+    }
+}
+
+impl Agent for Ddpg {
+    fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
+        self.actor.act(obs, mode, self.config.exploration_noise, &mut self.rng)
+    }
+
+    fn update(&mut self, batch: &Batch) -> Metrics {
+        let c = &self.config;
+        let (q, q_target) = (&self.critics.online[0], &self.critics.target[0]);
+
+        let target = tch::no_grad(|| {
+            let next_action = self.actor.target.forward(&batch.next_obs);
+            td_target(&batch.reward, &batch.terminated, &q_target.forward(&batch.next_obs, &next_action).q, c.gamma)
+        });
+        let q_value = q.forward(&batch.obs, &batch.action).q;
+        let critic_loss = q_value.mse_loss(&target, Reduction::Mean);
+        self.critics.opt.backward_step(&critic_loss);
+
+        let actor_loss = -q.forward(&batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
+        self.actor.opt.backward_step(&actor_loss);
+        self.critics.soft_update(c.tau);
+        self.actor.soft_update(c.tau);
+
+        vec![
+            ("critic_loss", critic_loss.double_value(&[])),
+            ("actor_loss", actor_loss.double_value(&[])),
+            ("q_mean", q_value.mean(Kind::Float).double_value(&[])),
+            ("target_mean", target.mean(Kind::Float).double_value(&[])),
+        ]
+    }
+
+    fn replay_settings(&self) -> ReplaySettings {
+        self.config.shared().replay_settings()
+    }
+
+    fn save(&self, dir: &Path) -> anyhow::Result<()> {
+        networks::save(dir, &self.actor, &self.critics)
+    }
+
+    fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
+        networks::load(dir, &mut self.actor, &mut self.critics)
+    }
+}
+
+fn resolve(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
+    let config: DdpgConfig = parse_table(agent)?;
+    config.shared().validate()?;
+    Ok(to_table(&config))
+}
+
+fn build(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
+    Ok(Box::new(Ddpg::new(ctx, parse_table(agent)?)?))
+}
+
+d2q_framework::inventory::submit! {
+    AlgorithmPlugin { name: "ddpg", description: "DDPG (Lillicrap et al. 2015) as the TD3 paper's \"our DDPG\": one critic, actor updated every step", resolve, build }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
+
+    #[test]
+    fn td_target_by_hand() {
+        // r = (1, 0.5, -1), d = (0, 1, 0), q' = (4, 9, -2), gamma = 0.5: y = (3, 0.5, -2)
+        let y = td_target(&column(&[1.0, 0.5, -1.0]), &column(&[0.0, 1.0, 0.0]), &column(&[4.0, 9.0, -2.0]), 0.5);
+        assert_eq!(values(&y), vec![3.0, 0.5, -2.0]);
+    }
+
+    fn tiny() -> Ddpg {
+        let config = DdpgConfig { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, tau: 0.5, ..DdpgConfig::default() };
+        Ddpg::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0 }, config).unwrap()
+    }
+
+    #[test]
+    fn one_critic_and_every_network_steps_every_update() {
+        let mut agent = tiny();
+        assert_eq!(agent.critics.online.len(), 1);
+        let batch = tiny_batch(3, 2);
+        let q_value = agent.critics.online[0].forward(&batch.obs, &batch.action).q.detach();
+        let next_action = agent.actor.target.forward(&batch.next_obs);
+        let y = td_target(&batch.reward, &batch.terminated, &agent.critics.target[0].forward(&batch.next_obs, &next_action).q, 0.99).detach();
+        let expected_loss = (&q_value - &y).square().mean(Kind::Float).double_value(&[]);
+        let before = [&agent.actor.vs, &agent.critics.vs, &agent.actor.target_vs, &agent.critics.target_vs].map(snapshot);
+
+        let metrics = agent.update(&batch);
+        let loss = metrics.iter().find(|(n, _)| *n == "critic_loss").unwrap().1;
+        assert!((loss - expected_loss).abs() < 1e-5, "{loss} vs {expected_loss}");
+        assert!(metrics.iter().any(|(n, _)| *n == "actor_loss"), "no policy delay");
+        let after = [&agent.actor.vs, &agent.critics.vs, &agent.actor.target_vs, &agent.critics.target_vs];
+        for (b, a) in before.iter().zip(after) {
+            assert!(changed(b, a), "every network moves on the first update");
+        }
+    }
+
+    #[test]
+    fn validation_names_the_bad_key() {
+        let err = DdpgConfig { tau: 1.5, ..DdpgConfig::default() }.shared().validate().unwrap_err();
+        assert_eq!(err.path, "tau");
+        let err = parse_table::<DdpgConfig>(&toml::from_str("policy_delay = 2").unwrap()).unwrap_err();
+        assert_eq!(err.path, "policy_delay", "DDPG has no policy delay");
+    }
+}
