@@ -1,12 +1,12 @@
-//! Criterion benchmarks of d2q's hot path: one TD3 update at the paper's network size, replay
-//! sampling, action selection, and native env stepping.
+//! Criterion benchmarks of d2q's hot path: one update of each algorithm at the paper's network
+//! size, replay sampling, action selection, and native env stepping.
 //!
 //! `cargo bench -p d2q-benches` (after ./setup/setup.sh); one torch thread, as training uses.
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use d2q_algorithms::td3::{Td3, Td3Config};
 use d2q_envs::pendulum::{Pendulum, PendulumOptions};
-use d2q_framework::{ActMode, Agent, AgentContext, Env, ReplayBuffer, Transition, UniformReplayBuffer};
+use d2q_framework::registry;
+use d2q_framework::{ActMode, AgentContext, AlgorithmPlugin, Env, ReplayBuffer, Transition, UniformReplayBuffer};
 
 /// A buffer of `n` random transitions.
 fn filled_buffer(n: usize, obs_dim: usize, act_dim: usize) -> UniformReplayBuffer {
@@ -25,21 +25,28 @@ fn filled_buffer(n: usize, obs_dim: usize, act_dim: usize) -> UniformReplayBuffe
     buffer
 }
 
-fn td3_update(c: &mut Criterion) {
+/// One update (batch 100 from a filled buffer) and one exploring action of every algorithm,
+/// each with its defaults (400-300 networks), at the observation and action sizes of three tasks.
+fn updates(c: &mut Criterion) {
+    d2q_algorithms::link();
     tch::set_num_threads(1);
-    // (name, obs_dim, act_dim): Pendulum-v1, Hopper-v5, HalfCheetah-v5.
-    for (name, obs_dim, act_dim) in [("pendulum", 3, 1), ("hopper", 11, 3), ("halfcheetah", 17, 6)] {
-        tch::manual_seed(0);
-        let mut agent = Td3::new(&AgentContext { obs_dim, act_dim, seed: 0 }, Td3Config::default()).unwrap();
-        let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
-        c.bench_function(&format!("td3_update/{name}"), |b| {
-            b.iter(|| {
-                let batch = buffer.sample(100);
-                agent.update(&batch)
-            })
-        });
-        let obs = vec![0.1f32; obs_dim];
-        c.bench_function(&format!("td3_act_explore/{name}"), |b| b.iter(|| agent.act(&obs, ActMode::Explore)));
+    for algo in ["td3", "d2q", "ddpg"] {
+        let plugin = registry::find::<AlgorithmPlugin>(algo).unwrap();
+        let defaults = (plugin.resolve)(&Default::default()).unwrap();
+        // (task, obs_dim, act_dim): Pendulum-v1, Hopper-v5, HalfCheetah-v5.
+        for (task, obs_dim, act_dim) in [("pendulum", 3, 1), ("hopper", 11, 3), ("halfcheetah", 17, 6)] {
+            tch::manual_seed(0);
+            let mut agent = (plugin.build)(&AgentContext { obs_dim, act_dim, seed: 0 }, &defaults).unwrap();
+            let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
+            c.bench_function(&format!("update/{algo}/{task}"), |b| {
+                b.iter(|| {
+                    let batch = buffer.sample(100);
+                    agent.update(&batch)
+                })
+            });
+            let obs = vec![0.1f32; obs_dim];
+            c.bench_function(&format!("act_explore/{algo}/{task}"), |b| b.iter(|| agent.act(&obs, ActMode::Explore)));
+        }
     }
 }
 
@@ -62,5 +69,5 @@ fn env_step(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, td3_update, replay_sample, env_step);
+criterion_group!(benches, updates, replay_sample, env_step);
 criterion_main!(benches);
