@@ -127,7 +127,7 @@ impl Env for Pendulum {
     }
 }
 
-fn build(options: &toml::Table) -> Result<Box<dyn Env>, ConfigError> {
+fn build(_name: &str, options: &toml::Table) -> Result<Box<dyn Env>, ConfigError> {
     let options: PendulumOptions = parse_table(options)?;
     if options.max_episode_steps == 0 {
         return Err(ConfigError::new("max_episode_steps", "must be at least 1"));
@@ -206,9 +206,9 @@ mod tests {
         assert!(matches!(env.step(&[0.0, 1.0]), Err(EnvError::ActionLength { expected: 1, got: 2, .. })));
         assert!(matches!(env.step(&[f64::NAN]), Err(EnvError::NonFiniteAction { .. })));
         let options: toml::Table = toml::from_str("gravity = 9.81").unwrap();
-        let err = build(&options).err().unwrap();
+        let err = build("Pendulum-v1", &options).err().unwrap();
         assert_eq!(err.path, "gravity");
         let options: toml::Table = toml::from_str("g = 9.81").unwrap();
-        assert!(build(&options).is_ok());
+        assert!(build("Pendulum-v1", &options).is_ok());
     }
 }

@@ -21,7 +21,6 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::AlgorithmPlugin;
-use crate::env::EnvPlugin;
 use crate::registry;
 
 /// Run-level settings: what to train, on what, for how long, and how to evaluate.
@@ -308,7 +307,7 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     let source = Source { file, text: &text, overrides };
     let mut run: RunConfig = parse_table(&table).map_err(|e| source.locate(e))?;
     run.validate().map_err(|e| source.locate(e))?;
-    registry::find::<EnvPlugin>(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
+    registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
     let algorithm = registry::find::<AlgorithmPlugin>(&run.algo).map_err(|e| source.locate(ConfigError::new("algo", e.to_string())))?;
     run.agent = (algorithm.resolve)(&run.agent).map_err(|e| source.locate(e.under("agent")))?;
     Ok(ResolvedConfig { run, algorithm })

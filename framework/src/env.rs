@@ -90,14 +90,18 @@ pub fn check_action(env: &str, space: &BoxSpace, action: &[f64]) -> Result<(), E
 }
 
 /// Registration of an environment under a name; submit one with `inventory::submit!`.
+///
+/// A name ending in `:` registers a family: `"gym:"` serves every `env = "gym:<id>"`, and its
+/// `build` receives the whole name.
 #[derive(Debug)]
 pub struct EnvPlugin {
-    /// The name a config uses (`env = "Pendulum-v1"`).
+    /// The name a config uses (`env = "Pendulum-v1"`), or a family prefix ending in `:`.
     pub name: &'static str,
     /// One line shown by `d2q list`.
     pub description: &'static str,
-    /// Builds the env from the config's `[env_options]` table (empty when absent).
-    pub build: fn(options: &toml::Table) -> Result<Box<dyn Env>, ConfigError>,
+    /// Builds the env called `name` (as the config wrote it) from the config's `[env_options]`
+    /// table (empty when absent).
+    pub build: fn(name: &str, options: &toml::Table) -> Result<Box<dyn Env>, ConfigError>,
 }
 
 inventory::collect!(EnvPlugin);

@@ -66,6 +66,27 @@ pub fn find<P: Plugin>(name: &str) -> Result<&'static P, UnknownName> {
     })
 }
 
+/// The env plugin serving `name`: an exact registration, or a family whose prefix (`gym:`)
+/// `name` starts with. The error lists the native envs and the families.
+pub fn find_env(name: &str) -> Result<&'static EnvPlugin, UnknownName> {
+    let all = EnvPlugin::all();
+    let exact = all.iter().find(|p| p.name == name && !p.name.ends_with(':'));
+    let family = || all.iter().find(|p| p.name.ends_with(':') && name.starts_with(p.name) && name.len() > p.name.len());
+    exact.or_else(family).copied().ok_or_else(|| UnknownName {
+        kind: EnvPlugin::KIND,
+        name: name.to_owned(),
+        known: all.iter().map(|p| if p.name.ends_with(':') { family_hint(p.name) } else { p.name }).collect(),
+    })
+}
+
+/// How a family shows in the list of known envs (`gym:<id> for any Gymnasium env`).
+fn family_hint(prefix: &'static str) -> &'static str {
+    match prefix {
+        "gym:" => "gym:<id> (any Gymnasium env, bridged through Python)",
+        other => other,
+    }
+}
+
 /// Names of every registration of a kind, sorted.
 pub fn names<P: Plugin>() -> Vec<&'static str> {
     P::all().iter().map(|p| p.name()).collect()
@@ -103,5 +124,21 @@ mod tests {
         assert!(err.known.contains(&"mlp"));
         assert!(err.to_string().starts_with("unknown critic `transformer`; known: "), "{err}");
         assert!(listing().contains("  mlp  "));
+    }
+
+    fn build_nothing(_: &str, _: &toml::Table) -> Result<Box<dyn crate::Env>, crate::ConfigError> {
+        Err(crate::ConfigError::new("", "test plugin"))
+    }
+
+    inventory::submit! { EnvPlugin { name: "Test-v0", description: "test env", build: build_nothing } }
+    inventory::submit! { EnvPlugin { name: "testfamily:", description: "test env family", build: build_nothing } }
+
+    #[test]
+    fn envs_are_found_by_exact_name_or_by_family_prefix() {
+        assert_eq!(find_env("Test-v0").unwrap().name, "Test-v0");
+        assert_eq!(find_env("testfamily:Anything-v3").unwrap().name, "testfamily:");
+        let err = find_env("testfamily:").unwrap_err();
+        assert!(err.known.contains(&"Test-v0") && err.known.contains(&"testfamily:"), "{err}");
+        assert!(find_env("Test-v1").is_err());
     }
 }

@@ -18,7 +18,7 @@ use rand_pcg::Pcg64;
 
 use crate::agent::{ActMode, Agent, AgentContext, Metrics};
 use crate::config::{ConfigError, ResolvedConfig};
-use crate::env::{Env, EnvPlugin};
+use crate::env::Env;
 use crate::registry;
 use crate::replay_buffer::{ReplayBuffer, ReplayBufferPlugin, Transition};
 use crate::run_dir::{EvalResult, RunDir};
@@ -53,8 +53,8 @@ impl TrainSummary {
 
 /// Builds the env a config names with its `[env_options]`.
 pub fn build_env(name: &str, options: &toml::Table) -> anyhow::Result<Box<dyn Env>> {
-    let plugin = registry::find::<EnvPlugin>(name)?;
-    (plugin.build)(options).map_err(|e: ConfigError| anyhow::anyhow!("{}", e.under("env_options")))
+    let plugin = registry::find_env(name)?;
+    (plugin.build)(name, options).map_err(|e: ConfigError| anyhow::anyhow!("{}", e.under("env_options")))
 }
 
 /// Averages of the update metrics since the last log line; a metric an update did not report
