@@ -2,7 +2,9 @@
 //!
 //! Environment code speaks plain `f64` slices through [`d2q_framework::Env`] and uses no tensors.
 
+pub mod mujoco;
 pub mod pendulum;
+pub mod venv;
 
 pub use pendulum::Pendulum;
 

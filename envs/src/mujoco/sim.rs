@@ -1,0 +1,167 @@
+//! What every native MuJoCo task shares: Gymnasium's `MujocoEnv` (`mujoco_env.py`) and its
+//! `TimeLimit` wrapper.
+
+use std::path::{Path, PathBuf};
+
+use d2q_framework::env::check_action;
+use d2q_framework::{BoxSpace, ConfigError, EnvError};
+use mujoco_rs::prelude::{MjData, MjModel, MjtObjBase};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+use rand_pcg::Pcg64;
+
+use crate::venv::gymnasium_mujoco_assets;
+
+/// A MuJoCo model and its data, stepped as Gymnasium's `MujocoEnv` steps them.
+pub struct MujocoSim {
+    id: &'static str,
+    data: MjData<Box<MjModel>>,
+    frame_skip: usize,
+    init_qpos: Vec<f64>,
+    init_qvel: Vec<f64>,
+    action_space: BoxSpace,
+    max_episode_steps: u32,
+    elapsed: u32,
+    started: bool,
+    rng: Pcg64,
+}
+
+/// Resolves a model file as Gymnasium's `expand_model_path` does: a path starting with `.`, `/`
+/// or `~` is the user's own file; a bare name is one of Gymnasium's assets.
+pub fn model_path(xml_file: &str) -> Result<PathBuf, ConfigError> {
+    let path = if xml_file.starts_with('.') || xml_file.starts_with('/') {
+        PathBuf::from(xml_file)
+    } else if let Some(rest) = xml_file.strip_prefix("~/") {
+        std::env::var_os("HOME").map(PathBuf::from).unwrap_or_default().join(rest)
+    } else {
+        gymnasium_mujoco_assets().map_err(|e| ConfigError::new("xml_file", e))?.join(xml_file)
+    };
+    if path.is_file() {
+        Ok(path)
+    } else {
+        Err(ConfigError::new("xml_file", format!("model file {} does not exist", path.display())))
+    }
+}
+
+impl MujocoSim {
+    /// Loads the model at `xml` for the task `id`.
+    pub fn load(id: &'static str, xml: &Path, frame_skip: usize, max_episode_steps: u32) -> Result<Self, ConfigError> {
+        if frame_skip == 0 {
+            return Err(ConfigError::new("frame_skip", "must be at least 1"));
+        }
+        if max_episode_steps == 0 {
+            return Err(ConfigError::new("max_episode_steps", "must be at least 1"));
+        }
+        let model = MjModel::from_xml(xml)
+            .map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
+        let ranges = model.actuator_ctrlrange();
+        // Gymnasium's Box is float32: round the bounds as it does.
+        let action_space = BoxSpace::new(
+            ranges.iter().map(|r| f64::from(r[0] as f32)).collect(),
+            ranges.iter().map(|r| f64::from(r[1] as f32)).collect(),
+        );
+        let data = MjData::new(Box::new(model));
+        let (init_qpos, init_qvel) = (data.qpos().to_vec(), data.qvel().to_vec());
+        Ok(Self { id, data, frame_skip, init_qpos, init_qvel, action_space, max_episode_steps, elapsed: 0, started: false, rng: Pcg64::seed_from_u64(0) })
+    }
+
+    /// The MuJoCo data (positions, velocities, forces).
+    pub fn data(&self) -> &MjData<Box<MjModel>> {
+        &self.data
+    }
+
+    /// The action space: the actuators' control ranges.
+    pub fn action_space(&self) -> &BoxSpace {
+        &self.action_space
+    }
+
+    /// Seconds of simulated time per env step (`timestep * frame_skip`).
+    pub fn dt(&self) -> f64 {
+        self.data.model().opt().timestep * self.frame_skip as f64
+    }
+
+    /// `qpos` of the model's default pose.
+    pub fn init_qpos(&self) -> &[f64] {
+        &self.init_qpos
+    }
+
+    /// `qvel` of the model's default pose.
+    pub fn init_qvel(&self) -> &[f64] {
+        &self.init_qvel
+    }
+
+    /// The id of a body by name, if the model has it.
+    pub fn try_body_id(&self, name: &str) -> Option<usize> {
+        self.data.model().name_to_id(MjtObjBase::mjOBJ_BODY, name)
+    }
+
+    /// The id of a body the task needs, or an error naming the model file's missing body.
+    pub fn body_id(&self, name: &str) -> Result<usize, ConfigError> {
+        self.try_body_id(name).ok_or_else(|| ConfigError::new("xml_file", format!("{}: the model has no body `{name}`", self.id)))
+    }
+
+    /// Starts a new episode: reseeds when `seed` is given, then `mj_resetData`.
+    pub fn begin_reset(&mut self, seed: Option<u64>) {
+        if let Some(seed) = seed {
+            self.rng = Pcg64::seed_from_u64(seed);
+        }
+        self.data.reset();
+        self.elapsed = 0;
+        self.started = true;
+    }
+
+    /// `n` draws uniform in `[low, high)` from the env's generator.
+    pub fn uniform(&mut self, low: f64, high: f64, n: usize) -> Vec<f64> {
+        (0..n).map(|_| self.rng.random_range(low..high)).collect()
+    }
+
+    /// `n` standard-normal draws from the env's generator.
+    pub fn standard_normal(&mut self, n: usize) -> Vec<f64> {
+        (0..n).map(|_| self.rng.sample(StandardNormal)).collect()
+    }
+
+    /// Gymnasium's `set_state`: writes `qpos` and `qvel`, then `mj_forward`.
+    ///
+    /// # Panics
+    /// If the lengths differ from the model's `nq` and `nv`.
+    pub fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) {
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.forward();
+    }
+
+    /// Gymnasium's `do_simulation`: `ctrl = action`, `frame_skip` calls of `mj_step`, then
+    /// `mj_rnePostConstraint` (so `cfrc_ext` is current); counts the step for the time limit.
+    pub fn do_simulation(&mut self, action: &[f64]) -> Result<(), EnvError> {
+        check_action(self.id, &self.action_space, action)?;
+        if !self.started {
+            return Err(EnvError::NeedsReset { env: self.id.to_owned() });
+        }
+        self.data.ctrl_mut().copy_from_slice(action);
+        for _ in 0..self.frame_skip {
+            self.data.step();
+        }
+        self.data.rne_post_constraint();
+        self.elapsed += 1;
+        Ok(())
+    }
+
+    /// Whether the time limit is reached (Gymnasium's `TimeLimit`: `elapsed >= max_episode_steps`).
+    pub fn truncated(&self) -> bool {
+        self.elapsed >= self.max_episode_steps
+    }
+}
+
+fn one_line(message: &str) -> String {
+    message.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+/// `sum(a_i^2)`, the control cost's core.
+pub fn squared_norm(values: &[f64]) -> f64 {
+    values.iter().map(|v| v * v).sum()
+}
+
+/// `values` clipped to `[-limit, limit]`.
+pub fn clip(values: &[f64], limit: f64) -> impl Iterator<Item = f64> + '_ {
+    values.iter().map(move |v| v.clamp(-limit, limit))
+}
