@@ -45,10 +45,20 @@ fn unknown_critic_lists_the_known_ones() {
 }
 
 #[test]
-fn unknown_env_lists_the_known_ones() {
+fn unknown_env_lists_the_native_ones_and_the_gym_prefix() {
     let dir = tempfile::tempdir().unwrap();
     let out = d2q(&["train", "--env", "Pendulum-v9"], dir.path());
-    assert_one_line_error(&out, &["unknown env `Pendulum-v9`", "Pendulum-v1"]);
+    assert_one_line_error(&out, &["unknown env `Pendulum-v9`", "Pendulum-v1", "Hopper-v5", "Ant-v5"]);
+}
+
+#[test]
+fn bad_env_options_name_the_key_and_its_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write(dir.path(), "c.toml", "env = \"Hopper-v5\"\n\n[env_options]\nxml_file = \"./missing.xml\"\n");
+    assert_one_line_error(&d2q(&["train", "--config", &config], dir.path()), &[&format!("{config}:4:"), "env_options.xml_file", "does not exist"]);
+    let out = d2q(&["train", "--env", "Ant-v5", "--set", "env_options.healthy_z=1"], dir.path());
+    assert_one_line_error(&out, &["--set env_options.healthy_z=1", "unknown field `healthy_z`"]);
+    assert!(!dir.path().join("runs").exists(), "nothing written");
 }
 
 #[test]

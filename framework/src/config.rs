@@ -307,7 +307,9 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     let source = Source { file, text: &text, overrides };
     let mut run: RunConfig = parse_table(&table).map_err(|e| source.locate(e))?;
     run.validate().map_err(|e| source.locate(e))?;
-    registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
+    let env = registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
+    // Build the env once so that a bad `[env_options]` key or model file fails here, with its line.
+    (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under("env_options")))?;
     let algorithm = registry::find::<AlgorithmPlugin>(&run.algo).map_err(|e| source.locate(ConfigError::new("algo", e.to_string())))?;
     run.agent = (algorithm.resolve)(&run.agent).map_err(|e| source.locate(e.under("agent")))?;
     Ok(ResolvedConfig { run, algorithm })

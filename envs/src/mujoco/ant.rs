@@ -34,7 +34,6 @@ pub enum BodyRef {
 #[serde(deny_unknown_fields)]
 pub struct AntOptions {
     /// Model file. Default `ant.xml`.
-    #[serde(alias = "xml")]
     pub xml_file: String,
     /// Default 5.
     pub frame_skip: usize,

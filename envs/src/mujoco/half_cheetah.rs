@@ -19,7 +19,6 @@ use super::{parse_options, MujocoTask};
 #[serde(deny_unknown_fields)]
 pub struct HalfCheetahOptions {
     /// Model file. Default `half_cheetah.xml`.
-    #[serde(alias = "xml")]
     pub xml_file: String,
     /// Default 5.
     pub frame_skip: usize,

@@ -22,7 +22,6 @@ use super::{parse_options, MujocoTask};
 #[serde(deny_unknown_fields)]
 pub struct InvertedDoublePendulumOptions {
     /// Model file. Default `inverted_double_pendulum.xml`.
-    #[serde(alias = "xml")]
     pub xml_file: String,
     /// Default 5.
     pub frame_skip: usize,

@@ -19,7 +19,6 @@ use super::{parse_options, MujocoTask};
 #[serde(deny_unknown_fields)]
 pub struct InvertedPendulumOptions {
     /// Model file. Default `inverted_pendulum.xml`.
-    #[serde(alias = "xml")]
     pub xml_file: String,
     /// Default 2.
     pub frame_skip: usize,

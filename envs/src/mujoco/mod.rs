@@ -4,7 +4,7 @@
 //! v5 is their maintained successor.
 //!
 //! Each task reads Gymnasium's own model file from the venv's `gymnasium/envs/mujoco/assets`
-//! (or a user's file through `[env_options] xml_file`), and takes Gymnasium's keyword arguments
+//! (or a user's file through `[env_options] xml_file`, or `xml` for short), and takes Gymnasium's keyword arguments
 //! as `[env_options]`, plus `max_episode_steps`.
 
 pub mod ant;
@@ -50,10 +50,13 @@ pub fn make(name: &str, options: &toml::Table) -> Result<Box<dyn MujocoTask>, Co
 }
 
 /// The task's options: its `defaults` with the user's `[env_options]` on top; unknown keys and
-/// wrong types are errors naming the key.
+/// wrong types are errors naming the key. `xml` is accepted as a short name for `xml_file`.
 fn parse_options<T: Serialize + DeserializeOwned>(defaults: T, options: &toml::Table) -> Result<T, ConfigError> {
     let mut merged = toml::Table::try_from(defaults).expect("task options serialise to a table");
-    merged.extend(options.clone());
+    for (key, value) in options {
+        let key = if key == "xml" { "xml_file" } else { key.as_str() };
+        merged.insert(key.to_owned(), value.clone());
+    }
     parse_table(&merged)
 }
 
@@ -75,4 +78,92 @@ register! {
     "InvertedPendulum-v5": "native MuJoCo InvertedPendulum-v5 (Gymnasium 1.4.0 parity; 4-dim obs, 1 action)",
     "Reacher-v5": "native MuJoCo Reacher-v5 (Gymnasium 1.4.0 parity; 10-dim obs, 2 actions, 50 steps)",
     "Walker2d-v5": "native MuJoCo Walker2d-v5 (Gymnasium 1.4.0 parity; 17-dim obs, 6 actions)",
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use d2q_framework::EnvError;
+
+    fn options(text: &str) -> toml::Table {
+        toml::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn every_task_builds_with_gymnasiums_dimensions() {
+        let dims = [("Ant-v5", 105, 8), ("HalfCheetah-v5", 17, 6), ("Hopper-v5", 11, 3), ("InvertedDoublePendulum-v5", 9, 1), ("InvertedPendulum-v5", 4, 1), ("Reacher-v5", 10, 2), ("Walker2d-v5", 17, 6)];
+        for (name, obs_dim, act_dim) in dims {
+            let mut env = make(name, &toml::Table::new()).unwrap();
+            assert_eq!((env.observation_space().dim(), env.action_space().dim()), (obs_dim, act_dim), "{name}");
+            assert_eq!(env.reset(Some(0)).unwrap().len(), obs_dim, "{name}");
+            assert!(env.action_space().is_bounded());
+        }
+    }
+
+    #[test]
+    fn bad_actions_are_errors_not_crashes() {
+        let mut env = make("Hopper-v5", &toml::Table::new()).unwrap();
+        assert!(matches!(env.step(&[0.0; 3]), Err(EnvError::NeedsReset { .. })), "step before reset");
+        env.reset(Some(0)).unwrap();
+        let err = env.step(&[0.0, 0.0]).unwrap_err();
+        assert_eq!(err.to_string(), "Hopper-v5: action has 2 values, but the action space has 3");
+        let err = env.step(&[0.0, f64::NAN, 0.0]).unwrap_err();
+        assert_eq!(err.to_string(), "Hopper-v5: action[1] is NaN, actions must be finite numbers");
+        assert!(env.step(&[0.1, 0.2, 0.3]).is_ok(), "the env still works after rejected actions");
+    }
+
+    #[test]
+    fn bad_model_files_and_options_name_the_key() {
+        let err = make("Hopper-v5", &options("xml_file = \"./no/such/model.xml\"")).err().unwrap();
+        assert_eq!(err.path, "xml_file");
+        assert!(err.message.contains("does not exist"), "{}", err.message);
+
+        let dir = tempfile::tempdir().unwrap();
+        let bad = dir.path().join("bad.xml");
+        std::fs::write(&bad, "<mujoco><worldbody><body></mujoco>").unwrap();
+        let err = make("Hopper-v5", &options(&format!("xml = \"{}\"", bad.display()))).err().unwrap();
+        assert_eq!(err.path, "xml_file");
+        assert!(err.message.starts_with("MuJoCo cannot load") && !err.message.contains('\n'), "{}", err.message);
+
+        let err = make("Ant-v5", &options("healthy_z = [0.1, 2.0]")).err().unwrap();
+        assert_eq!(err.path, "healthy_z");
+        let err = make("Reacher-v5", &options("frame_skip = 0")).err().unwrap();
+        assert_eq!(err.path, "frame_skip");
+        let err = make("Ant-v5", &options("main_body = \"head\"")).err().unwrap();
+        assert_eq!(err.path, "main_body");
+    }
+
+    #[test]
+    fn a_users_own_model_file_is_used() {
+        // Gymnasium's hopper with a longer time step: the same task, a different model.
+        let assets = crate::venv::gymnasium_mujoco_assets().unwrap();
+        let xml = std::fs::read_to_string(assets.join("hopper.xml")).unwrap().replace("timestep=\"0.002\"", "timestep=\"0.004\"");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("my_hopper.xml");
+        std::fs::write(&path, xml).unwrap();
+        let default = make("Hopper-v5", &toml::Table::new()).unwrap();
+        let custom = make("Hopper-v5", &options(&format!("xml_file = \"{}\"", path.display()))).unwrap();
+        assert!((custom.sim().dt() - 2.0 * default.sim().dt()).abs() < 1e-12, "{} vs {}", custom.sim().dt(), default.sim().dt());
+    }
+
+    #[test]
+    fn time_limits_truncate() {
+        let mut env = make("Reacher-v5", &toml::Table::new()).unwrap();
+        env.reset(Some(1)).unwrap();
+        for t in 1..=50 {
+            let step = env.step(&[0.0, 0.0]).unwrap();
+            assert_eq!(step.truncated, t == 50, "step {t}");
+            assert!(!step.terminated);
+        }
+        let mut env = make("HalfCheetah-v5", &options("max_episode_steps = 3")).unwrap();
+        env.reset(Some(1)).unwrap();
+        let truncated: Vec<bool> = (0..3).map(|_| env.step(&[0.0; 6]).unwrap().truncated).collect();
+        assert_eq!(truncated, [false, false, true]);
+    }
+
+    #[test]
+    fn unknown_task_names_list_the_tasks() {
+        let err = make("Hopper-v4", &toml::Table::new()).err().unwrap();
+        assert!(err.message.contains("Hopper-v5") && err.message.contains("Walker2d-v5"), "{}", err.message);
+    }
 }

@@ -35,7 +35,6 @@ pub enum Walker {
 pub struct WalkerOptions {
     /// Model file: a Gymnasium asset name, or a path starting with `.`, `/` or `~`.
     /// Default `hopper.xml` / `walker2d_v5.xml`.
-    #[serde(alias = "xml")]
     pub xml_file: String,
     /// MuJoCo steps per env step. Default 4.
     pub frame_skip: usize,

@@ -21,7 +21,6 @@ use super::{parse_options, MujocoTask};
 #[serde(deny_unknown_fields)]
 pub struct ReacherOptions {
     /// Model file. Default `reacher.xml`.
-    #[serde(alias = "xml")]
     pub xml_file: String,
     /// Default 2.
     pub frame_skip: usize,
