@@ -22,3 +22,23 @@ fn unknown_names_list_the_known_ones() {
     let err = registry::find::<AlgorithmPlugin>("td4").unwrap_err().to_string();
     assert!(err.starts_with("unknown algorithm `td4`; known: ") && err.contains("td3"), "{err}");
 }
+
+/// Every config in `configs/` resolves, and the paper-task configs also run the baselines.
+#[test]
+fn every_shipped_config_resolves() {
+    d2q_cli::link_plugins();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    files.sort();
+    assert!(files.len() >= 10, "{files:?}");
+    for file in files {
+        let resolved = d2q_framework::config::load(Some(&file), &[]).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+        if file.file_name().unwrap().to_string_lossy().ends_with("-v5.toml") {
+            assert_eq!((resolved.run.algo.as_str(), resolved.run.steps, resolved.run.eval_every), ("d2q", 1_000_000, 5000), "{}", file.display());
+            for algo in ["td3", "ddpg"] {
+                let set: d2q_framework::Override = format!("algo={algo}").parse().unwrap();
+                d2q_framework::config::load(Some(&file), &[set]).unwrap_or_else(|e| panic!("{} with {algo}: {e}", file.display()));
+            }
+        }
+    }
+}
