@@ -13,9 +13,8 @@ pub fn soft_update(target: &VarStore, online: &VarStore, tau: f64) {
     tch::no_grad(|| {
         for (name, mut t) in target.variables() {
             let o = online_vars.get(&name).unwrap_or_else(|| panic!("soft_update: no online variable named {name}"));
-            // In place, so optimizers and views that hold `t` see the new values.
-            let _ = t.g_mul_scalar_(1.0 - tau);
-            let _ = t.g_add_(&(o * tau));
+            // t += tau (o - t): one fused in-place op, so optimizers and views holding `t` see it.
+            let _ = t.lerp_(o, tau);
         }
     });
 }

@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# Trains Stable-Baselines3's TD3 and d2q's TD3 and D2Q on Hopper-v5 with identical settings
+# (400-300 networks, batch 100, Adam 1e-3, one update per env step, 1000 random steps first,
+# one torch thread) for the same number of steps, alternating, and prints env-steps/s of each
+# and the ratios. Not part of the test suite.
+#
+#   benches/sb3_side_by_side.sh [STEPS] [ROUNDS]      (defaults: 6000 steps, 2 rounds)
+#
+# SB3 needs an importable torch, which the project's lean libtorch install is not, so it gets a
+# bench-only venv, benches/.venv-sb3 (full torch wheel from PyPI, ~5 GB, made once).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+steps="${1:-6000}"
+rounds="${2:-2}"
+"$root/setup/setup.sh"
+cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p d2q-cli
+
+sb3_venv="$root/benches/.venv-sb3"
+if [ ! -f "$sb3_venv/.ready" ]; then
+  echo "creating the bench-only venv $sb3_venv (torch, stable-baselines3)" >&2
+  python3 -m venv "$sb3_venv"
+  "$sb3_venv/bin/pip" install --disable-pip-version-check -q torch==2.13.0 stable-baselines3==2.9.2 "gymnasium[mujoco]==1.4.0" mujoco==3.17.0 \
+    || { echo "error: pip could not install the SB3 bench venv from PyPI" >&2; exit 1; }
+  touch "$sb3_venv/.ready"
+fi
+
+sb3() {
+  "$sb3_venv/bin/python" - "$steps" <<'PY'
+import sys, time
+import numpy as np, torch, gymnasium as gym
+from stable_baselines3 import TD3
+from stable_baselines3.common.noise import NormalActionNoise
+torch.set_num_threads(1)
+steps = int(sys.argv[1])
+env = gym.make("Hopper-v5")
+n = env.action_space.shape[0]
+model = TD3("MlpPolicy", env, learning_rate=1e-3, buffer_size=1_000_000, learning_starts=1000, batch_size=100,
+            tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1, policy_delay=2, target_policy_noise=0.2,
+            target_noise_clip=0.5, action_noise=NormalActionNoise(np.zeros(n), 0.1 * np.ones(n)),
+            policy_kwargs=dict(net_arch=[400, 300]), device="cpu", seed=0)
+start = time.perf_counter()
+model.learn(total_timesteps=steps)
+print(f"{steps / (time.perf_counter() - start):.1f}")
+PY
+}
+
+d2q() {
+  local algo="$1" dir
+  dir="$(mktemp -d)"
+  local start end
+  start=$(date +%s.%N)
+  "$root/target/release/d2q" train --algo "$algo" --env Hopper-v5 --steps "$steps" --seed 0 --quiet --run-dir "$dir/run" \
+    --set start_steps=1000 --set eval_every="$steps" --set eval_episodes=1 --set threads=1 >/dev/null 2>&1
+  end=$(date +%s.%N)
+  rm -rf "$dir"
+  python3 -c "print(f'{$steps / ($end - $start):.1f}')"
+}
+
+declare -A total=([sb3]=0 [td3]=0 [d2q]=0)
+for round in $(seq 1 "$rounds"); do
+  for who in sb3 td3 d2q; do
+    if [ "$who" = sb3 ]; then rate=$(sb3); else rate=$(d2q "$who"); fi
+    echo "round $round: $who $rate env-steps/s" >&2
+    total[$who]=$(python3 -c "print(${total[$who]} + $rate)")
+  done
+done
+python3 - "${total[sb3]}" "${total[td3]}" "${total[d2q]}" "$rounds" "$steps" <<'PY'
+import sys
+sb3, td3, d2q, rounds, steps = (float(x) for x in sys.argv[1:])
+sb3, td3, d2q = sb3 / rounds, td3 / rounds, d2q / rounds
+print(f"Hopper-v5, {int(steps)} steps, mean of {int(rounds)} alternating rounds, one torch thread")
+print(f"| trainer | env-steps/s | vs SB3 TD3 |\n| --- | --- | --- |")
+for name, rate in [("Stable-Baselines3 2.9.2 TD3", sb3), ("d2q td3", td3), ("d2q d2q", d2q)]:
+    print(f"| {name} | {rate:.0f} | {rate / sb3:.2f}x |")
+PY
