@@ -2,10 +2,12 @@
 //!
 //! Environment code speaks plain `f64` slices through [`d2q_framework::Env`] and uses no tensors.
 
+pub mod gym_bridge;
 pub mod mujoco;
 pub mod pendulum;
 pub mod venv;
 
+pub use gym_bridge::GymEnv;
 pub use pendulum::Pendulum;
 
 /// Makes sure this crate's env registrations are linked into a binary.
