@@ -149,3 +149,103 @@ fn a_small_run_writes_a_complete_run_directory_and_refuses_to_overwrite_it() {
     assert_one_line_error(&out, &["already holds a run", "--force"]);
     assert_eq!(fs::read_to_string(run.join("metrics.jsonl")).unwrap(), before, "nothing overwritten");
 }
+
+// --- gym: envs, bridged from Gymnasium through the venv's Python -----------------------------
+
+/// Folder of the Python module with the bridge's test envs (`gym:d2q_test_envs:<Name>-v0`).
+const TEST_ENVS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../envs/tests/python");
+
+fn d2q_with(args: &[&str], cwd: &Path, vars: &[(&str, &str)]) -> Output {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_d2q"));
+    command.args(args).current_dir(cwd);
+    for (key, value) in vars {
+        command.env(key, value);
+    }
+    command.output().expect("d2q starts")
+}
+
+/// Asserts a run that failed once training had been announced: exit code 1, no panic, the
+/// announcement and then one `error:` line containing every `needle`.
+fn assert_run_error(out: &Output, needles: &[&str]) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace") && !stderr.contains("Traceback"), "no panic: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    let (error, before) = lines.split_last().expect("an error line");
+    assert!(before.iter().all(|l| l.starts_with("training ")), "only the announcement before the error: {stderr}");
+    assert!(error.starts_with("error: "), "{stderr}");
+    for needle in needles {
+        assert!(error.contains(needle), "`{needle}` in: {stderr}");
+    }
+}
+
+#[test]
+fn td3_trains_on_a_bridged_gymnasium_pendulum() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "train", "--algo", "td3", "--env", "gym:Pendulum-v1", "--steps", "300", "--run-dir", "run", "--quiet",
+        "--set", "start_steps=100", "--set", "eval_every=200", "--set", "eval_episodes=1", "--set", "agent.hidden=[32, 32]",
+    ];
+    let out = d2q(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let eval = fs::read_to_string(dir.path().join("run/eval.csv")).unwrap();
+    let rows: Vec<Vec<f64>> = eval.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    assert_eq!(rows.iter().map(|r| r[0]).collect::<Vec<_>>(), [0.0, 200.0, 300.0], "{eval}");
+    for row in &rows {
+        assert!((-2000.0..0.0).contains(&row[1]), "a Pendulum return is in (-2000, 0): {eval}");
+        assert_eq!(row[3], 200.0, "episodes end at the 200-step time limit: {eval}");
+    }
+}
+
+#[test]
+fn list_shows_the_gym_family() {
+    let dir = tempfile::tempdir().unwrap();
+    let stdout = String::from_utf8(d2q(&["list"], dir.path()).stdout).unwrap();
+    assert!(stdout.lines().any(|l| l.trim_start().starts_with("gym: ") && l.contains("Gymnasium")), "{stdout}");
+}
+
+#[test]
+fn gym_env_without_gymnasium_says_how_to_get_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let empty_venv = dir.path().to_str().unwrap();
+    let out = d2q_with(&["train", "--env", "gym:Pendulum-v1", "--steps", "10"], dir.path(), &[("D2Q_VENV", empty_venv)]);
+    assert_run_error(&out, &["gymnasium", &format!("the Python venv {empty_venv} (set by D2Q_VENV) cannot import"), "No module named 'gymnasium'", "./setup/setup.sh"]);
+    assert!(!dir.path().join("runs").exists(), "nothing written");
+}
+
+#[test]
+fn unknown_gym_id_shows_gymnasiums_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["train", "--env", "gym:Pendulum-v9", "--steps", "10"], dir.path());
+    assert_run_error(&out, &["gym:Pendulum-v9: VersionNotFound: Environment version `v9` for environment `Pendulum` doesn't exist"]);
+}
+
+#[test]
+fn discrete_gym_env_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = d2q(&["train", "--env", "gym:CartPole-v1", "--steps", "10"], dir.path());
+    assert_run_error(&out, &["gym:CartPole-v1: unsupported action space Discrete(2): d2q trains continuous-action agents"]);
+}
+
+#[test]
+fn python_exceptions_in_reset_and_step_are_one_line_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    for (fail_in, error) in [("reset", "reset raised RuntimeError: reset failed on purpose"), ("step", "step raised ValueError: step failed on purpose")] {
+        let option = format!("env_options.fail_in={fail_in}");
+        let args = ["train", "--env", "gym:d2q_test_envs:Raising-v0", "--steps", "10", "--set", &option, "--run-dir", fail_in];
+        let out = d2q_with(&args, dir.path(), &[("PYTHONPATH", TEST_ENVS)]);
+        assert_run_error(&out, &[&format!("gym:d2q_test_envs:Raising-v0: {error}"), "d2q_test_envs.py:"]);
+    }
+}
+
+#[test]
+fn gym_envs_find_their_python_whatever_path_holds() {
+    // With only /usr/bin on PATH, Python's default start-up would take Debian's standard library.
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "train", "--env", "gym:Pendulum-v1", "--steps", "20", "--quiet", "--run-dir", "run",
+        "--set", "start_steps=20", "--set", "eval_episodes=1", "--set", "agent.hidden=[8]",
+    ];
+    let out = d2q_with(&args, dir.path(), &[("PATH", "/usr/bin:/bin")]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
