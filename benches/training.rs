@@ -1,10 +1,11 @@
 //! Criterion benchmarks of d2q's hot path: one update of each algorithm at the paper's network
-//! size, replay sampling, action selection, and native env stepping.
+//! size, replay sampling, action selection, and env stepping (native and bridged from Gymnasium).
 //!
 //! `cargo bench -p d2q-benches` (after ./setup/setup.sh); one torch thread, as training uses.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use d2q_envs::pendulum::{Pendulum, PendulumOptions};
+use d2q_envs::GymEnv;
 use d2q_framework::registry;
 use d2q_framework::{ActMode, AgentContext, AlgorithmPlugin, Env, ReplayBuffer, Transition, UniformReplayBuffer};
 
@@ -55,18 +56,23 @@ fn replay_sample(c: &mut Criterion) {
     c.bench_function("replay_sample/uniform_b100_obs17", |b| b.iter(|| buffer.sample(100)));
 }
 
+/// Pendulum-v1 steps, native and through the pyo3 bridge (Gymnasium's Python Pendulum-v1 in the
+/// embedded interpreter, with the conversions and the GIL taken per step).
 fn env_step(c: &mut Criterion) {
-    let mut env = Pendulum::new(PendulumOptions::default());
-    env.reset(Some(0)).unwrap();
-    c.bench_function("env_step/Pendulum-v1", |b| {
-        b.iter(|| {
-            let step = env.step(&[0.5]).unwrap();
-            if step.truncated {
-                env.reset(None).unwrap();
-            }
-            step.reward
-        })
-    });
+    let mut native = Pendulum::new(PendulumOptions::default());
+    let mut bridged = GymEnv::new("Pendulum-v1", &Default::default()).unwrap();
+    for (name, env) in [("env_step/Pendulum-v1", &mut native as &mut dyn Env), ("env_step/gym:Pendulum-v1", &mut bridged)] {
+        env.reset(Some(0)).unwrap();
+        c.bench_function(name, |b| {
+            b.iter(|| {
+                let step = env.step(&[0.5]).unwrap();
+                if step.truncated {
+                    env.reset(None).unwrap();
+                }
+                step.reward
+            })
+        });
+    }
 }
 
 criterion_group!(benches, updates, replay_sample, env_step);
