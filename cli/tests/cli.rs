@@ -48,7 +48,7 @@ fn unknown_critic_lists_the_known_ones() {
 fn unknown_env_lists_the_native_ones_and_the_gym_prefix() {
     let dir = tempfile::tempdir().unwrap();
     let out = d2q(&["train", "--env", "Pendulum-v9"], dir.path());
-    assert_one_line_error(&out, &["unknown env `Pendulum-v9`", "Pendulum-v1", "Hopper-v5", "Ant-v5"]);
+    assert_one_line_error(&out, &["unknown env `Pendulum-v9`", "Pendulum-v1", "Hopper-v5", "Ant-v5", "gym:<id>"]);
 }
 
 #[test]
@@ -248,4 +248,21 @@ fn gym_envs_find_their_python_whatever_path_holds() {
     ];
     let out = d2q_with(&args, dir.path(), &[("PATH", "/usr/bin:/bin")]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn a_native_mujoco_run_logs_the_envs_info_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "train", "--algo", "d2q", "--env", "Hopper-v5", "--steps", "200", "--run-dir", "run", "--quiet",
+        "--set", "start_steps=100", "--set", "eval_every=200", "--set", "eval_episodes=1", "--set", "log_every=100",
+        "--set", "agent.hidden=[32, 32]",
+    ];
+    let out = d2q(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let metrics = fs::read_to_string(dir.path().join("run/metrics.jsonl")).unwrap();
+    let last_train = metrics.lines().filter(|l| l.contains("\"kind\":\"train\"")).last().unwrap();
+    for key in ["info.x_velocity", "info.reward_survive", "info.reward_ctrl", "corr", "beta"] {
+        assert!(last_train.contains(&format!("\"{key}\"")), "{key} in {last_train}");
+    }
 }

@@ -26,9 +26,6 @@ use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 use pyo3::IntoPyObjectExt;
 
-/// The environment variable that overrides the venv whose packages the embedded Python uses.
-pub const VENV_VARIABLE: &str = "D2Q_VENV";
-
 /// Points the embedded interpreter at a venv, as `<venv>/bin/python` starts: `site` (not run at
 /// start-up) reads the venv's `pyvenv.cfg` and adds the venv's site-packages, and only those
 /// unless the venv includes the system's.
@@ -104,10 +101,7 @@ class Bridge:
 
 /// The venv the embedded Python takes its packages from, and where that choice came from.
 fn venv() -> Option<(String, &'static str)> {
-    match std::env::var(VENV_VARIABLE) {
-        Ok(venv) if !venv.is_empty() => Some((venv, "set by D2Q_VENV")),
-        _ => option_env!("D2Q_PYTHON_VENV").map(|venv| (venv.to_owned(), "the venv d2q was built with; D2Q_VENV overrides it")),
-    }
+    crate::venv::venv_with_source().map(|(dir, source)| (dir.to_string_lossy().into_owned(), source))
 }
 
 /// Starts the interpreter the way d2q needs it, unless something else in the process already did.
@@ -260,6 +254,8 @@ impl GymEnv {
                 .import("gymnasium")
                 .and_then(|gymnasium| gymnasium.call_method("make", (gym_id,), Some(&kwargs)))
                 .map_err(|err| error(err.to_string()))?;
+            // Gymnasium's MuJoCo envs import Python's `mujoco`, which slows native MuJoCo envs.
+            crate::mujoco::sim::clear_timer_callback();
             let spaces = box_space(py, glue, &env, "observation", "d2q trains on continuous (Box) observations")
                 .and_then(|obs| Ok((obs, box_space(py, glue, &env, "action", "d2q trains continuous-action agents")?)));
             let (observation_space, action_space) = match spaces {

@@ -2,14 +2,22 @@
 
 use std::path::PathBuf;
 
-/// The venv folder: `$D2Q_VENV` when set, else the venv this binary was built against (the
-/// parent of `bin/python` in `PYO3_PYTHON`, which `.cargo/config.toml` points into `.venv/`).
-pub fn venv_dir() -> Option<PathBuf> {
-    if let Some(dir) = std::env::var_os("D2Q_VENV").filter(|d| !d.is_empty()) {
-        return Some(PathBuf::from(dir));
+/// The environment variable that picks another venv at run time.
+pub const VENV_VARIABLE: &str = "D2Q_VENV";
+
+/// The venv folder and where that choice came from: `$D2Q_VENV` when set, else the venv this
+/// binary was built against (`sys.prefix` of `PYO3_PYTHON`, recorded by `build/rpath.rs`;
+/// `.cargo/config.toml` points `PYO3_PYTHON` into `.venv/`).
+pub fn venv_with_source() -> Option<(PathBuf, &'static str)> {
+    match std::env::var_os(VENV_VARIABLE) {
+        Some(dir) if !dir.is_empty() => Some((PathBuf::from(dir), "set by D2Q_VENV")),
+        _ => option_env!("D2Q_PYTHON_VENV").map(|dir| (PathBuf::from(dir), "the venv d2q was built with; D2Q_VENV overrides it")),
     }
-    let python = PathBuf::from(option_env!("PYO3_PYTHON")?);
-    Some(python.parent()?.parent()?.to_path_buf())
+}
+
+/// The venv folder (see [`venv_with_source`]).
+pub fn venv_dir() -> Option<PathBuf> {
+    venv_with_source().map(|(dir, _)| dir)
 }
 
 /// The venv's `site-packages` folder (`lib/python3.X/site-packages`), if it exists.

@@ -150,3 +150,15 @@ fn the_interpreter_is_the_one_built_against_with_the_venvs_packages() {
         assert!(attr("numpy", "__file__").starts_with(venv), "numpy from {venv}: {}", attr("numpy", "__file__"));
     });
 }
+
+/// A bridged MuJoCo env imports Python's `mujoco`, whose timer callback would slow the native
+/// MuJoCo envs of the same process; the bridge removes it.
+#[test]
+fn bridged_mujoco_envs_leave_no_timer_callback_for_native_ones() {
+    let mut bridged = d2q_envs::GymEnv::new("InvertedPendulum-v5", &toml::Table::new()).unwrap();
+    bridged.reset(Some(0)).unwrap();
+    assert!(!d2q_envs::mujoco::sim::timer_callback_installed(), "mjcb_time is cleared after `import mujoco`");
+    let mut native = d2q_envs::mujoco::make("InvertedPendulum-v5", &toml::Table::new()).unwrap();
+    native.reset(Some(0)).unwrap();
+    assert!(native.step(&[0.1]).is_ok(), "native stepping works beside the bridged env");
+}

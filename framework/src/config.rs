@@ -109,6 +109,16 @@ impl ConfigError {
         Self { path: path.into(), message: message.into() }
     }
 
+    /// An env builder's error placed in the config: a key error under `env_options`, an error
+    /// about the env as a whole (an unknown Gymnasium id, say) on `env`.
+    pub fn under_env_options(self) -> Self {
+        if self.path.is_empty() {
+            Self { path: "env".into(), ..self }
+        } else {
+            self.under("env_options")
+        }
+    }
+
     /// The same error with its path placed under `prefix` (`batch_size` to `agent.batch_size`).
     pub fn under(mut self, prefix: &str) -> Self {
         self.path = if self.path.is_empty() { prefix.to_owned() } else { format!("{prefix}.{}", self.path) };
@@ -309,7 +319,7 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     run.validate().map_err(|e| source.locate(e))?;
     let env = registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
     // Build the env once so that a bad `[env_options]` key or model file fails here, with its line.
-    (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under("env_options")))?;
+    (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under_env_options()))?;
     let algorithm = registry::find::<AlgorithmPlugin>(&run.algo).map_err(|e| source.locate(ConfigError::new("algo", e.to_string())))?;
     run.agent = (algorithm.resolve)(&run.agent).map_err(|e| source.locate(e.under("agent")))?;
     Ok(ResolvedConfig { run, algorithm })

@@ -16,7 +16,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 
-use crate::agent::{ActMode, Agent, AgentContext, Metrics};
+use crate::agent::{ActMode, Agent, AgentContext};
 use crate::config::{ConfigError, ResolvedConfig};
 use crate::env::Env;
 use crate::registry;
@@ -54,32 +54,33 @@ impl TrainSummary {
 /// Builds the env a config names with its `[env_options]`.
 pub fn build_env(name: &str, options: &toml::Table) -> anyhow::Result<Box<dyn Env>> {
     let plugin = registry::find_env(name)?;
-    (plugin.build)(name, options).map_err(|e: ConfigError| anyhow::anyhow!("{}", e.under("env_options")))
+    (plugin.build)(name, options).map_err(|e: ConfigError| anyhow::anyhow!("{}", e.under_env_options()))
 }
 
-/// Averages of the update metrics since the last log line; a metric an update did not report
-/// (the delayed actor loss) is averaged over the updates that did.
+/// Averages of named values since the last log line: update metrics (a metric an update did not
+/// report, the delayed actor loss, is averaged over the updates that did) and the env's `info`
+/// numbers (as `info.<name>`).
 #[derive(Default)]
 struct MetricsWindow {
-    sums: Vec<(&'static str, f64, u32)>,
+    sums: Vec<(String, f64, u32)>,
 }
 
 impl MetricsWindow {
-    fn add(&mut self, metrics: &Metrics) {
-        for &(name, value) in metrics {
-            match self.sums.iter_mut().find(|(n, _, _)| *n == name) {
+    fn add<'a>(&mut self, values: impl IntoIterator<Item = (&'a str, f64)>) {
+        for (name, value) in values {
+            match self.sums.iter_mut().find(|(n, _, _)| n == name) {
                 Some((_, sum, count)) => {
                     *sum += value;
                     *count += 1;
                 }
-                None => self.sums.push((name, value, 1)),
+                None => self.sums.push((name.to_owned(), value, 1)),
             }
         }
     }
 
     fn drain_into(&mut self, row: &mut serde_json::Map<String, serde_json::Value>) {
         for (name, sum, count) in self.sums.drain(..) {
-            row.insert(name.into(), (sum / f64::from(count)).into());
+            row.insert(name, (sum / f64::from(count)).into());
         }
     }
 }
@@ -168,10 +169,14 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
         buffer.push(Transition { obs: &obs, action: &unit_action, reward: step.reward as f32, next_obs: &next_obs, terminated: step.terminated });
         episode_return += step.reward;
         obs = next_obs;
+        if !step.info.is_empty() {
+            let named: Vec<(String, f64)> = step.info.iter().map(|(k, v)| (format!("info.{k}"), *v)).collect();
+            window.add(named.iter().map(|(k, v)| (k.as_str(), *v)));
+        }
 
         if t >= run.start_steps {
             let batch = buffer.sample(replay.batch_size);
-            window.add(&agent.update(&batch));
+            window.add(agent.update(&batch));
         }
         if step.terminated || step.truncated {
             returns_window.push(episode_return);

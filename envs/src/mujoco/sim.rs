@@ -152,6 +152,26 @@ impl MujocoSim {
     }
 }
 
+/// Removes libmujoco's timer callback (`mjcb_time`).
+///
+/// Python's `mujoco` module installs one when a `gym:` env imports it; libmujoco is shared by
+/// soname with the native envs in the same process, and the callback costs native stepping about
+/// 18% (toolchain notes). Neither Gymnasium nor d2q reads MuJoCo's timers. Python's
+/// `mujoco.set_mjcb_time(None)` does not clear it; this does.
+#[allow(unsafe_code)]
+pub fn clear_timer_callback() {
+    // SAFETY: `mjcb_time` is a plain global function pointer in libmujoco, read by `mj_step`.
+    // d2q steps simulations on the thread that builds envs, so nothing reads it concurrently.
+    unsafe { *std::ptr::addr_of_mut!(mujoco_rs::mujoco_c::mjcb_time) = None };
+}
+
+/// Whether libmujoco's timer callback (`mjcb_time`) is installed.
+#[allow(unsafe_code)]
+pub fn timer_callback_installed() -> bool {
+    // SAFETY: a read of a global function pointer; see `clear_timer_callback`.
+    unsafe { (*std::ptr::addr_of!(mujoco_rs::mujoco_c::mjcb_time)).is_some() }
+}
+
 fn one_line(message: &str) -> String {
     message.split_whitespace().collect::<Vec<_>>().join(" ")
 }
