@@ -27,26 +27,31 @@ fn filled_buffer(n: usize, obs_dim: usize, act_dim: usize) -> UniformReplayBuffe
 }
 
 /// One update (batch 100 from a filled buffer) and one exploring action of every algorithm,
-/// each with its defaults (400-300 networks), at the observation and action sizes of three tasks.
+/// with its defaults (400-300 networks) in float32 and in bfloat16 products, at the observation
+/// and action sizes of three tasks.
 fn updates(c: &mut Criterion) {
     d2q_algorithms::link();
     tch::set_num_threads(1);
     for algo in ["td3", "d2q", "ddpg"] {
         let plugin = registry::find::<AlgorithmPlugin>(algo).unwrap();
-        let defaults = (plugin.resolve)(&Default::default()).unwrap();
-        // (task, obs_dim, act_dim): Pendulum-v1, Hopper-v5, HalfCheetah-v5.
-        for (task, obs_dim, act_dim) in [("pendulum", 3, 1), ("hopper", 11, 3), ("halfcheetah", 17, 6)] {
-            tch::manual_seed(0);
-            let mut agent = (plugin.build)(&AgentContext { obs_dim, act_dim, seed: 0 }, &defaults).unwrap();
-            let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
-            c.bench_function(&format!("update/{algo}/{task}"), |b| {
-                b.iter(|| {
-                    let batch = buffer.sample(100);
-                    agent.update(&batch)
-                })
-            });
-            let obs = vec![0.1f32; obs_dim];
-            c.bench_function(&format!("act_explore/{algo}/{task}"), |b| b.iter(|| agent.act(&obs, ActMode::Explore)));
+        for precision in ["f32", "bf16"] {
+            let mut agent_table = toml::Table::new();
+            agent_table.insert("precision".into(), precision.into());
+            let config = (plugin.resolve)(&agent_table).unwrap();
+            // (task, obs_dim, act_dim): Pendulum-v1, Hopper-v5, HalfCheetah-v5.
+            for (task, obs_dim, act_dim) in [("pendulum", 3, 1), ("hopper", 11, 3), ("halfcheetah", 17, 6)] {
+                tch::manual_seed(0);
+                let mut agent = (plugin.build)(&AgentContext { obs_dim, act_dim, seed: 0 }, &config).unwrap();
+                let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
+                c.bench_function(&format!("update/{algo}/{precision}/{task}"), |b| {
+                    b.iter(|| {
+                        let batch = buffer.sample(100);
+                        agent.update(&batch)
+                    })
+                });
+                let obs = vec![0.1f32; obs_dim];
+                c.bench_function(&format!("act_explore/{algo}/{precision}/{task}"), |b| b.iter(|| agent.act(&obs, ActMode::Explore)));
+            }
         }
     }
 }

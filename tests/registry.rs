@@ -23,7 +23,8 @@ fn unknown_names_list_the_known_ones() {
     assert!(err.starts_with("unknown algorithm `td4`; known: ") && err.contains("td3"), "{err}");
 }
 
-/// Every config in `configs/` resolves, and the paper-task configs also run the baselines.
+/// Every run config in `configs/` resolves, and the paper-task configs also run the baselines.
+/// (Sweep files, with a `[sweep]` table, are checked by the sweep tests.)
 #[test]
 fn every_shipped_config_resolves() {
     d2q_cli::link_plugins();
@@ -32,6 +33,10 @@ fn every_shipped_config_resolves() {
     files.sort();
     assert!(files.len() >= 10, "{files:?}");
     for file in files {
+        let text = std::fs::read_to_string(&file).unwrap();
+        if toml::from_str::<toml::Table>(&text).unwrap().contains_key("sweep") {
+            continue;
+        }
         let resolved = d2q_framework::config::load(Some(&file), &[]).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
         if file.file_name().unwrap().to_string_lossy().ends_with("-v5.toml") {
             assert_eq!((resolved.run.algo.as_str(), resolved.run.steps, resolved.run.eval_every), ("d2q", 1_000_000, 5000), "{}", file.display());

@@ -32,6 +32,7 @@ use d2q_framework::critic::CriticOutput;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
+use d2q_framework::layers::Precision;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
@@ -152,6 +153,10 @@ pub struct D2qConfig {
     pub buffer_size: usize,
     /// Replay buffer plugin name. Default `"uniform"`.
     pub replay_buffer: String,
+    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
+    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
+    /// AMX, see the README).
+    pub precision: Precision,
     /// Discount. Default 0.99.
     pub gamma: f64,
     /// Target averaging rate. Default 0.005 (paper).
@@ -191,6 +196,7 @@ impl Default for D2qConfig {
             batch_size: 100,
             buffer_size: 1_000_000,
             replay_buffer: "uniform".into(),
+            precision: Precision::F32,
             gamma: 0.99,
             tau: 0.005,
             exploration_noise: 0.1,
@@ -221,6 +227,7 @@ impl D2qConfig {
             gamma: self.gamma,
             tau: self.tau,
             exploration_noise: self.exploration_noise,
+            precision: self.precision,
         }
     }
 
@@ -334,7 +341,7 @@ impl D2q {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
         config.validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr };
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr, precision: config.precision };
         let (actor, critics) = networks::build(ctx, spec)?;
         Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, running_q2: None, config, actor, critics })
     }
@@ -408,7 +415,7 @@ impl Agent for D2q {
         // Eq. (qdloss): both critics and the decorrelation penalty, one Adam step.
         let loss = CriticLoss::new(&out1.q, &out2.q, &y, &corr, c.lambda);
         let critic_loss = loss.total();
-        self.critics.opt.backward_step(&critic_loss);
+        self.critics.opt.minimize(&critic_loss);
 
         let scalar = |t: &Tensor| t.double_value(&[]);
         let mut metrics = vec![
@@ -440,7 +447,7 @@ impl Agent for D2q {
                 }
             };
             let actor_loss = -objective.mean(Kind::Float);
-            self.actor.opt.backward_step(&actor_loss);
+            self.actor.opt.minimize(&actor_loss);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
             metrics.push(("actor_loss", scalar(&actor_loss)));
@@ -499,7 +506,7 @@ mod tests {
     /// q1: f1 = (relu(s), relu(a)),     q1 = f1_0 + f1_1
     /// q2: f2 = (relu(s), relu(s + a)), q2 = 2 f2_0 + f2_1
     fn hand_set_critics(vs: &VarStore) -> (MlpCritic, MlpCritic) {
-        let spec = CriticSpec { obs_dim: 1, act_dim: 1, hidden: vec![2] };
+        let spec = CriticSpec { obs_dim: 1, act_dim: 1, hidden: vec![2], precision: Precision::F32 };
         let q1 = MlpCritic::new(&(vs.root() / "q1"), &spec);
         let q2 = MlpCritic::new(&(vs.root() / "q2"), &spec);
         let set = |name: &str, v: &[f32]| {

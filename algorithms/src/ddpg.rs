@@ -18,6 +18,7 @@ use d2q_framework::config::{parse_table, to_table};
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
+use d2q_framework::layers::Precision;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -40,6 +41,10 @@ pub struct DdpgConfig {
     pub buffer_size: usize,
     /// Replay buffer plugin name. Default `"uniform"`.
     pub replay_buffer: String,
+    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
+    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
+    /// AMX, see the README).
+    pub precision: Precision,
     /// Discount. Default 0.99.
     pub gamma: f64,
     /// Target averaging rate. Default 0.005 (paper).
@@ -58,6 +63,7 @@ impl Default for DdpgConfig {
             batch_size: 100,
             buffer_size: 1_000_000,
             replay_buffer: "uniform".into(),
+            precision: Precision::F32,
             gamma: 0.99,
             tau: 0.005,
             exploration_noise: 0.1,
@@ -78,6 +84,7 @@ impl DdpgConfig {
             gamma: self.gamma,
             tau: self.tau,
             exploration_noise: self.exploration_noise,
+            precision: self.precision,
         }
     }
 }
@@ -100,7 +107,7 @@ impl Ddpg {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: DdpgConfig) -> Result<Self, ConfigError> {
         config.shared().validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 1, lr: config.lr };
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 1, lr: config.lr, precision: config.precision };
         let (actor, critics) = networks::build(ctx, spec)?;
         Ok(Self { rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), config, actor, critics })
     }
@@ -126,10 +133,10 @@ impl Agent for Ddpg {
         });
         let q_value = q.forward(&batch.obs, &batch.action).q;
         let critic_loss = q_value.mse_loss(&target, Reduction::Mean);
-        self.critics.opt.backward_step(&critic_loss);
+        self.critics.opt.minimize(&critic_loss);
 
         let actor_loss = -q.forward(&batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
-        self.actor.opt.backward_step(&actor_loss);
+        self.actor.opt.minimize(&actor_loss);
         self.critics.soft_update(c.tau);
         self.actor.soft_update(c.tau);
 

@@ -5,6 +5,7 @@ use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticPlugin;
 use d2q_framework::registry;
 use d2q_framework::replay_buffer::ReplayBufferPlugin;
+use d2q_framework::layers::Precision;
 use d2q_framework::{ConfigError, ReplaySettings};
 
 /// A view of the shared hyperparameters of an algorithm's config.
@@ -28,6 +29,8 @@ pub struct Shared<'a> {
     pub tau: f64,
     /// Std of the exploration noise.
     pub exploration_noise: f64,
+    /// What the hidden layers' products run in.
+    pub precision: Precision,
 }
 
 impl Shared<'_> {

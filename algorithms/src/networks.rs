@@ -8,12 +8,14 @@ use std::path::Path;
 
 use anyhow::Context;
 use d2q_framework::critic::{CriticPlugin, CriticSpec};
+use d2q_framework::layers::Precision;
+use d2q_framework::optimizer::Adam;
 use d2q_framework::registry;
 use d2q_framework::target_network::{hard_update, soft_update};
 use d2q_framework::{ActMode, AgentContext, ConfigError, Critic};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
-use tch::nn::{self, OptimizerConfig, VarStore};
+use tch::nn::VarStore;
 use tch::{Device, Tensor};
 
 use crate::actor::Actor;
@@ -29,7 +31,7 @@ pub struct ActorNetworks {
     /// `pi'`.
     pub target: Actor,
     /// Adam over `vs`.
-    pub opt: nn::Optimizer,
+    pub opt: Adam,
 }
 
 /// `n` critics `q_1..q_n`, their targets, and one Adam over all online critics.
@@ -43,7 +45,7 @@ pub struct CriticNetworks {
     /// `q_1'..q_n'`.
     pub target: Vec<Box<dyn Critic>>,
     /// Adam over `vs`.
-    pub opt: nn::Optimizer,
+    pub opt: Adam,
 }
 
 /// What to build: the hyperparameters that shape the networks.
@@ -57,6 +59,8 @@ pub struct NetworkSpec<'a> {
     pub critics: usize,
     /// Adam learning rate of both optimizers.
     pub lr: f64,
+    /// What the hidden layers' products run in.
+    pub precision: Precision,
 }
 
 /// Builds actor and critics from torch's global generator (seed it first with
@@ -64,21 +68,21 @@ pub struct NetworkSpec<'a> {
 pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks, CriticNetworks), ConfigError> {
     let plugin = registry::find::<CriticPlugin>(spec.critic).map_err(|e| ConfigError::new("critic", e.to_string()))?;
     let (obs_dim, act_dim) = (ctx.obs_dim as i64, ctx.act_dim as i64);
-    let critic_spec = CriticSpec { obs_dim, act_dim, hidden: spec.hidden.to_vec() };
+    let critic_spec = CriticSpec { obs_dim, act_dim, hidden: spec.hidden.to_vec(), precision: spec.precision };
     let critics = |vs: &VarStore| -> Vec<Box<dyn Critic>> {
         (1..=spec.critics).map(|i| (plugin.build)(&(vs.root() / format!("q{i}")), &critic_spec)).collect()
     };
-    let adam = |vs: &VarStore| nn::Adam::default().build(vs, spec.lr).expect("Adam builds over a VarStore");
+    let adam = |vs: &VarStore| Adam::new(vs, spec.lr);
 
     // Online networks first, actor then critics as in the reference, so the initial weights
     // draw from torch's generator in its order; the targets are overwritten with copies.
     let actor_vs = VarStore::new(Device::Cpu);
-    let actor = Actor::new(&actor_vs.root(), obs_dim, act_dim, spec.hidden);
+    let actor = Actor::new(&actor_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
     let critic_vs = VarStore::new(Device::Cpu);
     let online_critics = critics(&critic_vs);
 
     let mut actor_target_vs = VarStore::new(Device::Cpu);
-    let actor_target = Actor::new(&actor_target_vs.root(), obs_dim, act_dim, spec.hidden);
+    let actor_target = Actor::new(&actor_target_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
     let mut critic_target_vs = VarStore::new(Device::Cpu);
     let target_critics = critics(&critic_target_vs);
     hard_update(&mut actor_target_vs, &actor_vs);

@@ -23,6 +23,7 @@ use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
+use d2q_framework::layers::Precision;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -45,6 +46,10 @@ pub struct Td3Config {
     pub buffer_size: usize,
     /// Replay buffer plugin name. Default `"uniform"`.
     pub replay_buffer: String,
+    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
+    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
+    /// AMX, see the README).
+    pub precision: Precision,
     /// Discount factor. Default 0.99.
     pub gamma: f64,
     /// Target network averaging rate. Default 0.005 (paper).
@@ -69,6 +74,7 @@ impl Default for Td3Config {
             batch_size: 100,
             buffer_size: 1_000_000,
             replay_buffer: "uniform".into(),
+            precision: Precision::F32,
             gamma: 0.99,
             tau: 0.005,
             exploration_noise: 0.1,
@@ -92,6 +98,7 @@ impl Td3Config {
             gamma: self.gamma,
             tau: self.tau,
             exploration_noise: self.exploration_noise,
+            precision: self.precision,
         }
     }
 
@@ -130,7 +137,7 @@ impl Td3 {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
         config.validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr };
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr, precision: config.precision };
         let (actor, critics) = networks::build(ctx, spec)?;
         Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, config, actor, critics })
     }
@@ -173,7 +180,7 @@ impl Agent for Td3 {
         let q1_value = q1.forward(&batch.obs, &batch.action).q;
         let q2_value = q2.forward(&batch.obs, &batch.action).q;
         let critic_loss = q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean);
-        self.critics.opt.backward_step(&critic_loss);
+        self.critics.opt.minimize(&critic_loss);
 
         let mut metrics = vec![
             ("critic_loss", critic_loss.double_value(&[])),
@@ -184,7 +191,7 @@ impl Agent for Td3 {
 
         if self.updates % c.policy_delay == 0 {
             let actor_loss = -q1.forward(&batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
-            self.actor.opt.backward_step(&actor_loss);
+            self.actor.opt.minimize(&actor_loss);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));

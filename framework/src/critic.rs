@@ -2,7 +2,7 @@
 
 use tch::{nn, Tensor};
 
-use crate::layers::{linear, linear_stack};
+use crate::layers::{linear, linear_stack, Dense, Precision};
 
 /// What a critic computes for a batch of (observation, action) pairs.
 pub struct CriticOutput {
@@ -32,6 +32,8 @@ pub struct CriticSpec {
     pub act_dim: i64,
     /// Hidden layer widths (the paper: `[400, 300]`).
     pub hidden: Vec<i64>,
+    /// What the hidden layers' products run in (`agent.precision`); output layers stay float32.
+    pub precision: Precision,
 }
 
 /// Registration of a critic architecture under a name; submit one with `inventory::submit!`.
@@ -50,14 +52,14 @@ inventory::collect!(CriticPlugin);
 /// The TD3 paper's critic: `concat(s, a)` through ReLU hidden layers to one linear output.
 #[derive(Debug)]
 pub struct MlpCritic {
-    hidden: Vec<nn::Linear>,
-    out: nn::Linear,
+    hidden: Vec<Dense>,
+    out: Dense,
 }
 
 impl MlpCritic {
     /// Builds the layers under `path` (`hidden/0`, `hidden/1`, ..., `out`).
     pub fn new(path: &nn::Path, spec: &CriticSpec) -> Self {
-        let hidden = linear_stack(&(path / "hidden"), spec.obs_dim + spec.act_dim, &spec.hidden);
+        let hidden = linear_stack(&(path / "hidden"), spec.obs_dim + spec.act_dim, &spec.hidden, spec.precision);
         let last = *spec.hidden.last().expect("a critic needs at least one hidden layer");
         Self { hidden, out: linear(&(path / "out"), last, 1) }
     }
@@ -89,7 +91,7 @@ mod tests {
     #[test]
     fn mlp_critic_shapes_and_features_are_the_last_relu_layer() {
         let vs = VarStore::new(Device::Cpu);
-        let spec = CriticSpec { obs_dim: 3, act_dim: 2, hidden: vec![8, 6] };
+        let spec = CriticSpec { obs_dim: 3, act_dim: 2, hidden: vec![8, 6], precision: Precision::F32 };
         let critic = MlpCritic::new(&vs.root(), &spec);
         let obs = Tensor::randn([5, 3], (Kind::Float, Device::Cpu));
         let act = Tensor::randn([5, 2], (Kind::Float, Device::Cpu));

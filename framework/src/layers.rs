@@ -1,25 +1,75 @@
 //! Network building blocks shared by actors and critics.
 
-use tch::nn;
+use serde::{Deserialize, Serialize};
+use tch::{nn, Kind, Tensor};
 
-/// A linear layer initialised exactly as PyTorch's `nn.Linear` (and so as the TD3 reference
-/// code): weights and biases uniform in `±1/sqrt(fan_in)`.
+/// The number format a layer's matrix product runs in.
+///
+/// Weights, biases, their gradients, the optimizer state and every layer's output stay float32
+/// in both cases; only the products of hidden layers change.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Precision {
+    /// float32 products (the reference's).
+    #[default]
+    #[serde(rename = "f32")]
+    F32,
+    /// bfloat16 products with float32 accumulation: on CPUs with AMX (or AVX-512 BF16) libtorch
+    /// multiplies these shapes several times faster (see the README's Performance section).
+    #[serde(rename = "bf16")]
+    Bf16,
+}
+
+/// A linear layer `y = x W^T + b`, initialised exactly as PyTorch's `nn.Linear` (and so as the
+/// TD3 reference code): weights and biases uniform in `±1/sqrt(fan_in)`.
 ///
 /// tch's default linear init uses the ReLU Kaiming gain, whose bound is `sqrt(6/fan_in)`, about
 /// 2.4 times wider; matching PyTorch keeps learning curves comparable with the reference.
-pub fn linear(path: &nn::Path, in_dim: i64, out_dim: i64) -> nn::Linear {
-    let bound = 1.0 / (in_dim as f64).sqrt();
-    let init = nn::Init::Uniform { lo: -bound, up: bound };
-    nn::linear(path, in_dim, out_dim, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true })
+#[derive(Debug)]
+pub struct Dense {
+    /// `[out, in]`, float32.
+    pub ws: Tensor,
+    /// `[out]`, float32.
+    pub bs: Tensor,
+    /// What the product runs in.
+    pub precision: Precision,
 }
 
-/// A stack of linear layers `in_dim -> hidden[0] -> ... -> hidden[n-1]`, named `0`, `1`, ...
-/// under `path`. The caller applies the activations.
-pub fn linear_stack(path: &nn::Path, in_dim: i64, hidden: &[i64]) -> Vec<nn::Linear> {
+impl Dense {
+    /// Creates `weight` and `bias` under `path`.
+    pub fn new(path: &nn::Path, in_dim: i64, out_dim: i64, precision: Precision) -> Self {
+        let bound = 1.0 / (in_dim as f64).sqrt();
+        let init = nn::Init::Uniform { lo: -bound, up: bound };
+        let ws = path.var("weight", &[out_dim, in_dim], init);
+        let bs = path.var("bias", &[out_dim], init);
+        Self { ws, bs, precision }
+    }
+}
+
+impl nn::Module for Dense {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        match self.precision {
+            Precision::F32 => x.linear(&self.ws, Some(&self.bs)),
+            // The casts are differentiable: gradients reach the float32 weights as float32.
+            Precision::Bf16 => x
+                .to_kind(Kind::BFloat16)
+                .linear(&self.ws.to_kind(Kind::BFloat16), Some(&self.bs.to_kind(Kind::BFloat16)))
+                .to_kind(Kind::Float),
+        }
+    }
+}
+
+/// A float32 [`Dense`] layer (output layers keep full precision: Q values and actions).
+pub fn linear(path: &nn::Path, in_dim: i64, out_dim: i64) -> Dense {
+    Dense::new(path, in_dim, out_dim, Precision::F32)
+}
+
+/// A stack of [`Dense`] layers `in_dim -> hidden[0] -> ... -> hidden[n-1]`, named `0`, `1`, ...
+/// under `path`, computing in `precision`. The caller applies the activations.
+pub fn linear_stack(path: &nn::Path, in_dim: i64, hidden: &[i64], precision: Precision) -> Vec<Dense> {
     let mut layers = Vec::with_capacity(hidden.len());
     let mut width = in_dim;
     for (i, &h) in hidden.iter().enumerate() {
-        layers.push(linear(&(path / i.to_string()), width, h));
+        layers.push(Dense::new(&(path / i.to_string()), width, h, precision));
         width = h;
     }
     layers
@@ -37,8 +87,25 @@ mod tests {
         let layer = linear(&vs.root(), 16, 300);
         let bound = 0.25; // 1/sqrt(16)
         let w_max = layer.ws.abs().max().double_value(&[]);
-        let b_max = layer.bs.as_ref().unwrap().abs().max().double_value(&[]);
+        let b_max = layer.bs.abs().max().double_value(&[]);
         assert!(w_max <= bound && w_max > 0.9 * bound, "weights span ±1/sqrt(fan_in), got max |w| = {w_max}");
         assert!(b_max <= bound && b_max > 0.8 * bound, "biases span ±1/sqrt(fan_in), got max |b| = {b_max}");
+    }
+
+    #[test]
+    fn bf16_products_stay_close_to_f32_and_give_float32_gradients() {
+        use tch::nn::Module;
+        let vs = VarStore::new(Device::Cpu);
+        let mut layer = Dense::new(&vs.root(), 64, 32, Precision::F32);
+        let x = Tensor::randn([100, 64], (Kind::Float, Device::Cpu));
+        let exact = layer.forward(&x);
+        layer.precision = Precision::Bf16;
+        let approx = layer.forward(&x);
+        assert_eq!(approx.kind(), Kind::Float);
+        let rel = ((&approx - &exact).abs().max() / exact.abs().max()).double_value(&[]);
+        assert!(rel > 0.0 && rel < 2e-2, "bfloat16 rounding only: relative error {rel}");
+        approx.sum(Kind::Float).backward();
+        assert_eq!(layer.ws.grad().kind(), Kind::Float);
+        assert!(layer.ws.grad().abs().sum(Kind::Float).double_value(&[]) > 0.0);
     }
 }

@@ -11,6 +11,7 @@ pub mod config;
 pub mod critic;
 pub mod env;
 pub mod layers;
+pub mod optimizer;
 pub mod registry;
 pub mod replay_buffer;
 pub mod run_dir;

@@ -6,14 +6,14 @@
 //! features at a fixed scale, a common remedy for value overestimation in off-policy RL.
 
 use d2q_framework::critic::{Critic, CriticOutput, CriticPlugin, CriticSpec};
-use d2q_framework::layers::{linear, linear_stack};
+use d2q_framework::layers::{linear, linear_stack, Dense};
 use d2q_framework::tch::{nn, Tensor};
 
 /// `concat(s, a)` through `relu(layer_norm(linear(.)))` hidden layers to one linear output.
 #[derive(Debug)]
 pub struct LayerNormCritic {
-    hidden: Vec<(nn::Linear, nn::LayerNorm)>,
-    out: nn::Linear,
+    hidden: Vec<(Dense, nn::LayerNorm)>,
+    out: Dense,
 }
 
 impl LayerNormCritic {
@@ -22,7 +22,7 @@ impl LayerNormCritic {
     /// # Panics
     /// If `spec.hidden` is empty (d2q's configs reject that first).
     pub fn new(path: &nn::Path, spec: &CriticSpec) -> Self {
-        let linears = linear_stack(&(path / "hidden"), spec.obs_dim + spec.act_dim, &spec.hidden);
+        let linears = linear_stack(&(path / "hidden"), spec.obs_dim + spec.act_dim, &spec.hidden, spec.precision);
         let norms = spec.hidden.iter().enumerate().map(|(i, &h)| nn::layer_norm(path / "norm" / i.to_string(), vec![h], Default::default()));
         let last = *spec.hidden.last().expect("a critic needs at least one hidden layer");
         Self { hidden: linears.into_iter().zip(norms).collect(), out: linear(&(path / "out"), last, 1) }
