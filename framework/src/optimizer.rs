@@ -1,28 +1,27 @@
-//! Adam (Kingma & Ba 2015) as PyTorch's `torch.optim.Adam` computes it, over parameters packed
-//! into one contiguous buffer.
+//! Adam (Kingma & Ba 2015) as PyTorch's `torch.optim.Adam` computes it.
 //!
 //! ```text
 //! m <- beta1 m + (1 - beta1) g            v <- beta2 v + (1 - beta2) g^2
 //! theta <- theta - lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps)
 //! ```
 //!
-//! Why not tch's `nn::Adam`: it runs about eight small operations per parameter tensor and fills
-//! every `.grad`; here the variables of a `VarStore` are re-pointed into one flat buffer, the
-//! gradient of the loss is taken with respect to exactly these parameters (so an actor's loss
-//! computes no critic weight gradients), and one step is a handful of operations on the flat
-//! buffers. The state (moments and step count) is plain tensors, so it can be saved and restored.
+//! Why not tch's `nn::Adam`: the gradient of the loss is taken here with respect to exactly this
+//! optimizer's parameters (`torch.autograd.grad`), so an actor's loss computes no critic weight
+//! gradients and no `.grad` buffers need zeroing; and the state (moments, step count) is plain
+//! tensors that a checkpoint can save and restore. Updates run tensor by tensor, as libtorch's
+//! own Adam does: one pass over a flat buffer of all parameters measured slower here (the
+//! per-tensor passes stay in cache).
 
 use tch::nn::VarStore;
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 /// Adam over every trainable variable of a [`VarStore`].
 #[derive(Debug)]
 pub struct Adam {
-    /// The variables, sorted by name; their data live in `flat`.
+    /// The variables, sorted by name.
     params: Vec<Tensor>,
-    flat: Tensor,
-    exp_avg: Tensor,
-    exp_avg_sq: Tensor,
+    exp_avg: Vec<Tensor>,
+    exp_avg_sq: Vec<Tensor>,
     steps: u64,
     lr: f64,
     beta1: f64,
@@ -32,47 +31,35 @@ pub struct Adam {
 
 impl Adam {
     /// Adam with PyTorch's defaults (betas 0.9, 0.999; eps 1e-8) and learning rate `lr`.
-    ///
-    /// Re-points the store's trainable variables into one buffer (their values are kept), so
-    /// build the optimizer after the networks and before anything copies the variables.
     pub fn new(vs: &VarStore, lr: f64) -> Self {
         let mut named: Vec<(String, Tensor)> = vs.variables().into_iter().filter(|(_, t)| t.requires_grad()).collect();
         named.sort_by(|a, b| a.0.cmp(&b.0));
-        let total: i64 = named.iter().map(|(_, t)| t.numel() as i64).sum();
-        let options = (Kind::Float, vs.device());
-        let flat = Tensor::zeros([total], options);
-        let mut offset = 0;
-        let params = tch::no_grad(|| {
-            named
-                .into_iter()
-                .map(|(_, mut t)| {
-                    let n = t.numel() as i64;
-                    let slot = flat.narrow(0, offset, n).view(t.size().as_slice());
-                    slot.shallow_clone().copy_(&t);
-                    t.set_data(&slot);
-                    offset += n;
-                    t
-                })
-                .collect()
-        });
-        Self { params, exp_avg: Tensor::zeros([total], options), exp_avg_sq: Tensor::zeros([total], options), flat, steps: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        let params: Vec<Tensor> = named.into_iter().map(|(_, t)| t).collect();
+        let zeros = |params: &[Tensor]| params.iter().map(Tensor::zeros_like).collect();
+        Self { exp_avg: zeros(&params), exp_avg_sq: zeros(&params), params, steps: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
     }
 
     /// One Adam step on `loss`, differentiated with respect to this optimizer's parameters only.
-    /// A parameter the loss does not depend on gets a zero gradient.
+    /// A parameter the loss does not depend on is left as it is.
     pub fn minimize(&mut self, loss: &Tensor) {
         let grads = Tensor::run_backward(&[loss], &self.params, false, false);
-        let grads: Vec<Tensor> = grads.iter().zip(&self.params).map(|(g, p)| if g.defined() { g.view([-1]) } else { p.zeros_like().view([-1]) }).collect();
-        let grad = Tensor::cat(&grads, 0);
         self.steps += 1;
         let t = self.steps as f64;
         let bias_correction1 = 1.0 - self.beta1.powf(t);
-        let bias_correction2 = 1.0 - self.beta2.powf(t);
+        let bias_correction2_sqrt = (1.0 - self.beta2.powf(t)).sqrt();
+        // p += m / (denom k) with denom = sqrt(v) / sqrt(1 - beta2^t) + eps and
+        // k = -(1 - beta1^t) / lr, folded into two scalar operations on sqrt(v).
+        let k = -bias_correction1 / self.lr;
         tch::no_grad(|| {
-            let _ = self.exp_avg.lerp_(&grad, 1.0 - self.beta1);
-            let _ = self.exp_avg_sq.g_mul_scalar_(self.beta2).addcmul_(&grad, &grad.g_mul_scalar(1.0 - self.beta2));
-            let mut denom = self.exp_avg_sq.sqrt().g_div_scalar_(bias_correction2.sqrt()).g_add_scalar_(self.eps);
-            let _ = self.flat.addcdiv_(&self.exp_avg, &denom.g_mul_scalar_(-bias_correction1 / self.lr));
+            for (((p, m), v), g) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq).zip(&grads) {
+                if !g.defined() {
+                    continue;
+                }
+                let _ = m.lerp_(g, 1.0 - self.beta1); // beta1 m + (1 - beta1) g
+                let _ = v.lerp_(&g.square(), 1.0 - self.beta2); // beta2 v + (1 - beta2) g^2
+                let scaled_denom = v.sqrt().g_mul_scalar_(k / bias_correction2_sqrt).g_add_scalar_(self.eps * k);
+                let _ = p.addcdiv_(m, &scaled_denom);
+            }
         });
     }
 
@@ -81,24 +68,25 @@ impl Adam {
         self.steps
     }
 
-    /// The state to save: first and second moments (flat, in the parameters' name order) and the
-    /// step count.
-    pub fn state(&self) -> (&Tensor, &Tensor, u64) {
+    /// The state to save: first and second moments (in the parameters' name order) and the step
+    /// count.
+    pub fn state(&self) -> (&[Tensor], &[Tensor], u64) {
         (&self.exp_avg, &self.exp_avg_sq, self.steps)
     }
 
     /// Restores a state from [`Adam::state`].
     ///
     /// # Errors
-    /// If the moments' sizes differ from this optimizer's parameter count.
-    pub fn set_state(&mut self, exp_avg: &Tensor, exp_avg_sq: &Tensor, steps: u64) -> Result<(), String> {
-        let n = self.flat.numel();
-        if exp_avg.numel() != n || exp_avg_sq.numel() != n {
-            return Err(format!("optimizer state holds {} values, the networks have {n} parameters", exp_avg.numel()));
+    /// If the moments' count or shapes differ from this optimizer's parameters.
+    pub fn set_state(&mut self, exp_avg: &[Tensor], exp_avg_sq: &[Tensor], steps: u64) -> Result<(), String> {
+        let fits = |moments: &[Tensor]| moments.len() == self.params.len() && moments.iter().zip(&self.params).all(|(m, p)| m.size() == p.size());
+        if !fits(exp_avg) || !fits(exp_avg_sq) {
+            return Err(format!("optimizer state does not fit the networks' {} parameter tensors", self.params.len()));
         }
         tch::no_grad(|| {
-            self.exp_avg.copy_(exp_avg);
-            self.exp_avg_sq.copy_(exp_avg_sq);
+            for (mine, theirs) in self.exp_avg.iter_mut().zip(exp_avg).chain(self.exp_avg_sq.iter_mut().zip(exp_avg_sq)) {
+                mine.copy_(theirs);
+            }
         });
         self.steps = steps;
         Ok(())
@@ -109,7 +97,7 @@ impl Adam {
 mod tests {
     use super::*;
     use tch::nn::{self, Module, OptimizerConfig};
-    use tch::Device;
+    use tch::{Device, Kind};
 
     /// A tiny regression problem, optimised by this Adam and by libtorch's (PyTorch's C++) Adam
     /// from the same start: the parameters agree after every step.
@@ -154,10 +142,10 @@ mod tests {
         let expected = &a_before - b_before.sign() * 0.1;
         assert!(a.allclose(&expected, 1e-5, 1e-6, false), "first step: {a:?} vs {expected:?}");
         let (m, v, steps) = adam.state();
-        let (m, v) = (m.copy(), v.copy());
+        let (m, v): (Vec<Tensor>, Vec<Tensor>) = (m.iter().map(Tensor::copy).collect(), v.iter().map(Tensor::copy).collect());
         let mut other = Adam::new(&vs_a, 0.1);
         other.set_state(&m, &v, steps).unwrap();
         assert_eq!(other.steps(), 1);
-        assert!(other.set_state(&Tensor::zeros([3], (Kind::Float, Device::Cpu)), &v, 1).is_err());
+        assert!(other.set_state(&[Tensor::zeros([3], (Kind::Float, Device::Cpu))], &v, 1).is_err());
     }
 }
