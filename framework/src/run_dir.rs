@@ -5,14 +5,19 @@
 //!   config.toml     every setting the run used, defaults included (re-run it with --config)
 //!   metrics.jsonl   one JSON object per line: "train" (averaged update metrics) and "eval" rows
 //!   eval.csv        step, return_mean, return_std, length_mean
+//!   events.out.tfevents.<time>.d2q   the same scalars for TensorBoard (`tensorboard --logdir runs/`)
 //!   *.safetensors   final weights of every network
 //! ```
+
+pub mod event_file;
 
 use std::fs::{self, File};
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+
+use event_file::{EventFile, EVENT_FILE_PREFIX};
 
 /// Files a run writes; an existing directory holding any of them is refused unless forced.
 const RUN_FILES: [&str; 3] = ["config.toml", "metrics.jsonl", "eval.csv"];
@@ -35,16 +40,21 @@ pub struct RunDir {
     path: PathBuf,
     metrics: BufWriter<File>,
     eval: BufWriter<File>,
+    events: EventFile,
 }
 
 impl RunDir {
     /// Creates `path` and its log files and writes `config_toml` into it.
     ///
     /// Refuses a directory that already holds a run unless `force` is set, so no earlier result
-    /// is overwritten by accident.
+    /// is overwritten by accident. A forced run also removes the old run's TensorBoard event
+    /// files, which TensorBoard would otherwise show mixed with the new ones.
     pub fn create(path: &Path, config_toml: &str, force: bool) -> anyhow::Result<Self> {
         Self::ensure_free(path, force)?;
         fs::create_dir_all(path).with_context(|| format!("cannot create run directory {}", path.display()))?;
+        if force {
+            remove_event_files(path)?;
+        }
         let create = |name: &str| -> anyhow::Result<BufWriter<File>> {
             let file = path.join(name);
             Ok(BufWriter::new(File::create(&file).with_context(|| format!("cannot create {}", file.display()))?))
@@ -53,7 +63,8 @@ impl RunDir {
         let metrics = create("metrics.jsonl")?;
         let mut eval = create("eval.csv")?;
         writeln!(eval, "step,return_mean,return_std,length_mean")?;
-        Ok(Self { path: path.to_owned(), metrics, eval })
+        let events = EventFile::create(path)?;
+        Ok(Self { path: path.to_owned(), metrics, eval, events })
     }
 
     /// Fails if `path` already holds a run and `force` is not set.
@@ -76,10 +87,21 @@ impl RunDir {
         &self.path
     }
 
-    /// Appends one JSON object to `metrics.jsonl`.
+    /// Appends one JSON object to `metrics.jsonl`, and its numbers to the TensorBoard event file
+    /// as scalars tagged `<kind>/<name>` (`train/critic_loss`, `eval/return_mean`) at its `step`.
     pub fn log(&mut self, row: &serde_json::Map<String, serde_json::Value>) -> anyhow::Result<()> {
         serde_json::to_writer(&mut self.metrics, row)?;
         self.metrics.write_all(b"\n")?;
+        let kind = row.get("kind").and_then(|k| k.as_str()).unwrap_or("metrics");
+        let step = row.get("step").and_then(|s| s.as_u64()).unwrap_or(0);
+        let scalars: Vec<(String, f64)> = row
+            .iter()
+            .filter(|(name, _)| name.as_str() != "step")
+            .filter_map(|(name, value)| Some((format!("{kind}/{name}"), value.as_f64()?)))
+            .collect();
+        if !scalars.is_empty() {
+            self.events.scalars(step, &scalars)?;
+        }
         Ok(())
     }
 
@@ -101,8 +123,19 @@ impl RunDir {
     pub fn flush(&mut self) -> anyhow::Result<()> {
         self.metrics.flush()?;
         self.eval.flush()?;
-        Ok(())
+        self.events.flush()
     }
+}
+
+/// Removes the TensorBoard event files of an earlier run in `dir`.
+fn remove_event_files(dir: &Path) -> anyhow::Result<()> {
+    for entry in fs::read_dir(dir).with_context(|| format!("cannot read run directory {}", dir.display()))? {
+        let path = entry?.path();
+        if path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(EVENT_FILE_PREFIX)) {
+            fs::remove_file(&path).with_context(|| format!("cannot remove the old event file {}", path.display()))?;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -124,5 +157,57 @@ mod tests {
         assert_eq!(metrics, "{\"kind\":\"eval\",\"step\":5,\"return_mean\":-1.5,\"return_std\":0.5,\"length_mean\":200.0}\n");
         RunDir::create(&run, "steps = 2\n", true).unwrap();
         assert_eq!(fs::read_to_string(run.join("config.toml")).unwrap(), "steps = 2\n");
+    }
+
+    fn event_files(dir: &Path) -> Vec<PathBuf> {
+        let mut files: Vec<PathBuf> = fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with(EVENT_FILE_PREFIX))
+            .collect();
+        files.sort();
+        files
+    }
+
+    #[test]
+    fn train_and_eval_rows_reach_the_tensorboard_event_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
+        let mut row = serde_json::Map::new();
+        row.insert("kind".into(), "train".into());
+        row.insert("step".into(), 1000.into());
+        row.insert("critic_loss".into(), 0.5.into());
+        row.insert("info.x_velocity".into(), (-2.0).into());
+        rd.log(&row).unwrap();
+        rd.log_eval(&EvalResult { step: 5000, return_mean: -150.25, return_std: 3.5, length_mean: 200.0 }).unwrap();
+        drop(rd);
+
+        let files = event_files(&run);
+        assert_eq!(files.len(), 1, "{files:?}");
+        let events = event_file::tests::decode(&files[0]);
+        assert_eq!(events.len(), 3, "version record, one train row, one eval row");
+        assert_eq!(events[0].file_version.as_deref(), Some("brain.Event:2"));
+        assert_eq!(events[1].step, 1000);
+        assert_eq!(events[1].scalars, [("train/critic_loss".to_owned(), 0.5), ("train/info.x_velocity".to_owned(), -2.0)]);
+        assert_eq!(events[2].step, 5000);
+        let eval_tags: Vec<(&str, f32)> = events[2].scalars.iter().map(|(t, v)| (t.as_str(), *v)).collect();
+        assert_eq!(eval_tags, [("eval/return_mean", -150.25), ("eval/return_std", 3.5), ("eval/length_mean", 200.0)]);
+    }
+
+    #[test]
+    fn a_forced_run_replaces_the_old_event_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        drop(RunDir::create(&run, "steps = 1\n", false).unwrap());
+        let old = event_files(&run);
+        // A different name than the new file will get, whatever the clock says.
+        fs::rename(&old[0], run.join(format!("{EVENT_FILE_PREFIX}1.d2q"))).unwrap();
+        fs::write(run.join("notes.txt"), "mine").unwrap();
+        drop(RunDir::create(&run, "steps = 2\n", true).unwrap());
+        let files = event_files(&run);
+        assert_eq!(files.len(), 1, "{files:?}");
+        assert_ne!(files[0], run.join(format!("{EVENT_FILE_PREFIX}1.d2q")), "the old run's events are gone");
+        assert_eq!(fs::read_to_string(run.join("notes.txt")).unwrap(), "mine", "other files stay");
     }
 }
