@@ -1,5 +1,20 @@
 //! The `d2q` command line, as a library so other binaries (a user's plugin crate, the tests) can
 //! run it with their own plugins linked in.
+//!
+//! `train` and `list` live here; the experiment commands have a file each: `sweep.rs` (with
+//! `sweep_file.rs`, `sweep_plan.rs` and `manifest.rs`), `report.rs` and `plot.rs`, which read runs
+//! through `run_set.rs` and `run_record.rs` and compute with `statistics.rs`.
+
+pub mod manifest;
+pub mod output_file;
+pub mod plot;
+pub mod report;
+pub mod run_record;
+pub mod run_set;
+pub mod statistics;
+pub mod sweep;
+pub mod sweep_file;
+pub mod sweep_plan;
 
 use std::path::PathBuf;
 
@@ -25,6 +40,12 @@ pub enum Command {
     Train(TrainArgs),
     /// List every registered algorithm, critic, replay buffer and env.
     List,
+    /// Train a grid of configs over seeds as parallel runs in a sweep directory; again: resume it.
+    Sweep(sweep::SweepArgs),
+    /// Tables of results (the paper's Table 1) from run and sweep directories, Markdown and CSV.
+    Report(report::ReportArgs),
+    /// Learning curves and lambda ablations from run and sweep directories, PNG and SVG.
+    Plot(plot::PlotArgs),
 }
 
 /// Arguments of `d2q train`. Flags override the config file; `--set` overrides both.
@@ -59,7 +80,7 @@ pub struct TrainArgs {
     pub quiet: bool,
 }
 
-fn parse_override(s: &str) -> Result<Override, String> {
+pub(crate) fn parse_override(s: &str) -> Result<Override, String> {
     s.parse()
 }
 
@@ -119,6 +140,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             print!("{}", registry::listing());
             Ok(())
         }
+        Command::Sweep(args) => sweep::sweep(&args),
+        Command::Report(args) => report::report(&args),
+        Command::Plot(args) => plot::plot(&args),
     }
 }
 

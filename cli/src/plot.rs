@@ -1,0 +1,369 @@
+//! `d2q plot`: learning curves like the paper's Figures 1 and 2 (one panel per env, one line per
+//! label: the mean over seeds of the smoothed evaluation curve, shaded ± std over seeds), and for
+//! sweeps over `agent.lambda` an ablation plot of the max average return against lambda (one
+//! line per remaining grid setting, such as beta), each to PNG and SVG.
+//!
+//! Text is drawn with DejaVu Sans, embedded in the binary (the `dejavu` crate), so plotting needs
+//! no system fonts or font libraries.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::manifest::{display_value, Setting, MANIFEST_FILE};
+use crate::output_file;
+use crate::run_set::{self, Cell, RunSet, Unfinished};
+use crate::statistics;
+
+/// Arguments of `d2q plot`.
+#[derive(Debug, clap::Args)]
+pub struct PlotArgs {
+    /// Run directories, sweep directories, or folders holding them (runs/, sweeps/).
+    #[arg(required = true, value_name = "DIR")]
+    pub dirs: Vec<PathBuf>,
+    /// Write FILE.png and FILE.svg (a .png or .svg extension is dropped), and FILE-lambda.png/.svg for a lambda sweep [default: DIR/learning-curves for one sweep directory, else ./learning-curves].
+    #[arg(long, value_name = "FILE")]
+    pub out: Option<PathBuf>,
+    /// Evaluations in the trailing moving average of each curve (the paper's 10; 1 = raw curve).
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub window: usize,
+    /// Runs whose evaluation curve is not complete: use what they have (a cell's curve ends with its shortest run), skip them, or refuse them.
+    #[arg(long, value_enum, default_value_t = Unfinished::Include)]
+    pub unfinished: Unfinished,
+}
+
+/// Pixels of one panel.
+const PANEL: (u32, u32) = (560, 420);
+/// Panels per row.
+const COLUMNS: usize = 3;
+/// The font family the plots use, registered from the embedded DejaVu Sans.
+const FONT: &str = "sans-serif";
+/// Line colours (matplotlib's tab10), one per label in order.
+const COLOURS: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+/// One line of a panel: x values, mean and std, in x order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Line {
+    /// Legend label.
+    pub label: String,
+    /// Index into the colours (the same label has the same colour in every panel).
+    pub colour: usize,
+    /// `(x, mean, std)` points.
+    pub points: Vec<(f64, f64, f64)>,
+}
+
+/// One panel: a title and its lines.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Panel {
+    /// Env name.
+    pub title: String,
+    /// Lines.
+    pub lines: Vec<Line>,
+}
+
+/// A figure: panels and the axis labels they share.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Figure {
+    /// Panels, left to right and top to bottom.
+    pub panels: Vec<Panel>,
+    /// Label of the x axis.
+    pub x_label: String,
+    /// Label of the y axis.
+    pub y_label: String,
+    /// Format x ticks as environment steps (`500k`, `1M`).
+    pub x_is_steps: bool,
+}
+
+/// Runs `d2q plot`.
+pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
+    let set = run_set::load(&args.dirs, args.unfinished)?;
+    let stem = match &args.out {
+        Some(out) => match out.extension().and_then(|e| e.to_str()) {
+            Some("png" | "svg") => out.with_extension(""),
+            _ => out.clone(),
+        },
+        None => match args.dirs.as_slice() {
+            [dir] if dir.join(MANIFEST_FILE).is_file() => dir.join("learning-curves"),
+            _ => PathBuf::from("learning-curves"),
+        },
+    };
+    let mut figures = vec![(stem.clone(), learning_curves(&set, args.window))];
+    if let Some(ablation) = lambda_ablation(&set, args.window) {
+        let name = format!("{}-lambda", stem.file_name().map_or("plot".into(), |n| n.to_string_lossy()));
+        figures.push((stem.with_file_name(name), ablation));
+    }
+    let mut files = Vec::new();
+    for (stem, figure) in &figures {
+        files.push((with_suffix(stem, "png"), render_png(figure)?));
+        files.push((with_suffix(stem, "svg"), render_svg(figure)?.into_bytes()));
+    }
+    output_file::write_all_or_nothing(&files)?;
+    let names: Vec<String> = files.iter().map(|(p, _)| p.display().to_string()).collect();
+    println!("wrote {}", names.join(", "));
+    Ok(())
+}
+
+/// `stem.ext`, keeping any dots already in the stem's name (`runs/v1.5` becomes `runs/v1.5.png`).
+fn with_suffix(stem: &Path, ext: &str) -> PathBuf {
+    let mut name = stem.as_os_str().to_owned();
+    name.push(format!(".{ext}"));
+    PathBuf::from(name)
+}
+
+/// Mean ± std over a cell's seeds of its smoothed curves, cut to its shortest run.
+fn cell_curve(cell: &Cell, window: usize) -> Vec<(f64, f64, f64)> {
+    let steps = cell.steps();
+    let smoothed: Vec<Vec<f64>> = cell.runs.iter().map(|r| statistics::trailing_average(&r.record.returns()[..steps.len()], window)).collect();
+    steps
+        .iter()
+        .enumerate()
+        .map(|(i, &step)| {
+            let at: Vec<f64> = smoothed.iter().map(|curve| curve[i]).collect();
+            (step as f64, statistics::mean(&at), statistics::std(&at))
+        })
+        .collect()
+}
+
+/// The learning-curve figure: a panel per env, a line per label.
+pub fn learning_curves(set: &RunSet, window: usize) -> Figure {
+    let panels = set
+        .envs
+        .iter()
+        .map(|env| Panel {
+            title: env.clone(),
+            lines: set
+                .labels
+                .iter()
+                .enumerate()
+                .filter_map(|(colour, label)| {
+                    let cell = set.cell(label, env)?;
+                    Some(Line { label: format!("{label} (n={})", cell.runs.len()), colour, points: cell_curve(cell, window) })
+                })
+                .collect(),
+        })
+        .collect();
+    let y_label = if window > 1 { format!("return (average of the last {window} evaluations)") } else { "return".into() };
+    Figure { panels, x_label: "environment steps".into(), y_label, x_is_steps: true }
+}
+
+/// The lambda ablation figure, if any run comes from a sweep with an `agent.lambda` axis: a panel
+/// per env, x = lambda, y = mean ± std over seeds of the max average return, a line per setting
+/// of the other grid keys.
+pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
+    let lambda_of = |point: &[Setting]| {
+        point.iter().find(|s| s.key == "agent.lambda").and_then(|s| s.value.as_float().or(s.value.as_integer().map(|i| i as f64)))
+    };
+    let mut series: Vec<String> = Vec::new();
+    let mut panels = Vec::new();
+    for env in &set.envs {
+        let mut lines: Vec<Line> = Vec::new();
+        for cell in set.cells.iter().filter(|c| c.env == *env) {
+            let point = &cell.runs[0].point;
+            let Some(lambda) = lambda_of(point) else { continue };
+            let others: Vec<String> = point
+                .iter()
+                .filter(|s| s.key != "agent.lambda" && s.key != "env")
+                .map(|s| format!("{}={}", s.key.strip_prefix("agent.").unwrap_or(&s.key), display_value(&s.value)))
+                .collect();
+            let name = if others.is_empty() { cell.runs[0].record.config.algo.clone() } else { others.join(" ") };
+            let colour = series.iter().position(|s| *s == name).unwrap_or_else(|| {
+                series.push(name.clone());
+                series.len() - 1
+            });
+            let scores: Vec<f64> = cell.runs.iter().map(|r| statistics::max_average_return(&r.record.returns(), window)).collect();
+            let point = (lambda, statistics::mean(&scores), statistics::std(&scores));
+            match lines.iter_mut().find(|l| l.label == name) {
+                Some(line) => line.points.push(point),
+                None => lines.push(Line { label: name, colour, points: vec![point] }),
+            }
+        }
+        for line in &mut lines {
+            line.points.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+        if !lines.is_empty() {
+            panels.push(Panel { title: env.clone(), lines });
+        }
+    }
+    (!panels.is_empty()).then(|| Figure {
+        panels,
+        x_label: "lambda (decorrelation weight)".into(),
+        y_label: format!("max average return (window {window})"),
+        x_is_steps: false,
+    })
+}
+
+/// Registers the embedded font once per process.
+fn register_font() -> anyhow::Result<()> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok());
+    anyhow::ensure!(ok, "the embedded DejaVu Sans font could not be loaded");
+    Ok(())
+}
+
+fn size(figure: &Figure) -> (u32, u32) {
+    let columns = figure.panels.len().clamp(1, COLUMNS);
+    let rows = figure.panels.len().div_ceil(COLUMNS).max(1);
+    (PANEL.0 * columns as u32, PANEL.1 * rows as u32)
+}
+
+/// The figure as PNG bytes.
+pub fn render_png(figure: &Figure) -> anyhow::Result<Vec<u8>> {
+    register_font()?;
+    let (width, height) = size(figure);
+    let mut pixels = vec![0u8; width as usize * height as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
+        draw(&root, figure).map_err(|e| anyhow::anyhow!("drawing the PNG failed: {e}"))?;
+        root.present().map_err(|e| anyhow::anyhow!("drawing the PNG failed: {e}"))?;
+    }
+    let mut bytes = Vec::new();
+    let mut encoder = png::Encoder::new(&mut bytes, width, height);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header().map_err(|e| anyhow::anyhow!("encoding the PNG failed: {e}"))?;
+    writer.write_image_data(&pixels).map_err(|e| anyhow::anyhow!("encoding the PNG failed: {e}"))?;
+    writer.finish().map_err(|e| anyhow::anyhow!("encoding the PNG failed: {e}"))?;
+    Ok(bytes)
+}
+
+/// The figure as an SVG document.
+pub fn render_svg(figure: &Figure) -> anyhow::Result<String> {
+    register_font()?;
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, size(figure)).into_drawing_area();
+        draw(&root, figure).map_err(|e| anyhow::anyhow!("drawing the SVG failed: {e}"))?;
+        root.present().map_err(|e| anyhow::anyhow!("drawing the SVG failed: {e}"))?;
+    }
+    Ok(svg)
+}
+
+/// `1.0M`, `500k`, `250`.
+fn format_steps(x: f64) -> String {
+    if x.abs() >= 1e6 {
+        format!("{:.1}M", x / 1e6)
+    } else if x.abs() >= 1e3 {
+        format!("{:.0}k", x / 1e3)
+    } else {
+        format!("{x:.0}")
+    }
+}
+
+/// Decimals that tell apart the ticks of `range` (about ten of them).
+fn tick_decimals(range: &std::ops::Range<f64>) -> usize {
+    let step = (range.end - range.start).abs() / 10.0;
+    if step > 0.0 && step < 1.0 {
+        (-step.log10().floor()) as usize
+    } else {
+        0
+    }
+}
+
+/// A tick label with `decimals` decimals.
+fn format_tick(value: f64, decimals: usize) -> String {
+    format!("{value:.decimals$}")
+}
+
+/// A range around `[low, high]` with 5% margins (one unit each way when they are equal).
+fn padded(low: f64, high: f64) -> std::ops::Range<f64> {
+    if (high - low).abs() < 1e-12 {
+        return low - 1.0..high + 1.0;
+    }
+    let margin = (high - low) * 0.05;
+    low - margin..high + margin
+}
+
+fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let columns = figure.panels.len().clamp(1, COLUMNS);
+    let rows = figure.panels.len().div_ceil(COLUMNS).max(1);
+    let areas = root.split_evenly((rows, columns));
+    for (panel, area) in figure.panels.iter().zip(&areas) {
+        let points = panel.lines.iter().flat_map(|l| &l.points);
+        let (x_low, x_high) = points.clone().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+        let (y_low, y_high) = points.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.1 - p.2), hi.max(p.1 + p.2)));
+        let x_range = if figure.x_is_steps { x_low.min(0.0)..x_high.max(1.0) } else { padded(x_low, x_high) };
+        let mut chart = ChartBuilder::on(area)
+            .caption(&panel.title, (FONT, 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x_range, padded(y_low, y_high))?;
+        let x_is_steps = figure.x_is_steps;
+        let (x_decimals, y_decimals) = (tick_decimals(&chart.x_range()), tick_decimals(&chart.y_range()));
+        chart
+            .configure_mesh()
+            .x_desc(&figure.x_label)
+            .y_desc(&figure.y_label)
+            .label_style((FONT, 13))
+            .axis_desc_style((FONT, 14))
+            .x_label_formatter(&|x| if x_is_steps { format_steps(*x) } else { format_tick(*x, x_decimals) })
+            .y_label_formatter(&|y| format_tick(*y, y_decimals))
+            .light_line_style(WHITE.mix(0.0))
+            .draw()?;
+        for line in &panel.lines {
+            let colour = COLOURS[line.colour % COLOURS.len()];
+            let band: Vec<(f64, f64)> = line
+                .points
+                .iter()
+                .map(|p| (p.0, p.1 + p.2))
+                .chain(line.points.iter().rev().map(|p| (p.0, p.1 - p.2)))
+                .collect();
+            chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2).filled())))?;
+            chart
+                .draw_series(LineSeries::new(line.points.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))?
+                .label(&line.label)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            if !figure.x_is_steps {
+                chart.draw_series(line.points.iter().map(|p| Circle::new((p.0, p.1), 4, colour.filled())))?;
+            }
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .label_font((FONT, 13))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK.mix(0.4))
+            .draw()?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn step_ticks_read_as_steps() {
+        assert_eq!(format_steps(1_000_000.0), "1.0M");
+        assert_eq!(format_steps(500_000.0), "500k");
+        assert_eq!(format_steps(250.0), "250");
+    }
+
+    #[test]
+    fn ticks_get_the_decimals_their_spacing_needs() {
+        assert_eq!(tick_decimals(&(0.0..1_000_000.0)), 0);
+        assert_eq!(tick_decimals(&(0.0..4.0)), 1);
+        assert_eq!(tick_decimals(&(-4.0..-3.5)), 2);
+        assert_eq!(format_tick(1.5, 1), "1.5");
+    }
+
+    #[test]
+    fn file_names_keep_dots_in_the_stem() {
+        assert_eq!(with_suffix(Path::new("out/v1.5"), "png"), PathBuf::from("out/v1.5.png"));
+    }
+}

@@ -1,0 +1,217 @@
+//! The runs a report or a plot reads: run directories, sweep directories and folders of either,
+//! grouped into table cells of one label (algorithm or grid point) on one env.
+//!
+//! A cell averages seeds, so its runs must differ in nothing but the seed (and `threads` or
+//! `log_every`, which change no result); a column compares labels on one env, so its runs must
+//! share the evaluation protocol (`steps`, `eval_every`, `eval_episodes`) and `env_options`.
+//! Anything else is refused with the two runs that disagree.
+
+use std::path::{Path, PathBuf};
+
+use crate::manifest::{Manifest, Setting};
+use crate::run_record::{config_differences, is_run_dir, RunRecord};
+
+/// What to do with runs whose evaluation curve is not complete yet.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Unfinished {
+    /// Refuse them: a table of unfinished runs is not the protocol's.
+    #[default]
+    Error,
+    /// Leave them out.
+    Skip,
+    /// Use them as far as they got (a cell's curve ends where its shortest run ends).
+    Include,
+}
+
+/// One run with its row label.
+#[derive(Clone, Debug)]
+pub struct LabelledRun {
+    /// Its config and curve.
+    pub record: RunRecord,
+    /// The row label: the sweep's grid point without `env`, or the algorithm.
+    pub label: String,
+    /// The grid point, empty for a run directory given on its own.
+    pub point: Vec<Setting>,
+}
+
+/// The runs of one label on one env.
+#[derive(Clone, Debug)]
+pub struct Cell {
+    /// Row label.
+    pub label: String,
+    /// Env (column).
+    pub env: String,
+    /// The runs, one per seed.
+    pub runs: Vec<LabelledRun>,
+}
+
+impl Cell {
+    /// The evaluation steps every run of the cell has (all of them for finished runs).
+    pub fn steps(&self) -> Vec<u64> {
+        let shortest = self.runs.iter().min_by_key(|r| r.record.curve.len()).expect("a cell has runs");
+        shortest.record.curve.iter().map(|&(step, _)| step).collect()
+    }
+}
+
+/// Cells in order: labels and envs in the order they first appear.
+#[derive(Clone, Debug)]
+pub struct RunSet {
+    /// Row labels.
+    pub labels: Vec<String>,
+    /// Columns.
+    pub envs: Vec<String>,
+    /// Every non-empty cell.
+    pub cells: Vec<Cell>,
+    /// Unfinished runs left out (with [`Unfinished::Skip`]).
+    pub skipped: usize,
+}
+
+impl RunSet {
+    /// The cell of `label` on `env`, if any run is there.
+    pub fn cell(&self, label: &str, env: &str) -> Option<&Cell> {
+        self.cells.iter().find(|c| c.label == label && c.env == env)
+    }
+}
+
+/// Keys that may differ between the seeds of one cell.
+const PER_RUN_KEYS: [&str; 3] = ["seed", "threads", "log_every"];
+
+/// Reads and checks every run under `dirs`.
+pub fn load(dirs: &[PathBuf], unfinished: Unfinished) -> anyhow::Result<RunSet> {
+    anyhow::ensure!(!dirs.is_empty(), "no directories given: name run directories, sweep directories, or folders of them (for example runs/ or sweeps/ablation)");
+    let mut found: Vec<(PathBuf, String, Vec<Setting>)> = Vec::new();
+    for dir in dirs {
+        collect(dir, true, &mut found)?;
+    }
+    // The same run named twice (a folder and its sweep) counts once.
+    let mut seen = Vec::new();
+    found.retain(|(dir, _, _)| {
+        let key = dir.canonicalize().unwrap_or_else(|_| dir.clone());
+        !seen.contains(&key) && {
+            seen.push(key);
+            true
+        }
+    });
+
+    let mut set = RunSet { labels: Vec::new(), envs: Vec::new(), cells: Vec::new(), skipped: 0 };
+    for (dir, label, point) in found {
+        let record = if is_run_dir(&dir) { Some(RunRecord::read(&dir)?) } else { None };
+        let complete = record.as_ref().is_some_and(RunRecord::is_finished);
+        if !complete {
+            match unfinished {
+                Unfinished::Error => anyhow::bail!(
+                    "run {} is unfinished ({}); finish it (running the same d2q sweep again trains it), or pass --unfinished skip or --unfinished include",
+                    dir.display(),
+                    record.as_ref().map_or("not started".to_owned(), |r| format!("evaluated up to step {} of {}", r.last_step(), r.config.steps))
+                ),
+                Unfinished::Skip => {
+                    set.skipped += 1;
+                    continue;
+                }
+                Unfinished::Include if record.as_ref().is_none_or(|r| r.curve.is_empty()) => {
+                    set.skipped += 1;
+                    continue;
+                }
+                Unfinished::Include => {}
+            }
+        }
+        let record = record.expect("runs without files were skipped or refused above");
+        let label = if label.is_empty() { record.config.algo.clone() } else { label };
+        add(&mut set, LabelledRun { record, label, point })?;
+    }
+    anyhow::ensure!(
+        !set.cells.is_empty(),
+        "none of the {} runs found under {} is finished; wait for them, or pass --unfinished include",
+        set.skipped,
+        dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+    );
+    Ok(set)
+}
+
+/// Adds a run to its cell after checking it against the cell and the column.
+fn add(set: &mut RunSet, run: LabelledRun) -> anyhow::Result<()> {
+    let env = run.record.config.env.clone();
+    if let Some(other) = set.cells.iter().filter(|c| c.env == env).flat_map(|c| &c.runs).next() {
+        if let Some(diff) = config_differences(&other.record.config, &run.record.config, is_protocol_key).first() {
+            anyhow::bail!(
+                "runs {} and {} are in the same {env} column but differ in {diff}: their returns are not comparable; report them separately",
+                other.record.dir.display(),
+                run.record.dir.display()
+            );
+        }
+    }
+    match set.cells.iter_mut().find(|c| c.label == run.label && c.env == env) {
+        Some(cell) => {
+            let first = &cell.runs[0];
+            if let Some(diff) = config_differences(&first.record.config, &run.record.config, |k| !PER_RUN_KEYS.contains(&k)).first() {
+                anyhow::bail!(
+                    "runs {} and {} are both `{}` on {env} but differ in {diff}: a cell averages seeds of one config; give them different labels (sweep them as grid points) or report them separately",
+                    first.record.dir.display(),
+                    run.record.dir.display(),
+                    run.label
+                );
+            }
+            if let Some(twin) = cell.runs.iter().find(|r| r.record.config.seed == run.record.config.seed) {
+                anyhow::bail!(
+                    "runs {} and {} are both seed {} of `{}` on {env}: a cell averages distinct seeds; leave one out",
+                    twin.record.dir.display(),
+                    run.record.dir.display(),
+                    run.record.config.seed,
+                    run.label
+                );
+            }
+            cell.runs.push(run);
+        }
+        None => {
+            if !set.labels.contains(&run.label) {
+                set.labels.push(run.label.clone());
+            }
+            if !set.envs.contains(&env) {
+                set.envs.push(env.clone());
+            }
+            set.cells.push(Cell { label: run.label.clone(), env, runs: vec![run] });
+        }
+    }
+    Ok(())
+}
+
+/// Keys every run of one env column must agree on.
+fn is_protocol_key(key: &str) -> bool {
+    matches!(key, "steps" | "eval_every" | "eval_episodes") || key.starts_with("env_options.")
+}
+
+/// Finds the runs under `dir`: a sweep directory's runs (labelled by grid point), a run
+/// directory, or, at the top level only, the run and sweep directories directly inside a folder.
+fn collect(dir: &Path, top: bool, out: &mut Vec<(PathBuf, String, Vec<Setting>)>) -> anyhow::Result<()> {
+    if let Some(manifest) = Manifest::read(dir)? {
+        for run in &manifest.runs {
+            let label = run.label("");
+            out.push((dir.join(&run.run_dir), label, run.point.clone()));
+        }
+        return Ok(());
+    }
+    if is_run_dir(dir) {
+        out.push((dir.to_owned(), String::new(), Vec::new()));
+        return Ok(());
+    }
+    let what = "a run directory has config.toml and eval.csv, a sweep directory sweep.json";
+    anyhow::ensure!(dir.exists(), "{} does not exist; name run or sweep directories ({what})", dir.display());
+    anyhow::ensure!(dir.is_dir(), "{} is a file, not a run or sweep directory ({what})", dir.display());
+    let mut children: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir())
+        .collect();
+    children.sort();
+    let before = out.len();
+    if top {
+        for child in children.iter().filter(|c| c.join(crate::manifest::MANIFEST_FILE).is_file() || is_run_dir(c)) {
+            collect(child, false, out)?;
+        }
+    }
+    if out.len() == before {
+        let empty = std::fs::read_dir(dir).map(|mut d| d.next().is_none()).unwrap_or(false);
+        anyhow::bail!("{} {}: {what}", dir.display(), if empty { "is empty" } else { "holds no runs" });
+    }
+    Ok(())
+}

@@ -1,0 +1,351 @@
+//! The experiment commands end to end: `d2q report` on synthetic run directories whose numbers
+//! are worked out by hand, `d2q plot` writing PNG and SVG, a small `d2q sweep` on Pendulum-v1 run
+//! twice, the paper's sweep file, and bad input (one-line errors, nothing written).
+
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn d2q(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).output().expect("d2q starts")
+}
+
+fn stdout(out: &Output) -> String {
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout.clone()).unwrap()
+}
+
+/// Asserts a failed command: exit code 1, exactly one line on stderr starting with `error:` and
+/// containing every `needle`, no panic.
+fn assert_one_line_error(out: &Output, needles: &[&str]) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace"), "no panic: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{stderr}");
+    for needle in needles {
+        assert!(lines[0].contains(needle), "`{needle}` in: {stderr}");
+    }
+}
+
+/// Writes a run directory as the trainer would: config.toml and eval.csv with `returns` at steps
+/// 0, 5, 10, ... (eval_every = 5).
+fn synthetic_run(dir: &Path, algo: &str, env: &str, seed: u64, returns: &[f64], extra_config: &str) -> PathBuf {
+    fs::create_dir_all(dir).unwrap();
+    let steps = 5 * (returns.len() as u64 - 1);
+    let config = format!("algo = \"{algo}\"\nenv = \"{env}\"\nsteps = {steps}\nseed = {seed}\neval_every = 5\n{extra_config}");
+    fs::write(dir.join("config.toml"), config).unwrap();
+    let rows: String = returns.iter().enumerate().map(|(i, r)| format!("{},{r},0,1\n", 5 * i)).collect();
+    fs::write(dir.join("eval.csv"), format!("step,return_mean,return_std,length_mean\n{rows}")).unwrap();
+    dir.to_owned()
+}
+
+/// Hopper-v5: D2Q with 5 seeds (curves 10 i + c, seed 0 with a spike of 500 at i = 3) and TD3
+/// with 3 flat seeds; Reacher-v5: one D2Q seed.
+fn synthetic_table(root: &Path) -> Vec<String> {
+    let mut dirs = Vec::new();
+    for (seed, offset) in [0.0, 10.0, 20.0, 30.0, 100.0].into_iter().enumerate() {
+        let mut curve: Vec<f64> = (0..12).map(|i| 10.0 * i as f64 + offset).collect();
+        if seed == 0 {
+            curve[3] = 500.0;
+        }
+        dirs.push(synthetic_run(&root.join(format!("d2q-hopper-{seed}")), "d2q", "Hopper-v5", seed as u64, &curve, ""));
+    }
+    for (seed, level) in [100.0, 120.0, 140.0].into_iter().enumerate() {
+        dirs.push(synthetic_run(&root.join(format!("td3-hopper-{seed}")), "td3", "Hopper-v5", seed as u64, &[level; 12], ""));
+    }
+    let reacher: Vec<f64> = (0..12).map(|i| -10.0 + 0.5 * i as f64).collect();
+    dirs.push(synthetic_run(&root.join("d2q-reacher-0"), "d2q", "Reacher-v5", 0, &reacher, ""));
+    dirs.into_iter().map(|d| d.to_str().unwrap().to_owned()).collect()
+}
+
+#[test]
+fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = synthetic_table(dir.path());
+    let mut args: Vec<&str> = vec!["report"];
+    args.extend(runs.iter().map(String::as_str));
+    args.extend(["--out", "table.md"]);
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("table.md") && printed.contains("table.csv"), "{printed}");
+
+    // D2Q on Hopper, max average return (full windows of 10 of the 12 evaluations):
+    //   seed 0: windows end at i = 9, 10, 11: (450 - 30 + 500) / 10 = 92, 102, 112 -> 112
+    //           (a partial window at i = 3 would have given 530 / 4 = 132.5)
+    //   seeds 1-4: 10 * mean(2..=11) + c = 65 + c -> 75, 85, 95, 165
+    //   mean 532 / 5 = 106.4; population std sqrt(5039.2 / 5) = 31.7465
+    //   IQM: sorted 75 85 95 112 165, one cut from each end -> (85 + 95 + 112) / 3 = 97.333
+    //   final returns 110 120 130 140 210: mean 142, std sqrt(6280 / 5) = 35.4401
+    // TD3 on Hopper: flat 100, 120, 140: mean 120 (the best), std sqrt(800 / 3) = 16.3299, IQM 120
+    //   (3 runs, nothing cut); every bootstrap resample is a mean of 3 draws, and 1/27 of them
+    //   (more than 2.5%) are all 100 or all 140, so the 95% interval is [100, 140] exactly.
+    // D2Q on Reacher: -10 + 0.5 i, last full window -10 + 0.5 * 6.5 = -6.75, final -4.5.
+    let csv = fs::read_to_string(dir.path().join("table.csv")).unwrap();
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows[0].join(","), "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best");
+    let row = |label: &str, env: &str| rows.iter().find(|r| r[0] == label && r[1] == env).unwrap_or_else(|| panic!("{label} {env} in {csv}"));
+    let numbers = |r: &Vec<&str>| -> Vec<f64> { r[3..10].iter().map(|v| v.parse().unwrap()).collect() };
+    let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
+
+    let d2q_hopper = row("d2q", "Hopper-v5");
+    assert_eq!((d2q_hopper[2], d2q_hopper[10]), ("5", "false"));
+    let n = numbers(d2q_hopper);
+    for (got, want) in n[..5].iter().zip([106.4, 31.7465, 142.0, 35.4401, 97.3333]) {
+        assert!(close(*got, want), "{got} vs {want}: {d2q_hopper:?}");
+    }
+    assert!(75.0 <= n[5] && n[5] < n[4] && n[4] < n[6] && n[6] <= 165.0, "interval around the IQM within the scores: {d2q_hopper:?}");
+
+    let td3 = row("td3", "Hopper-v5");
+    assert_eq!((td3[2], td3[10]), ("3", "true"));
+    for (got, want) in numbers(td3).iter().zip([120.0, 16.3299, 120.0, 16.3299, 120.0, 100.0, 140.0]) {
+        assert!(close(*got, want), "{got} vs {want}: {td3:?}");
+    }
+    let reacher = numbers(row("d2q", "Reacher-v5"));
+    assert!(close(reacher[0], -6.75) && close(reacher[1], 0.0) && close(reacher[2], -4.5), "{reacher:?}");
+    assert_eq!(rows.len(), 4, "three cells: {csv}");
+
+    let markdown = fs::read_to_string(dir.path().join("table.md")).unwrap();
+    let lines: Vec<&str> = markdown.lines().collect();
+    let first_table = lines.iter().position(|l| l.starts_with("| |")).unwrap();
+    assert_eq!(lines[first_table], "| | Hopper-v5 | Reacher-v5 |");
+    assert_eq!(lines[first_table + 2], "| d2q | 106.40 ± 31.75 | **-6.75 ± 0.00** (n=1) |");
+    assert_eq!(lines[first_table + 3], "| td3 | **120.00 ± 16.33** (n=3) | – |");
+    assert!(markdown.contains("| d2q | **142.00 ± 35.44** | **-4.50 ± 0.00** (n=1) |"), "final return: D2Q best on Hopper:\n{markdown}");
+    assert!(markdown.contains("| td3 | **120.00 [100.00, 140.00]** (n=3) | – |"), "IQM table:\n{markdown}");
+
+    // Without --out the Markdown goes to stdout, and the same numbers come out again (seeded).
+    let mut args: Vec<&str> = vec!["report"];
+    args.extend(runs.iter().map(String::as_str));
+    assert_eq!(stdout(&d2q(&args, dir.path())), markdown);
+}
+
+/// Decodes a PNG: (width, height, number of distinct colours, whether `colour` occurs).
+fn png_facts(path: &Path, colour: [u8; 3]) -> (u32, u32, usize, bool) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut pixels = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut pixels).unwrap();
+    assert_eq!(info.color_type, png::ColorType::Rgb);
+    let pixels = &pixels[..info.buffer_size()];
+    let mut colours: Vec<[u8; 3]> = pixels.chunks(3).map(|p| [p[0], p[1], p[2]]).collect();
+    let has = colours.contains(&colour);
+    colours.sort();
+    colours.dedup();
+    (info.width, info.height, colours.len(), has)
+}
+
+#[test]
+fn plot_writes_a_valid_png_and_svg_of_the_learning_curves() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = synthetic_table(dir.path());
+    let mut args: Vec<&str> = vec!["plot"];
+    args.extend(runs.iter().map(String::as_str));
+    args.extend(["--out", "figures/curves.png"]);
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("figures/curves.png") && printed.contains("figures/curves.svg"), "{printed}");
+    assert!(!dir.path().join("figures/curves-lambda.png").exists(), "no lambda grid, no ablation plot");
+
+    // Two envs: two 560x420 panels side by side; D2Q is the first colour (tab10 blue), TD3 the second.
+    let (width, height, colours, has_blue) = png_facts(&dir.path().join("figures/curves.png"), [31, 119, 180]);
+    assert_eq!((width, height), (1120, 420));
+    assert!(colours > 50, "lines, shaded bands and anti-aliased text, not a blank image: {colours} colours");
+    assert!(has_blue, "the first line's colour is drawn");
+    assert!(png_facts(&dir.path().join("figures/curves.png"), [255, 127, 14]).3, "the second line's colour is drawn");
+
+    let svg = fs::read_to_string(dir.path().join("figures/curves.svg")).unwrap();
+    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{}", &svg[..svg.len().min(200)]);
+    for text in ["Hopper-v5", "Reacher-v5", "d2q (n=5)", "td3 (n=3)", "environment steps", "<polyline", "<polygon"] {
+        assert!(svg.contains(text), "`{text}` in the SVG");
+    }
+}
+
+/// A tiny D2Q config on Pendulum-v1 for sweeps: 300 steps, an evaluation every 100.
+const TINY: &str = "algo = \"d2q\"\nenv = \"Pendulum-v1\"\nsteps = 300\nstart_steps = 100\neval_every = 100\neval_episodes = 1\nlog_every = 100\n\n[agent]\nhidden = [16, 16]\n";
+
+fn snapshot(sweep: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut files = Vec::new();
+    for run in fs::read_dir(sweep.join("runs")).unwrap() {
+        for file in fs::read_dir(run.unwrap().path()).unwrap() {
+            let path = file.unwrap().path();
+            files.push((path.clone(), fs::read(&path).unwrap()));
+        }
+    }
+    files.sort();
+    files
+}
+
+#[test]
+fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
+    let dir = tempfile::tempdir().unwrap();
+    fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    let args = ["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--jobs", "2", "--out", "sw"];
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("4 runs: 4 trained now, 0 already finished, 0 failed"), "{printed}");
+
+    let sweep = dir.path().join("sw");
+    let manifest: serde_json::Value = serde_json::from_str(&fs::read_to_string(sweep.join("sweep.json")).unwrap()).unwrap();
+    let runs = manifest["runs"].as_array().unwrap();
+    let names: Vec<&str> = runs.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    assert_eq!(names, ["lambda0_seed0", "lambda2_seed0", "lambda0_seed1", "lambda2_seed1"], "seeds outermost");
+    for run in runs {
+        assert_eq!(run["status"], "finished", "{run}");
+        let run_dir = sweep.join(run["run_dir"].as_str().unwrap());
+        let config: toml::Table = toml::from_str(&fs::read_to_string(run_dir.join("config.toml")).unwrap()).unwrap();
+        assert_eq!(config["seed"].as_integer().map(|s| s as u64), run["seed"].as_u64());
+        assert_eq!(config["threads"].as_integer(), Some(1), "one torch thread per run");
+        assert_eq!(config["agent"]["lambda"].as_float(), run["point"][0]["value"].as_f64(), "the grid point reached the run");
+        let eval = fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+        let steps: Vec<&str> = eval.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+        assert_eq!(steps, ["0", "100", "200", "300"]);
+        let events = fs::read_dir(&run_dir).unwrap().filter(|e| e.as_ref().unwrap().file_name().to_str().unwrap().starts_with("events.out.tfevents.")).count();
+        assert_eq!(events, 1, "a TensorBoard event file in {}", run_dir.display());
+    }
+
+    let before = snapshot(&sweep);
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("4 runs: 0 trained now, 4 already finished, 0 failed"), "{printed}");
+    assert!(snapshot(&sweep) == before, "no run directory changed");
+
+    // An interrupted run (its last evaluation missing) is trained again, the others are not.
+    let eval = sweep.join("runs/lambda2_seed1/eval.csv");
+    let text = fs::read_to_string(&eval).unwrap();
+    fs::write(&eval, text.lines().take(3).map(|l| format!("{l}\n")).collect::<String>()).unwrap();
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("4 runs: 1 trained now, 3 already finished, 0 failed"), "{printed}");
+    assert_eq!(fs::read_to_string(&eval).unwrap(), text, "the same seed trains to the same curve");
+
+    // The sweep reads back as a table with one row per lambda, and plots with an ablation.
+    let table = stdout(&d2q(&["report", "sw", "--csv"], dir.path()));
+    let labels: Vec<&str> = table.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(labels, ["lambda=0", "lambda=2"], "{table}");
+    assert!(table.lines().skip(1).all(|l| l.split(',').nth(2) == Some("2")), "two seeds per cell: {table}");
+    let printed = stdout(&d2q(&["plot", "sw"], dir.path()));
+    for file in ["learning-curves.png", "learning-curves.svg", "learning-curves-lambda.png", "learning-curves-lambda.svg"] {
+        assert!(printed.contains(file) && sweep.join(file).is_file(), "{file}: {printed}");
+    }
+    let (_, _, colours, has_blue) = png_facts(&sweep.join("learning-curves-lambda.png"), [31, 119, 180]);
+    assert!(colours > 20 && has_blue, "an ablation line is drawn ({colours} colours)");
+
+    // The same directory with another grid is refused before anything changes.
+    let before = snapshot(&sweep);
+    let out = d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,4", "--out", "sw"], dir.path());
+    assert_one_line_error(&out, &["sweep directory sw", "lambda2_seed0", "does not plan", "another --out"]);
+    let out = d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--set", "agent.lr=0.01", "--out", "sw"], dir.path());
+    assert_one_line_error(&out, &["run `lambda0_seed0`", "different config", "`agent.lr` (0.001 vs 0.01"]);
+    assert!(snapshot(&sweep) == before, "nothing changed");
+}
+
+#[test]
+fn the_paper_sweep_file_plans_seven_tasks_three_algorithms_five_seeds() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-table1.toml");
+    let printed = stdout(&d2q(&["sweep", config, "--dry-run"], dir.path()));
+    assert!(printed.contains("105 runs in sweeps/paper-table1: 105 to train, 0 finished"), "{printed}");
+    for run in ["d2q_HalfCheetah-v5_seed0", "td3_Walker2d-v5_seed4", "ddpg_InvertedDoublePendulum-v5_seed2", "d2q_Reacher-v5_seed1"] {
+        assert!(printed.lines().any(|l| l.starts_with(&format!("{run}  train"))), "{run} in:\n{printed}");
+    }
+    // (libmujoco itself may leave its MUJOCO_LOG.TXT of model warnings.)
+    let written: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n != "MUJOCO_LOG.TXT").collect();
+    assert!(written.is_empty(), "a dry run writes nothing: {written:?}");
+}
+
+// --- bad input ---------------------------------------------------------------------------------
+
+#[test]
+fn sweep_grid_key_that_is_not_a_config_field() {
+    let dir = tempfile::tempdir().unwrap();
+    fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    let out = d2q(&["sweep", "tiny.toml", "--grid", "agent.lamda=0,1"], dir.path());
+    assert_one_line_error(&out, &["--grid agent.lamda=0", "unknown field `lamda`", "lambda"]);
+    let out = d2q(&["sweep", "tiny.toml", "--grid", "stepz=1,2"], dir.path());
+    assert_one_line_error(&out, &["--grid stepz=1", "unknown field `stepz`"]);
+    assert!(!dir.path().join("sweeps").exists(), "nothing written");
+}
+
+#[test]
+fn sweep_grid_value_of_the_wrong_type_fails_before_any_run() {
+    let dir = tempfile::tempdir().unwrap();
+    fs::write(dir.path().join("tiny.toml"), TINY).unwrap();
+    // The first value is fine: the bad second one must still stop the sweep before it starts.
+    let out = d2q(&["sweep", "tiny.toml", "--grid", "agent.lambda=0,fast"], dir.path());
+    assert_one_line_error(&out, &["--grid agent.lambda=fast", "expected a number"]);
+    let out = d2q(&["sweep", "tiny.toml", "--grid", "agent.beta=corr,2"], dir.path());
+    assert_one_line_error(&out, &["--grid agent.beta=2", "[0, 1]"]);
+    let out = d2q(&["sweep", "tiny.toml", "--seeds", "5..2"], dir.path());
+    assert_one_line_error(&out, &["--seeds 5..2", "empty"]);
+    let out = d2q(&["sweep", "tiny.toml", "--jobs", "0"], dir.path());
+    assert_one_line_error(&out, &["--jobs 0"]);
+    assert!(!dir.path().join("sweeps").exists(), "nothing written");
+}
+
+#[test]
+fn sweep_file_errors_name_the_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = format!("{TINY}\n[sweep]\nseeds = [0, 1]\n\n[sweep.grid]\nagent.lambda = [0, 1]\nagent.beta = [\"corr\", \"sometimes\"]\n");
+    fs::write(dir.path().join("s.toml"), text).unwrap();
+    let out = d2q(&["sweep", "s.toml"], dir.path());
+    assert_one_line_error(&out, &["s.toml:17: `agent.beta` = sometimes", "unknown beta `sometimes`"]);
+    fs::write(dir.path().join("t.toml"), TINY.replace("hidden", "hiden")).unwrap();
+    let out = d2q(&["sweep", "t.toml", "--grid", "agent.lambda=0,1"], dir.path());
+    assert_one_line_error(&out, &["t.toml:10: `agent.hiden`", "unknown field `hiden`"]);
+    assert!(!dir.path().join("sweeps").exists(), "nothing written");
+}
+
+#[test]
+fn report_and_plot_refuse_an_empty_run_directory_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    fs::create_dir(dir.path().join("empty")).unwrap();
+    let out = d2q(&["report", "empty", "--out", "table"], dir.path());
+    assert_one_line_error(&out, &["empty is empty", "config.toml and eval.csv", "sweep.json"]);
+    let out = d2q(&["plot", "empty", "--out", "curves"], dir.path());
+    assert_one_line_error(&out, &["empty is empty"]);
+    let out = d2q(&["report", "missing"], dir.path());
+    assert_one_line_error(&out, &["missing does not exist"]);
+    fs::create_dir_all(dir.path().join("junk/notes")).unwrap();
+    let out = d2q(&["report", "junk"], dir.path());
+    assert_one_line_error(&out, &["junk holds no runs"]);
+    let names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names.len(), 2, "no output files: {names:?}");
+}
+
+#[test]
+fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path();
+    let curve = [1.0, 2.0, 3.0];
+    let a = synthetic_run(&root.join("a"), "d2q", "Hopper-v5", 0, &curve, "");
+    fs::write(root.join("table.md"), "the old report").unwrap();
+    let report = |dirs: &[&Path]| {
+        let mut args = vec!["report".to_owned()];
+        args.extend(dirs.iter().map(|d| d.to_str().unwrap().to_owned()));
+        args.extend(["--out".into(), "table.md".into()]);
+        d2q(&args.iter().map(String::as_str).collect::<Vec<_>>(), root)
+    };
+
+    // Another env's protocol in the same column: a run that trained for fewer steps.
+    let short = synthetic_run(&root.join("short"), "td3", "Hopper-v5", 0, &curve[..2], "");
+    assert_one_line_error(&report(&[&a, &short]), &["same Hopper-v5 column", "`steps` (10 vs 5)", "not comparable"]);
+    // The same env with other env options is another env.
+    let heavy = synthetic_run(&root.join("heavy"), "td3", "Hopper-v5", 0, &curve, "[env_options]\nforward_reward_weight = 2.0\n");
+    assert_one_line_error(&report(&[&a, &heavy]), &["same Hopper-v5 column", "`env_options.forward_reward_weight` (unset vs 2.0)"]);
+    // Two seeds of one cell that differ in a hyperparameter.
+    let other_lambda = synthetic_run(&root.join("lambda4"), "d2q", "Hopper-v5", 1, &curve, "[agent]\nlambda = 4.0\n");
+    assert_one_line_error(&report(&[&a, &other_lambda]), &["both `d2q` on Hopper-v5", "`agent.lambda` (unset vs 4.0)"]);
+    // The same seed twice.
+    let twin = synthetic_run(&root.join("twin"), "d2q", "Hopper-v5", 0, &curve, "");
+    assert_one_line_error(&report(&[&a, &twin]), &["both seed 0 of `d2q` on Hopper-v5"]);
+    // An unfinished run, and eval.csv that does not match its config.
+    let unfinished = synthetic_run(&root.join("unfinished"), "d2q", "Hopper-v5", 1, &curve, "");
+    fs::write(unfinished.join("config.toml"), "algo = \"d2q\"\nenv = \"Hopper-v5\"\nsteps = 20\nseed = 1\neval_every = 5\n").unwrap();
+    assert_one_line_error(&report(&[&a, &unfinished]), &["unfinished", "up to step 10 of 20", "--unfinished skip"]);
+    let garbled = synthetic_run(&root.join("garbled"), "d2q", "Hopper-v5", 1, &curve, "");
+    fs::write(garbled.join("eval.csv"), "step,return_mean,return_std,length_mean\n0,1,0,1\n7,2,0,1\n").unwrap();
+    assert_one_line_error(&report(&[&a, &garbled]), &["eval.csv: row 3 is step 7", "different runs"]);
+    assert_eq!(fs::read_to_string(root.join("table.md")).unwrap(), "the old report", "nothing overwritten");
+    assert!(!root.join("table.csv").exists(), "no partial output");
+
+    // Skipping the unfinished run gives a table of the rest.
+    let out = d2q(&["report", a.to_str().unwrap(), unfinished.to_str().unwrap(), "--unfinished", "skip"], root);
+    assert!(stdout(&out).contains("1 unfinished run was left out"));
+}
