@@ -16,7 +16,7 @@
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 use serde::{Deserialize, Serialize};
 
-use super::sim::{model_path, squared_norm, MujocoSim};
+use super::sim::{VelocityNoise, model_path, squared_norm, MujocoSim};
 use super::{parse_options, MujocoTask};
 
 /// A body given by index or by name, as Gymnasium's `main_body: int | str`.
@@ -146,10 +146,7 @@ impl Env for Ant {
 
     fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         self.sim.begin_reset(seed);
-        let s = self.options.reset_noise_scale;
-        let (nq, nv) = (self.sim.init_qpos().len(), self.sim.init_qvel().len());
-        let qpos: Vec<f64> = self.sim.uniform(-s, s, nq).iter().zip(self.sim.init_qpos()).map(|(n, q)| q + n).collect();
-        let qvel: Vec<f64> = self.sim.standard_normal(nv).iter().zip(self.sim.init_qvel()).map(|(n, v)| v + s * n).collect();
+        let (qpos, qvel) = self.sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Normal);
         Ok(self.set_state(&qpos, &qvel))
     }
 

@@ -11,7 +11,7 @@
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 use serde::{Deserialize, Serialize};
 
-use super::sim::{model_path, MujocoSim};
+use super::sim::{VelocityNoise, model_path, MujocoSim};
 use super::{parse_options, MujocoTask};
 
 /// Options of InvertedPendulum-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.
@@ -71,10 +71,7 @@ impl Env for InvertedPendulum {
 
     fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         self.sim.begin_reset(seed);
-        let s = self.options.reset_noise_scale;
-        let (nq, nv) = (self.sim.init_qpos().len(), self.sim.init_qvel().len());
-        let qpos: Vec<f64> = self.sim.uniform(-s, s, nq).iter().zip(self.sim.init_qpos()).map(|(n, q)| q + n).collect();
-        let qvel: Vec<f64> = self.sim.uniform(-s, s, nv).iter().zip(self.sim.init_qvel()).map(|(n, v)| v + n).collect();
+        let (qpos, qvel) = self.sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Uniform);
         Ok(self.set_state(&qpos, &qvel))
     }
 

@@ -16,7 +16,7 @@ use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 
 use serde::{Deserialize, Serialize};
 
-use super::sim::{clip, model_path, squared_norm, MujocoSim};
+use super::sim::{VelocityNoise, clip, model_path, squared_norm, MujocoSim};
 use super::{parse_options, MujocoTask};
 
 /// Which of the two walkers.
@@ -133,13 +133,7 @@ impl Env for PlanarWalker {
 
     fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
         self.sim.begin_reset(seed);
-        let s = self.options.reset_noise_scale;
-        let qpos: Vec<f64> = self.sim.init_qpos().to_vec();
-        let qvel: Vec<f64> = self.sim.init_qvel().to_vec();
-        let noise_q = self.sim.uniform(-s, s, qpos.len());
-        let noise_v = self.sim.uniform(-s, s, qvel.len());
-        let qpos: Vec<f64> = qpos.iter().zip(noise_q).map(|(a, b)| a + b).collect();
-        let qvel: Vec<f64> = qvel.iter().zip(noise_v).map(|(a, b)| a + b).collect();
+        let (qpos, qvel) = self.sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Uniform);
         Ok(self.set_state(&qpos, &qvel))
     }
 

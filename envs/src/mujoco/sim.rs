@@ -26,6 +26,15 @@ pub struct MujocoSim {
     rng: Pcg64,
 }
 
+/// The distribution of the velocity noise at reset.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum VelocityNoise {
+    /// `U(±scale)` (Hopper, Walker2d, InvertedPendulum).
+    Uniform,
+    /// `scale * N(0, 1)` (HalfCheetah, Ant, InvertedDoublePendulum).
+    Normal,
+}
+
 /// Resolves a model file as Gymnasium's `expand_model_path` does: a path starting with `.`, `/`
 /// or `~` is the user's own file; a bare name is one of Gymnasium's assets.
 pub fn model_path(xml_file: &str) -> Result<PathBuf, ConfigError> {
@@ -118,6 +127,20 @@ impl MujocoSim {
     /// `n` standard-normal draws from the env's generator.
     pub fn standard_normal(&mut self, n: usize) -> Vec<f64> {
         (0..n).map(|_| self.rng.sample(StandardNormal)).collect()
+    }
+
+    /// Gymnasium's usual reset state: `qpos0 + U(±scale)` and `qvel0` plus `U(±scale)` or
+    /// `scale * N(0, 1)` noise, drawn in that order from the env's generator.
+    pub fn perturbed_init_state(&mut self, scale: f64, velocity: VelocityNoise) -> (Vec<f64>, Vec<f64>) {
+        let (nq, nv) = (self.init_qpos.len(), self.init_qvel.len());
+        let qpos_noise = self.uniform(-scale, scale, nq);
+        let qvel_noise = match velocity {
+            VelocityNoise::Uniform => self.uniform(-scale, scale, nv),
+            VelocityNoise::Normal => self.standard_normal(nv).into_iter().map(|z| scale * z).collect(),
+        };
+        let qpos = self.init_qpos.iter().zip(qpos_noise).map(|(q, n)| q + n).collect();
+        let qvel = self.init_qvel.iter().zip(qvel_noise).map(|(v, n)| v + n).collect();
+        (qpos, qvel)
     }
 
     /// Gymnasium's `set_state`: writes `qpos` and `qvel`, then `mj_forward`.
