@@ -5,29 +5,8 @@ use std::fs;
 use std::path::Path;
 use std::process::{Command, Output};
 
-fn d2q(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).output().expect("d2q starts")
-}
-
-/// Asserts a failed run: exit code 1, exactly one line on stderr starting with `error:` and
-/// containing every `needle`, no panic.
-fn assert_one_line_error(out: &Output, needles: &[&str]) {
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
-    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace"), "no panic: {stderr}");
-    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
-    assert_eq!(lines.len(), 1, "one line: {stderr}");
-    assert!(lines[0].starts_with("error: "), "{stderr}");
-    for needle in needles {
-        assert!(lines[0].contains(needle), "`{needle}` in: {stderr}");
-    }
-}
-
-fn write(dir: &Path, name: &str, text: &str) -> String {
-    let path = dir.join(name);
-    fs::write(&path, text).unwrap();
-    path.to_str().unwrap().to_owned()
-}
+mod common;
+use common::{assert_one_line_error, d2q, write};
 
 #[test]
 fn unknown_algorithm_lists_the_known_ones() {
@@ -265,4 +244,11 @@ fn a_native_mujoco_run_logs_the_envs_info_numbers() {
     for key in ["info.x_velocity", "info.reward_survive", "info.reward_ctrl", "corr", "beta"] {
         assert!(last_train.contains(&format!("\"{key}\"")), "{key} in {last_train}");
     }
+}
+
+#[test]
+fn a_sweep_file_given_to_train_says_to_use_sweep() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = write(dir.path(), "s.toml", "algo = \"td3\"\n\n[sweep]\nseeds = \"0..2\"\n");
+    assert_one_line_error(&d2q(&["train", "--config", &config], dir.path()), &["is a sweep file", "d2q sweep"]);
 }

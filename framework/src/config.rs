@@ -311,6 +311,9 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
         });
         anyhow::anyhow!("{file}{}: invalid TOML: {}", at.unwrap_or_default(), err.message().trim())
     })?;
+    if let (Some(file), true) = (file, table.contains_key("sweep")) {
+        anyhow::bail!("{} is a sweep file (it has a [sweep] table): run it with `d2q sweep {}`", file.display(), file.display());
+    }
     for o in overrides {
         set_path(&mut table, &o.key, o.value.clone()).map_err(|e| anyhow::anyhow!("{}: {e}", o.origin))?;
     }

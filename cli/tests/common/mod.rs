@@ -1,0 +1,33 @@
+//! Helpers shared by the CLI's integration tests: run the `d2q` binary, check one-line errors.
+
+#![allow(dead_code)] // each test file uses its own subset
+
+use std::fs;
+use std::path::Path;
+use std::process::{Command, Output};
+
+/// Runs the `d2q` binary with `args` in `cwd`.
+pub fn d2q(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).output().expect("d2q starts")
+}
+
+/// Asserts a failed command: exit code 1, exactly one line on stderr starting with `error:` and
+/// containing every `needle`, no panic.
+pub fn assert_one_line_error(out: &Output, needles: &[&str]) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace"), "no panic: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "one line: {stderr}");
+    assert!(lines[0].starts_with("error: "), "{stderr}");
+    for needle in needles {
+        assert!(lines[0].contains(needle), "`{needle}` in: {stderr}");
+    }
+}
+
+/// Writes `text` to `dir/name`; returns the path as a string.
+pub fn write(dir: &Path, name: &str, text: &str) -> String {
+    let path = dir.join(name);
+    fs::write(&path, text).unwrap();
+    path.to_str().unwrap().to_owned()
+}
