@@ -6,7 +6,9 @@
 use criterion::{criterion_group, criterion_main, Criterion};
 use d2q_envs::pendulum::{Pendulum, PendulumOptions};
 use d2q_envs::GymEnv;
+use d2q_framework::config::{self, Override};
 use d2q_framework::registry;
+use d2q_framework::trainer::{self, TrainOptions};
 use d2q_framework::{ActMode, AgentContext, AlgorithmPlugin, Env, ReplayBuffer, Transition, UniformReplayBuffer};
 
 /// A buffer of `n` random transitions.
@@ -56,6 +58,25 @@ fn updates(c: &mut Criterion) {
     }
 }
 
+/// A short end-to-end training run through the real trainer: TD3 (400-300) on Pendulum-v1 for
+/// 300 steps, 100 of them random, one evaluation episode at the start and at the end.
+fn training_loop(c: &mut Criterion) {
+    d2q_algorithms::link();
+    d2q_envs::link();
+    let overrides: Vec<Override> = ["algo=td3", "env=Pendulum-v1", "steps=300", "start_steps=100", "eval_every=300", "eval_episodes=1"]
+        .iter()
+        .map(|o| o.parse().unwrap())
+        .collect();
+    let resolved = config::load(None, &overrides).unwrap();
+    let dir = std::env::temp_dir().join(format!("d2q-bench-training-loop-{}", std::process::id()));
+    let options = TrainOptions { progress: false, force: true };
+    let mut group = c.benchmark_group("training_loop");
+    group.sample_size(10);
+    group.bench_function("td3/Pendulum-v1/300_steps", |b| b.iter(|| trainer::train(&resolved, &dir, &options).unwrap().steps_per_sec));
+    group.finish();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 fn replay_sample(c: &mut Criterion) {
     let mut buffer = filled_buffer(100_000, 17, 6);
     c.bench_function("replay_sample/uniform_b100_obs17", |b| b.iter(|| buffer.sample(100)));
@@ -80,5 +101,5 @@ fn env_step(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, updates, replay_sample, env_step);
+criterion_group!(benches, updates, training_loop, replay_sample, env_step);
 criterion_main!(benches);
