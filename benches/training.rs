@@ -43,7 +43,7 @@ fn updates(c: &mut Criterion) {
             // (task, obs_dim, act_dim): Pendulum-v1, Hopper-v5, HalfCheetah-v5.
             for (task, obs_dim, act_dim) in [("pendulum", 3, 1), ("hopper", 11, 3), ("halfcheetah", 17, 6)] {
                 tch::manual_seed(0);
-                let mut agent = (plugin.build)(&AgentContext { obs_dim, act_dim, seed: 0 }, &config).unwrap();
+                let mut agent = (plugin.build)(&AgentContext { obs_dim, act_dim, seed: 0, device: tch::Device::Cpu }, &config).unwrap();
                 let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
                 c.bench_function(&format!("update/{algo}/{precision}/{task}"), |b| {
                     b.iter(|| {

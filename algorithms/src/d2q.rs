@@ -378,6 +378,7 @@ impl Agent for D2q {
     }
 
     fn update(&mut self, batch: &Batch) -> Metrics {
+        let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
         let c = self.config.clone();
         let (q1, q2) = (&self.critics.online[0], &self.critics.online[1]);
@@ -395,7 +396,7 @@ impl Agent for D2q {
         });
 
         // Target, Eq. (tgtvalue), from the target networks with smoothed target actions.
-        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise);
+        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
         let y = tch::no_grad(|| {
             let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
             let q1_next = q1_target.forward(&batch.next_obs, &next_action).q;
@@ -620,7 +621,7 @@ mod tests {
     fn tiny(config: D2qConfig) -> D2q {
         tch::manual_seed(0);
         let config = D2qConfig { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, ..config };
-        D2q::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0 }, config).unwrap()
+        D2q::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0, device: tch::Device::Cpu }, config).unwrap()
     }
 
     #[test]
@@ -660,7 +661,7 @@ mod tests {
             policy_delay: 2,
             ..D2qConfig::default()
         };
-        let ctx = AgentContext { obs_dim: 3, act_dim: 2, seed: 5 };
+        let ctx = AgentContext { obs_dim: 3, act_dim: 2, seed: 5, device: tch::Device::Cpu };
         let mut d2q = D2q::new(&ctx, reduced).unwrap();
         let mut td3 = Td3::new(&ctx, Td3Config { hidden: vec![16, 16], ..Td3Config::default() }).unwrap();
         // The same initial weights (through files: tests share torch's global generator, so

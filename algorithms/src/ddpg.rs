@@ -124,6 +124,7 @@ impl Agent for Ddpg {
     }
 
     fn update(&mut self, batch: &Batch) -> Metrics {
+        let batch = &batch.to_device(self.actor.vs.device());
         let c = &self.config;
         let (q, q_target) = (&self.critics.online[0], &self.critics.target[0]);
 
@@ -189,7 +190,7 @@ mod tests {
 
     fn tiny() -> Ddpg {
         let config = DdpgConfig { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, tau: 0.5, ..DdpgConfig::default() };
-        Ddpg::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0 }, config).unwrap()
+        Ddpg::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0, device: tch::Device::Cpu }, config).unwrap()
     }
 
     #[test]

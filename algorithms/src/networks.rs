@@ -76,14 +76,14 @@ pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks
 
     // Online networks first, actor then critics as in the reference, so the initial weights
     // draw from torch's generator in its order; the targets are overwritten with copies.
-    let actor_vs = VarStore::new(Device::Cpu);
+    let actor_vs = VarStore::new(ctx.device);
     let actor = Actor::new(&actor_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
-    let critic_vs = VarStore::new(Device::Cpu);
+    let critic_vs = VarStore::new(ctx.device);
     let online_critics = critics(&critic_vs);
 
-    let mut actor_target_vs = VarStore::new(Device::Cpu);
+    let mut actor_target_vs = VarStore::new(ctx.device);
     let actor_target = Actor::new(&actor_target_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
-    let mut critic_target_vs = VarStore::new(Device::Cpu);
+    let mut critic_target_vs = VarStore::new(ctx.device);
     let target_critics = critics(&critic_target_vs);
     hard_update(&mut actor_target_vs, &actor_vs);
     hard_update(&mut critic_target_vs, &critic_vs);
@@ -105,8 +105,8 @@ impl ActorNetworks {
     /// The action for one observation; with [`ActMode::Explore`], plus Gaussian noise of std
     /// `noise_std` clipped back into `[-1, 1]` (the reference's `(pi(s) + N(0, sigma)).clip`).
     pub fn act(&self, obs: &[f32], mode: ActMode, noise_std: f64, rng: &mut Pcg64) -> Vec<f32> {
-        let obs = Tensor::from_slice(obs).view([1, -1]);
-        let action = tch::no_grad(|| self.online.forward(&obs));
+        let obs = Tensor::from_slice(obs).view([1, -1]).to_device(self.vs.device());
+        let action = tch::no_grad(|| self.online.forward(&obs)).to_device(Device::Cpu);
         let mut action = Vec::<f32>::try_from(action.view([-1])).expect("actor output is float32");
         if mode == ActMode::Explore {
             let noise = gaussian(rng, action.len(), noise_std);
@@ -145,9 +145,10 @@ pub fn gaussian(rng: &mut Pcg64, n: usize, std: f64) -> Vec<f32> {
         .collect()
 }
 
-/// A `[batch, act_dim]` tensor of `N(0, std^2)` draws from `rng` (target policy smoothing).
-pub fn gaussian_tensor(rng: &mut Pcg64, batch: i64, act_dim: usize, std: f64) -> Tensor {
-    Tensor::from_slice(&gaussian(rng, batch as usize * act_dim, std)).view([batch, act_dim as i64])
+/// A `[batch, act_dim]` tensor of `N(0, std^2)` draws from `rng` on `device` (target policy
+/// smoothing).
+pub fn gaussian_tensor(rng: &mut Pcg64, batch: i64, act_dim: usize, std: f64, device: Device) -> Tensor {
+    Tensor::from_slice(&gaussian(rng, batch as usize * act_dim, std)).view([batch, act_dim as i64]).to_device(device)
 }
 
 /// File names under which [`save`] writes actor, critics and their targets.

@@ -164,12 +164,13 @@ impl Agent for Td3 {
     }
 
     fn update(&mut self, batch: &Batch) -> Metrics {
+        let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
         let c = &self.config;
         let (q1, q2) = (&self.critics.online[0], &self.critics.online[1]);
         let (q1_target, q2_target) = (&self.critics.target[0], &self.critics.target[1]);
 
-        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise);
+        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
         let target = tch::no_grad(|| {
             let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
             let q1_next = q1_target.forward(&batch.next_obs, &next_action).q;
@@ -257,7 +258,7 @@ mod tests {
     fn tiny(policy_delay: u64) -> Td3 {
         tch::manual_seed(0);
         let config = Td3Config { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, policy_delay, tau: 0.5, ..Td3Config::default() };
-        Td3::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0 }, config).unwrap()
+        Td3::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0, device: tch::Device::Cpu }, config).unwrap()
     }
 
     #[test]

@@ -252,3 +252,24 @@ fn a_sweep_file_given_to_train_says_to_use_sweep() {
     let config = write(dir.path(), "s.toml", "algo = \"td3\"\n\n[sweep]\nseeds = \"0..2\"\n");
     assert_one_line_error(&d2q(&["train", "--config", &config], dir.path()), &["is a sweep file", "d2q sweep"]);
 }
+
+#[test]
+fn device_cuda_without_a_gpu_falls_back_to_the_cpu_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = [
+        "train", "--steps", "150", "--run-dir", "run", "--quiet", "--set", "device=cuda", "--set", "start_steps=100",
+        "--set", "eval_every=150", "--set", "eval_episodes=1", "--set", "agent.hidden=[16, 16]",
+    ];
+    let out = d2q(&args, dir.path());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if out.status.success() && stderr.contains("warning: device = \"cuda\"") {
+        assert!(stderr.contains("training on the CPU") && stderr.contains("D2Q_TORCH=cuda"), "{stderr}");
+    } else {
+        // A machine whose libtorch sees a GPU trains there without a warning.
+        assert!(out.status.success(), "{stderr}");
+        assert!(!stderr.contains("warning: device"), "{stderr}");
+    }
+    let config = fs::read_to_string(dir.path().join("run/config.toml")).unwrap();
+    assert!(config.contains("device = \"cuda\""), "the resolved config records the choice");
+    assert_one_line_error(&d2q(&["train", "--set", "device=tpu"], dir.path()), &["--set device=tpu", "unknown variant `tpu`"]);
+}

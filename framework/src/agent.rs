@@ -55,6 +55,8 @@ pub struct AgentContext {
     pub act_dim: usize,
     /// Seed of the agent's own random generator (exploration and target noise).
     pub seed: u64,
+    /// Where the networks live and the updates run.
+    pub device: tch::Device,
 }
 
 /// Registration of an algorithm under a name; submit one with `inventory::submit!`.

@@ -52,6 +52,9 @@ pub struct RunConfig {
     /// libtorch intra-op threads. Default 1: with any other load on the machine, 2 threads ran
     /// ten times slower than 1 here.
     pub threads: usize,
+    /// Where networks and updates run: `"cpu"` (default) or `"cuda"` (the first GPU libtorch sees;
+    /// without one, the run says so and falls back to the CPU).
+    pub device: DeviceChoice,
     /// Options passed to the env's constructor (for example `g = 9.81` for Pendulum-v1).
     pub env_options: toml::Table,
     /// The algorithm's hyperparameters, parsed by the algorithm plugin.
@@ -70,6 +73,7 @@ impl Default for RunConfig {
             eval_episodes: 10,
             log_every: 1000,
             threads: 1,
+            device: DeviceChoice::Cpu,
             env_options: toml::Table::new(),
             agent: toml::Table::new(),
         }
@@ -91,6 +95,32 @@ impl RunConfig {
     /// The config as TOML text, `[agent]` last.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("a RunConfig always serialises")
+    }
+}
+
+/// The `device` setting.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// The CPU.
+    #[default]
+    Cpu,
+    /// The first CUDA GPU.
+    Cuda,
+}
+
+impl DeviceChoice {
+    /// The libtorch device to use, and a warning when a GPU was asked for but none is available
+    /// (a CPU-only libtorch, as `setup/setup.sh` installs by default, or no GPU).
+    pub fn resolve(self) -> (tch::Device, Option<String>) {
+        match self {
+            DeviceChoice::Cpu => (tch::Device::Cpu, None),
+            DeviceChoice::Cuda if tch::Cuda::is_available() => (tch::Device::Cuda(0), None),
+            DeviceChoice::Cuda => (
+                tch::Device::Cpu,
+                Some("device = \"cuda\", but libtorch sees no CUDA GPU (the default set-up installs CPU-only libtorch; D2Q_TORCH=cuda ./setup/setup.sh installs the CUDA one): training on the CPU".into()),
+            ),
+        }
     }
 }
 

@@ -37,6 +37,19 @@ pub struct Batch {
     pub terminated: Tensor,
 }
 
+impl Batch {
+    /// The batch on `device` (shallow copies when it is there already).
+    pub fn to_device(&self, device: tch::Device) -> Batch {
+        Batch {
+            obs: self.obs.to_device(device),
+            action: self.action.to_device(device),
+            reward: self.reward.to_device(device),
+            next_obs: self.next_obs.to_device(device),
+            terminated: self.terminated.to_device(device),
+        }
+    }
+}
+
 /// A replay buffer.
 pub trait ReplayBuffer {
     /// Stores a transition, evicting according to the buffer's policy when full.

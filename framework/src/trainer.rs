@@ -136,8 +136,12 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     let act_space = env.action_space().clone();
     anyhow::ensure!(act_space.is_bounded(), "{}: the action space must be bounded to train a deterministic policy", run.env);
 
+    let (device, warning) = run.device.resolve();
+    if let Some(warning) = warning {
+        eprintln!("warning: {warning}");
+    }
     tch::manual_seed(run.seed as i64);
-    let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed };
+    let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
     let mut agent = (config.algorithm.build)(&ctx, &run.agent).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
     let replay = agent.replay_settings();
     let buffer_plugin = registry::find::<ReplayBufferPlugin>(&replay.buffer)?;
