@@ -66,14 +66,17 @@ struct MetricsWindow {
 }
 
 impl MetricsWindow {
-    fn add<'a>(&mut self, values: impl IntoIterator<Item = (&'a str, f64)>) {
+    /// Adds each `(name, value)` under `prefix + name`; a name's string is allocated only the
+    /// first time it is seen, so the per-step path does not allocate.
+    fn add<'a>(&mut self, prefix: &str, values: impl IntoIterator<Item = (&'a str, f64)>) {
         for (name, value) in values {
-            match self.sums.iter_mut().find(|(n, _, _)| n == name) {
+            let matches = |n: &str| n.strip_prefix(prefix) == Some(name);
+            match self.sums.iter_mut().find(|(n, _, _)| matches(n)) {
                 Some((_, sum, count)) => {
                     *sum += value;
                     *count += 1;
                 }
-                None => self.sums.push((name.to_owned(), value, 1)),
+                None => self.sums.push((format!("{prefix}{name}"), value, 1)),
             }
         }
     }
@@ -173,14 +176,11 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
         buffer.push(Transition { obs: &obs, action: &unit_action, reward: step.reward as f32, next_obs: &next_obs, terminated: step.terminated });
         episode_return += step.reward;
         obs = next_obs;
-        if !step.info.is_empty() {
-            let named: Vec<(String, f64)> = step.info.iter().map(|(k, v)| (format!("info.{k}"), *v)).collect();
-            window.add(named.iter().map(|(k, v)| (k.as_str(), *v)));
-        }
+        window.add("info.", step.info.iter().map(|(k, v)| (k.as_str(), *v)));
 
         if t >= run.start_steps {
             let batch = buffer.sample(replay.batch_size);
-            window.add(agent.update(&batch));
+            window.add("", agent.update(&batch));
         }
         if step.terminated || step.truncated {
             returns_window.push(episode_return);
