@@ -69,7 +69,7 @@ fn training_loop(c: &mut Criterion) {
         .collect();
     let resolved = config::load(None, &overrides).unwrap();
     let dir = std::env::temp_dir().join(format!("d2q-bench-training-loop-{}", std::process::id()));
-    let options = TrainOptions { progress: false, force: true };
+    let options = TrainOptions { progress: false, force: true, ..TrainOptions::default() };
     let mut group = c.benchmark_group("training_loop");
     group.sample_size(10);
     group.bench_function("td3/Pendulum-v1/300_steps", |b| b.iter(|| trainer::train(&resolved, &dir, &options).unwrap().steps_per_sec));

@@ -27,6 +27,7 @@
 
 use std::path::Path;
 
+use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::critic::CriticOutput;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
@@ -466,6 +467,20 @@ impl Agent for D2q {
 
     fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
         networks::load(dir, &mut self.actor, &mut self.critics)
+    }
+
+    fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
+        networks::checkpoint(state, &self.actor, &self.critics, &self.rng)?;
+        state.put_json("agent/updates", &self.updates);
+        state.put_json("agent/running_q2", &self.running_q2);
+        Ok(())
+    }
+
+    fn restore(&mut self, state: &State) -> anyhow::Result<()> {
+        networks::restore(state, &mut self.actor, &mut self.critics, &mut self.rng)?;
+        self.updates = state.json("agent/updates")?;
+        self.running_q2 = state.json("agent/running_q2")?;
+        Ok(())
     }
 }
 

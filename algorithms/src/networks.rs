@@ -7,6 +7,7 @@
 use std::path::Path;
 
 use anyhow::Context;
+use d2q_framework::checkpoint::State;
 use d2q_framework::critic::{CriticPlugin, CriticSpec};
 use d2q_framework::layers::Precision;
 use d2q_framework::optimizer::Adam;
@@ -168,5 +169,32 @@ pub fn load(dir: &Path, actor: &mut ActorNetworks, critics: &mut CriticNetworks)
     for (name, vs) in NETWORK_FILES.iter().zip(stores) {
         vs.load(dir.join(name)).with_context(|| format!("reading {}", dir.join(name).display()))?;
     }
+    Ok(())
+}
+
+/// Checkpoint sections of actor, critics and their targets, in [`NETWORK_FILES`]' order.
+const STATE_SECTIONS: [&str; 4] = ["agent/actor", "agent/critic", "agent/actor_target", "agent/critic_target"];
+
+/// Stores every network, both optimizers' moments and step counts, and the noise generator
+/// `rng`: what all three algorithms share of [`d2q_framework::Agent::checkpoint`].
+pub fn checkpoint(state: &mut State, actor: &ActorNetworks, critics: &CriticNetworks, rng: &Pcg64) -> anyhow::Result<()> {
+    for (name, vs) in STATE_SECTIONS.iter().zip([&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs]) {
+        state.put_var_store(*name, vs)?;
+    }
+    actor.opt.save_state(state, "agent/actor_adam")?;
+    critics.opt.save_state(state, "agent/critic_adam")?;
+    state.put_json("agent/noise_rng", rng);
+    Ok(())
+}
+
+/// Restores what [`checkpoint`] stored.
+pub fn restore(state: &State, actor: &mut ActorNetworks, critics: &mut CriticNetworks, rng: &mut Pcg64) -> anyhow::Result<()> {
+    let stores = [&mut actor.vs, &mut critics.vs, &mut actor.target_vs, &mut critics.target_vs];
+    for (name, vs) in STATE_SECTIONS.iter().zip(stores) {
+        state.load_var_store(name, vs)?;
+    }
+    actor.opt.load_state(state, "agent/actor_adam")?;
+    critics.opt.load_state(state, "agent/critic_adam")?;
+    *rng = state.json("agent/noise_rng")?;
     Ok(())
 }

@@ -19,6 +19,7 @@
 
 use std::path::Path;
 
+use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
@@ -210,6 +211,18 @@ impl Agent for Td3 {
 
     fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
         networks::load(dir, &mut self.actor, &mut self.critics)
+    }
+
+    fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
+        networks::checkpoint(state, &self.actor, &self.critics, &self.rng)?;
+        state.put_json("agent/updates", &self.updates);
+        Ok(())
+    }
+
+    fn restore(&mut self, state: &State) -> anyhow::Result<()> {
+        networks::restore(state, &mut self.actor, &mut self.critics, &mut self.rng)?;
+        self.updates = state.json("agent/updates")?;
+        Ok(())
     }
 }
 

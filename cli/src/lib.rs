@@ -17,12 +17,14 @@ pub mod sweep_file;
 pub mod sweep_plan;
 
 use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
 use d2q_framework::config::{self, Override};
 use d2q_framework::registry;
 use d2q_framework::run_dir::RunDir;
-use d2q_framework::trainer::{self, TrainOptions};
+use d2q_framework::trainer::{self, Interrupted, TrainOptions};
 
 /// d2q: deep RL for continuous control (D2Q, TD3, DDPG) on libtorch.
 #[derive(Debug, Parser)]
@@ -75,6 +77,11 @@ pub struct TrainArgs {
     /// Overwrite the files of an existing run in --run-dir.
     #[arg(long)]
     pub force: bool,
+    /// Continue the run in RUN_DIR from its newest good checkpoint, with its config.toml (or
+    /// --config); --steps and --set may change only what a resumed run may change (steps,
+    /// logging, evaluation, checkpoints, threads, device).
+    #[arg(long, value_name = "RUN_DIR", conflicts_with_all = ["run_dir", "force"])]
+    pub resume: Option<PathBuf>,
     /// No progress bar.
     #[arg(long, short)]
     pub quiet: bool,
@@ -112,24 +119,56 @@ impl TrainArgs {
 
 /// Runs `d2q train`; prints the run directory and the final evaluation.
 pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
-    let resolved = config::load(args.config.as_deref(), &args.overrides())?;
-    let run_dir = args.run_dir.clone().unwrap_or_else(|| config::default_run_dir(&resolved.run));
+    let (config_file, run_dir) = match &args.resume {
+        Some(dir) => {
+            let saved = dir.join("config.toml");
+            anyhow::ensure!(saved.is_file(), "--resume {}: no run there (no config.toml); give the directory of an earlier `d2q train`", dir.display());
+            (Some(args.config.clone().unwrap_or(saved)), Some(dir.clone()))
+        }
+        None => (args.config.clone(), args.run_dir.clone()),
+    };
+    let resolved = config::load(config_file.as_deref(), &args.overrides())?;
+    let run_dir = run_dir.unwrap_or_else(|| config::default_run_dir(&resolved.run));
     let run = &resolved.run;
-    RunDir::ensure_free(&run_dir, args.force)?;
-    eprintln!("training {} on {} for {} steps (seed {}) into {}", run.algo, run.env, run.steps, run.seed, run_dir.display());
-    let summary = trainer::train(&resolved, &run_dir, &TrainOptions { progress: !args.quiet, force: args.force })?;
+    if args.resume.is_none() {
+        RunDir::ensure_free(&run_dir, args.force)?;
+        eprintln!("training {} on {} for {} steps (seed {}) into {}", run.algo, run.env, run.steps, run.seed, run_dir.display());
+    }
+    let options = TrainOptions {
+        progress: !args.quiet,
+        force: args.force,
+        resume: args.resume.is_some(),
+        interrupt: Some(interrupt_flag()?),
+        stop_after: None,
+    };
+    let summary = trainer::train(&resolved, &run_dir, &options)?;
     let last = summary.final_eval();
+    let speed = if summary.steps_trained > 0 { format!(" ({:.0} steps/s)", summary.steps_per_sec) } else { String::new() };
     println!(
-        "final evaluation at step {}: return {:.1} ± {:.1} over {} episodes ({:.0} steps/s); run directory {}",
+        "final evaluation at step {}: return {:.1} ± {:.1} over {} episodes{speed}; run directory {}",
         last.step,
         last.return_mean,
         last.return_std,
         run.eval_episodes,
-        summary.steps_per_sec,
         run_dir.display()
     );
     Ok(())
 }
+
+/// A flag that Ctrl-C (SIGINT) and SIGTERM set, so the trainer stops after its current step
+/// with a checkpoint. A second signal while the first is handled ends the process at once.
+pub(crate) fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        // Registered first, so it sees the flag as the previous signal left it.
+        signal_hook::flag::register_conditional_shutdown(signal, EXIT_INTERRUPTED, Arc::clone(&flag))?;
+        signal_hook::flag::register(signal, Arc::clone(&flag))?;
+    }
+    Ok(flag)
+}
+
+/// Exit status of an interrupted run (128 + SIGINT, as shells report a Ctrl-C).
+pub const EXIT_INTERRUPTED: i32 = 130;
 
 /// Parses `args` and runs the command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -154,10 +193,16 @@ pub fn main_with_plugins() -> std::process::ExitCode {
     };
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("error: {}", one_line(&format!("{err:#}")));
-            std::process::ExitCode::FAILURE
-        }
+        Err(err) => match err.downcast_ref::<Interrupted>() {
+            Some(interrupted) => {
+                eprintln!("{interrupted}");
+                std::process::ExitCode::from(EXIT_INTERRUPTED as u8)
+            }
+            None => {
+                eprintln!("error: {}", one_line(&format!("{err:#}")));
+                std::process::ExitCode::FAILURE
+            }
+        },
     }
 }
 

@@ -11,8 +11,10 @@ use std::fs::{self, File};
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use d2q_framework::checkpoint::Checkpoints;
 use d2q_framework::config::{Override, RunConfig};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -89,7 +91,10 @@ fn default_sweep_dir(config: &Path) -> PathBuf {
 enum Found {
     /// No run files: train it.
     Nothing,
-    /// An unfinished run of the same config: train it again from scratch (with `--force`).
+    /// An unfinished run of the same config with a checkpoint before its end: resume it.
+    Resumable,
+    /// An unfinished run of the same config without a usable checkpoint: train it again from
+    /// scratch (with `--force`).
     Unfinished,
     /// A finished run of the same config: skip it.
     Finished,
@@ -138,8 +143,12 @@ fn survey(dir: &Path, runs: &[PlannedRun]) -> anyhow::Result<Vec<Found>> {
                     Err(differ(&planned.name, "is finished", planned, &record.config))
                 }
                 Ok(record) if record.is_finished() => Ok(Found::Finished),
-                // Half-written files of an interrupted run: it is trained again.
-                _ => Ok(Found::Unfinished),
+                // An interrupted run continues from its newest checkpoint; half-written files
+                // without one are trained again.
+                _ => {
+                    let newest = Checkpoints::new(&run_dir, 1).list()?.last().map(|(step, _)| *step);
+                    Ok(if newest.is_some_and(|step| step < planned.config.steps) { Found::Resumable } else { Found::Unfinished })
+                }
             }
         })
         .collect()
@@ -158,6 +167,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
         for (run, found) in runs.iter().zip(&found) {
             let what = match found {
                 Found::Nothing => "train",
+                Found::Resumable => "resume (unfinished, has a checkpoint)",
                 Found::Unfinished => "train again (unfinished)",
                 Found::Finished => "skip (finished)",
             };
@@ -190,7 +200,14 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     }
     fs::create_dir_all(dir.join("logs")).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.join("logs").display()))?;
 
-    let trained = train_all(&dir, &runs, &found, &to_train, &mut manifest, jobs, args.quiet)?;
+    // Ctrl-C or SIGTERM: start no more runs, let the running ones checkpoint (the terminal's
+    // Ctrl-C reaches them too) and wait for them.
+    let interrupt = crate::interrupt_flag()?;
+    let trained = train_all(&dir, &runs, &found, &to_train, &mut manifest, &Pool { jobs, quiet: args.quiet, interrupt: &interrupt })?;
+    if interrupt.load(Ordering::SeqCst) {
+        let left = manifest.runs.iter().filter(|r| r.status == RunStatus::Pending).count();
+        anyhow::bail!("sweep {} interrupted: {trained} runs trained now, {left} left; run the same command again to resume them", dir.display());
+    }
     let failed: Vec<&ManifestRun> = manifest.runs.iter().filter(|r| r.status == RunStatus::Failed).collect();
     println!(
         "sweep {}: {} runs: {} trained now, {} already finished, {} failed; tables: d2q report {}; plots: d2q plot {}",
@@ -221,30 +238,39 @@ struct Job {
     child: Child,
     bar: ProgressBar,
     started: Instant,
+    /// Whether the sweep's interruption was passed on to this run.
+    stopped: bool,
 }
 
-/// Trains the runs `to_train` with at most `jobs` processes at once; returns how many finished.
-fn train_all(
-    dir: &Path,
-    runs: &[PlannedRun],
-    found: &[Found],
-    to_train: &[usize],
-    manifest: &mut Manifest,
+/// How the runs of a sweep are trained.
+struct Pool<'a> {
+    /// Processes at once.
     jobs: usize,
+    /// No live view.
     quiet: bool,
-) -> anyhow::Result<usize> {
+    /// Set by Ctrl-C or SIGTERM: start no more runs.
+    interrupt: &'a AtomicBool,
+}
+
+/// Trains the runs `to_train` with at most `pool.jobs` processes at once; returns how many
+/// finished.
+fn train_all(dir: &Path, runs: &[PlannedRun], found: &[Found], to_train: &[usize], manifest: &mut Manifest, pool: &Pool<'_>) -> anyhow::Result<usize> {
+    let Pool { jobs, quiet, interrupt } = *pool;
     let exe = std::env::current_exe().map_err(|e| anyhow::anyhow!("cannot find the d2q executable to start the runs: {e}"))?;
     let view = LiveView::new(quiet, to_train.iter().map(|&i| runs[i].config.steps).sum(), to_train.len());
     let mut queue: VecDeque<usize> = to_train.iter().copied().collect();
     let (mut running, mut steps_done, mut trained): (Vec<Job>, u64, usize) = (Vec::new(), 0, 0);
     loop {
         while running.len() < jobs {
+            if interrupt.load(Ordering::SeqCst) {
+                break;
+            }
             let Some(index) = queue.pop_front() else { break };
             let run = &runs[index];
-            match spawn(&exe, dir, &manifest.runs[index], found[index] == Found::Unfinished) {
+            match spawn(&exe, dir, &manifest.runs[index], found[index]) {
                 Ok(child) => {
                     manifest.runs[index].status = RunStatus::Running;
-                    running.push(Job { index, child, bar: view.add_run(&run.name, run.config.steps), started: Instant::now() });
+                    running.push(Job { index, child, bar: view.add_run(&run.name, run.config.steps), started: Instant::now(), stopped: false });
                 }
                 Err(err) => {
                     manifest.runs[index].status = RunStatus::Failed;
@@ -257,6 +283,12 @@ fn train_all(
             break;
         }
         std::thread::sleep(Duration::from_millis(250));
+        if interrupt.load(Ordering::SeqCst) {
+            for job in running.iter_mut().filter(|job| !job.stopped) {
+                stop(&job.child);
+                job.stopped = true;
+            }
+        }
         let mut still_running = Vec::with_capacity(running.len());
         for mut job in running {
             let entry = &mut manifest.runs[job.index];
@@ -274,6 +306,10 @@ fn train_all(
             let record = RunRecord::read(&run_dir).ok().filter(RunRecord::is_finished);
             let elapsed = job.started.elapsed().as_secs_f64();
             let line = match (&record, status.success()) {
+                _ if status.code() == Some(crate::EXIT_INTERRUPTED) => {
+                    entry.status = RunStatus::Pending;
+                    format!("stopped {} with a checkpoint; it resumes when the sweep runs again", entry.name)
+                }
                 (Some(record), true) => {
                     entry.status = RunStatus::Finished;
                     trained += 1;
@@ -299,18 +335,33 @@ fn train_all(
     Ok(trained)
 }
 
-/// Starts `d2q train` on one run's config, its output going to `logs/<run>.log`.
-fn spawn(exe: &Path, dir: &Path, run: &ManifestRun, force: bool) -> anyhow::Result<Child> {
+/// Starts `d2q train` on one run's config, its output going to `logs/<run>.log` (appended to
+/// when the run resumes).
+fn spawn(exe: &Path, dir: &Path, run: &ManifestRun, found: Found) -> anyhow::Result<Child> {
     let log_path = dir.join("logs").join(format!("{}.log", run.name));
-    let log = File::create(&log_path).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", log_path.display()))?;
+    let log = File::options().create(true).write(true).append(found == Found::Resumable).truncate(found != Found::Resumable).open(&log_path);
+    let log = log.map_err(|e| anyhow::anyhow!("cannot create {}: {e}", log_path.display()))?;
     let mut command = Command::new(exe);
-    command.arg("train").arg("--config").arg(dir.join(&run.config)).arg("--run-dir").arg(dir.join(&run.run_dir)).arg("--quiet");
-    // An unfinished run starts over: there is no checkpoint to resume from yet.
-    if force {
-        command.arg("--force");
-    }
+    command.arg("train").arg("--config").arg(dir.join(&run.config)).arg("--quiet");
+    match found {
+        Found::Resumable => command.arg("--resume").arg(dir.join(&run.run_dir)),
+        // Half-written files without a checkpoint: start over.
+        Found::Unfinished => command.arg("--run-dir").arg(dir.join(&run.run_dir)).arg("--force"),
+        Found::Nothing | Found::Finished => command.arg("--run-dir").arg(dir.join(&run.run_dir)),
+    };
+    // In a process group of its own, so a Ctrl-C in the terminal reaches only the sweep, which
+    // passes it on once (a second signal would end the run without a checkpoint).
+    std::os::unix::process::CommandExt::process_group(&mut command, 0);
     command.stdin(Stdio::null()).stdout(log.try_clone()?).stderr(log);
     command.spawn().map_err(|e| anyhow::anyhow!("cannot start {}: {e}", exe.display()))
+}
+
+/// Sends SIGTERM to a run, which then checkpoints after its current step and exits.
+fn stop(child: &Child) {
+    use nix::sys::signal::{kill, Signal};
+    use nix::unistd::Pid;
+    // It may have exited meanwhile; its exit status is read in the next round either way.
+    let _ = kill(Pid::from_raw(child.id() as i32), Signal::SIGTERM);
 }
 
 /// The last `error: ...` line a run printed, without the prefix.

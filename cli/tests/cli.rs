@@ -117,11 +117,14 @@ fn a_small_run_writes_a_complete_run_directory_and_refuses_to_overwrite_it() {
     let metrics = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let train_rows: Vec<&str> = metrics.lines().filter(|l| l.contains("\"kind\":\"train\"")).collect();
     assert_eq!(train_rows.len(), 3);
-    assert!(train_rows[2].contains("\"critic_loss\"") && train_rows[2].contains("\"steps_per_sec\""), "{}", train_rows[2]);
+    assert!(train_rows[2].contains("\"critic_loss\""), "{}", train_rows[2]);
+    assert!(!metrics.contains("steps_per_sec"), "no wall-clock numbers in metrics.jsonl: it must be reproducible");
     assert!(!train_rows[0].contains("critic_loss"), "no updates during start_steps");
     for file in ["actor", "critic", "actor_target", "critic_target"] {
         assert!(run.join(format!("{file}.safetensors")).metadata().unwrap().len() > 0);
     }
+    let checkpoints: Vec<String> = fs::read_dir(run.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    assert_eq!(checkpoints, ["step-000000000300.ckpt"], "a finished run keeps its final checkpoint only");
 
     let before = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let out = d2q(&args, dir.path());
@@ -240,7 +243,7 @@ fn a_native_mujoco_run_logs_the_envs_info_numbers() {
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let metrics = fs::read_to_string(dir.path().join("run/metrics.jsonl")).unwrap();
-    let last_train = metrics.lines().filter(|l| l.contains("\"kind\":\"train\"")).last().unwrap();
+    let last_train = metrics.lines().rfind(|l| l.contains("\"kind\":\"train\"")).unwrap();
     for key in ["info.x_velocity", "info.reward_survive", "info.reward_ctrl", "corr", "beta"] {
         assert!(last_train.contains(&format!("\"{key}\"")), "{key} in {last_train}");
     }

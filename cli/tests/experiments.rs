@@ -5,6 +5,8 @@
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::Output;
+use d2q_framework::config;
+use d2q_framework::trainer::{self, TrainOptions};
 
 mod common;
 use common::{assert_one_line_error, d2q};
@@ -151,9 +153,16 @@ const TINY: &str = "algo = \"d2q\"\nenv = \"Pendulum-v1\"\nsteps = 300\nstart_st
 fn snapshot(sweep: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut files = Vec::new();
     for run in fs::read_dir(sweep.join("runs")).unwrap() {
-        for file in fs::read_dir(run.unwrap().path()).unwrap() {
-            let path = file.unwrap().path();
-            files.push((path.clone(), fs::read(&path).unwrap()));
+        let mut folders = vec![run.unwrap().path()];
+        while let Some(folder) = folders.pop() {
+            for file in fs::read_dir(folder).unwrap() {
+                let path = file.unwrap().path();
+                if path.is_dir() {
+                    folders.push(path);
+                } else {
+                    files.push((path.clone(), fs::read(&path).unwrap()));
+                }
+            }
         }
     }
     files.sort();
@@ -199,6 +208,22 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
     let printed = stdout(&d2q(&args, dir.path()));
     assert!(printed.contains("4 runs: 1 trained now, 3 already finished, 0 failed"), "{printed}");
     assert_eq!(fs::read_to_string(&eval).unwrap(), text, "the same seed trains to the same curve");
+
+    // A run stopped part-way with a checkpoint resumes from it, to the same curve.
+    let run_dir = sweep.join("runs/lambda0_seed0");
+    let finished = fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    d2q_cli::link_plugins();
+    let config = config::load(Some(&sweep.join("configs/lambda0_seed0.toml")), &[]).unwrap();
+    let options = TrainOptions { force: true, stop_after: Some(150), ..TrainOptions::default() };
+    let err = trainer::train(&config, &run_dir, &options).unwrap_err();
+    assert!(err.to_string().starts_with("interrupted after step 150"), "{err}");
+    let printed = stdout(&d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--out", "sw", "--dry-run"], dir.path()));
+    assert!(printed.contains("lambda0_seed0  resume (unfinished, has a checkpoint)"), "{printed}");
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("4 runs: 1 trained now, 3 already finished, 0 failed"), "{printed}");
+    assert_eq!(fs::read_to_string(run_dir.join("eval.csv")).unwrap(), finished, "resumed to the same curve");
+    let log = fs::read_to_string(sweep.join("logs/lambda0_seed0.log")).unwrap();
+    assert!(log.contains("resuming ") && log.contains("at step 150 of 300"), "{log}");
 
     // The sweep reads back as a table with one row per lambda, and plots with an ablation.
     let table = stdout(&d2q(&["report", "sw", "--csv"], dir.path()));
@@ -333,4 +358,44 @@ fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report(
     // Skipping the unfinished run gives a table of the rest.
     let out = d2q(&["report", a.to_str().unwrap(), unfinished.to_str().unwrap(), "--unfinished", "skip"], root);
     assert!(stdout(&out).contains("1 unfinished run was left out"));
+}
+
+#[test]
+fn an_interrupted_sweep_stops_its_runs_with_checkpoints_and_resumes_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let long = TINY.replace("steps = 300", "steps = 4000").replace("eval_every = 100", "eval_every = 1000") + "\n";
+    let long = long.replace("log_every = 100\n", "log_every = 100\ncheckpoint_every = 500\n");
+    fs::write(dir.path().join("long.toml"), long).unwrap();
+    let args = ["sweep", "long.toml", "--seeds", "0..2", "--jobs", "1", "--out", "sw", "--quiet"];
+    let mut sweep = std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
+        .args(args)
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let first = dir.path().join("sw/runs/seed0");
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while !first.join("checkpoints/step-000000000500.ckpt").exists() {
+        assert!(sweep.try_wait().unwrap().is_none() && std::time::Instant::now() < deadline, "no checkpoint at 500");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    // What a Ctrl-C in the terminal does: SIGINT to the sweep (its runs have their own group).
+    assert!(std::process::Command::new("kill").arg("-INT").arg(sweep.id().to_string()).status().unwrap().success());
+    let out = sweep.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("stopped seed0 with a checkpoint; it resumes when the sweep runs again"), "{stderr}");
+    let last = stderr.lines().last().unwrap_or_default();
+    assert_eq!(last, "error: sweep sw interrupted: 0 runs trained now, 2 left; run the same command again to resume them");
+    let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
+    assert!(log.contains("interrupted after step ") && log.contains("continue with: d2q train --resume"), "{log}");
+    assert!(!dir.path().join("sw/runs/seed1").exists(), "no new run started after the interruption");
+
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("2 runs: 2 trained now, 0 already finished, 0 failed"), "{printed}");
+    let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
+    assert!(log.contains("resuming "), "the first run resumed: {log}");
+    let eval = fs::read_to_string(first.join("eval.csv")).unwrap();
+    assert_eq!(eval.lines().count(), 6, "header and steps 0, 1000, ..., 4000 once each: {eval}");
 }

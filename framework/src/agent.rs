@@ -2,6 +2,7 @@
 
 use std::path::Path;
 
+use crate::checkpoint::State;
 use crate::config::ConfigError;
 use crate::replay_buffer::Batch;
 
@@ -32,7 +33,7 @@ pub struct ReplaySettings {
 ///
 /// Actions are in `[-1, 1]^act_dim`; the trainer maps them onto the env's action box. Every
 /// algorithm offers the same surface: build (through its [`AlgorithmPlugin`]), act, update,
-/// save, load.
+/// save, load, and checkpoint/restore for exact resumption.
 pub trait Agent {
     /// The action for one observation, in `[-1, 1]^act_dim`.
     fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32>;
@@ -44,6 +45,15 @@ pub trait Agent {
     fn save(&self, dir: &Path) -> anyhow::Result<()>;
     /// Reads the networks written by [`Agent::save`] from `dir`.
     fn load(&mut self, dir: &Path) -> anyhow::Result<()>;
+    /// Stores everything the agent needs to continue exactly as if it had never stopped:
+    /// networks, targets, optimizer moments and step counts, random generators, counters.
+    /// Section names start with `agent/`.
+    fn checkpoint(&self, state: &mut State) -> anyhow::Result<()>;
+    /// Restores what [`Agent::checkpoint`] stored, into an agent built from the same config.
+    ///
+    /// # Errors
+    /// If a section is missing or does not fit this agent's networks.
+    fn restore(&mut self, state: &State) -> anyhow::Result<()>;
 }
 
 /// What an algorithm needs to know about the task to build its networks.

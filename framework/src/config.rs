@@ -49,6 +49,16 @@ pub struct RunConfig {
     pub eval_episodes: u64,
     /// Write averaged update metrics to `metrics.jsonl` every this many steps. Default 1000.
     pub log_every: u64,
+    /// Write a checkpoint every this many steps (also at the end, and on Ctrl-C or SIGTERM);
+    /// 0 writes one only then. Default 50,000: at most about five minutes of a CPU run lost.
+    pub checkpoint_every: u64,
+    /// Checkpoints kept while a run trains (the newest); a finished run keeps only its last.
+    /// Default 2, so a checkpoint damaged while being written still leaves one to resume from.
+    pub keep_checkpoints: usize,
+    /// Whether checkpoints hold the replay buffer. Default true: only then is a resumed run
+    /// identical to an uninterrupted one. Without it, a resumed run refills the buffer with its
+    /// current policy before it updates again (a 1M-transition Hopper buffer is about 110 MB).
+    pub checkpoint_buffer: bool,
     /// libtorch intra-op threads. Default 1: with any other load on the machine, 2 threads ran
     /// ten times slower than 1 here.
     pub threads: usize,
@@ -72,6 +82,9 @@ impl Default for RunConfig {
             eval_every: 5000,
             eval_episodes: 10,
             log_every: 1000,
+            checkpoint_every: 50_000,
+            keep_checkpoints: 2,
+            checkpoint_buffer: true,
             threads: 1,
             device: DeviceChoice::Cpu,
             env_options: toml::Table::new(),
@@ -89,12 +102,68 @@ impl RunConfig {
         positive("eval_episodes", self.eval_episodes)?;
         positive("log_every", self.log_every)?;
         positive("threads", self.threads as u64)?;
+        positive("keep_checkpoints", self.keep_checkpoints as u64)?;
         Ok(())
+    }
+
+    /// Keys a resumed run may change: how long it trains and how it logs, evaluates,
+    /// checkpoints and computes. Every other key shapes what is trained.
+    pub const RESUMABLE_KEYS: [&'static str; 9] =
+        ["steps", "log_every", "eval_every", "eval_episodes", "checkpoint_every", "keep_checkpoints", "checkpoint_buffer", "threads", "device"];
+
+    /// Checks that this config may continue a run started with `saved`: it differs at most in
+    /// [`RunConfig::RESUMABLE_KEYS`]. The error names the first key that differs, with both values.
+    pub fn check_resumable_from(&self, saved: &RunConfig) -> Result<(), ConfigError> {
+        let strip = |run: &RunConfig| {
+            let mut table = to_table(run);
+            Self::RESUMABLE_KEYS.iter().for_each(|key| {
+                table.remove(*key);
+            });
+            table
+        };
+        let (mut mine, mut theirs) = (strip(self), strip(saved));
+        // Name the algorithm or env first: a different one also changes `[agent]`.
+        let first = ["algo", "env"]
+            .iter()
+            .find_map(|key| first_difference(&mine.remove(*key)?, &theirs.remove(*key)?, key))
+            .or_else(|| first_difference(&toml::Value::Table(mine), &toml::Value::Table(theirs), ""));
+        match first {
+            None => Ok(()),
+            Some((path, here, there)) => Err(ConfigError::new(
+                path,
+                format!(
+                    "is {here} here but {there} in the run being resumed; a resumed run may change only {} (start a new run in another --run-dir to change it)",
+                    Self::RESUMABLE_KEYS.join(", ")
+                ),
+            )),
+        }
     }
 
     /// The config as TOML text, `[agent]` last.
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("a RunConfig always serialises")
+    }
+}
+
+/// The first dotted path at which `a` and `b` differ, with both values as TOML (`(absent)` for
+/// a missing key).
+fn first_difference(a: &toml::Value, b: &toml::Value, path: &str) -> Option<(String, String, String)> {
+    let join = |key: &str| if path.is_empty() { key.to_owned() } else { format!("{path}.{key}") };
+    match (a, b) {
+        (toml::Value::Table(a), toml::Value::Table(b)) => {
+            let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            keys.into_iter().find_map(|key| match (a.get(key), b.get(key)) {
+                (Some(x), Some(y)) => first_difference(x, y, &join(key)),
+                (x, y) => {
+                    let show = |v: Option<&toml::Value>| v.map_or("(absent)".to_owned(), ToString::to_string);
+                    Some((join(key), show(x), show(y)))
+                }
+            })
+        }
+        _ if a == b => None,
+        _ => Some((path.to_owned(), a.to_string(), b.to_string())),
     }
 }
 
@@ -445,6 +514,22 @@ mod tests {
         let run = RunConfig { eval_every: 0, ..RunConfig::default() };
         assert_eq!(run.validate().unwrap_err().path, "eval_every");
         assert!(RunConfig::default().validate().is_ok());
+    }
+
+    #[test]
+    fn resuming_may_change_only_the_resumable_keys() {
+        let saved = RunConfig { agent: table("hidden = [400, 300]\nlr = 0.001"), ..RunConfig::default() };
+        let longer = RunConfig { steps: 2_000_000, threads: 2, checkpoint_every: 10, ..saved.clone() };
+        assert!(longer.check_resumable_from(&saved).is_ok());
+        let wider = RunConfig { agent: table("hidden = [256, 256]\nlr = 0.001"), ..saved.clone() };
+        let err = wider.check_resumable_from(&saved).unwrap_err();
+        assert_eq!(err.path, "agent.hidden");
+        assert!(err.message.starts_with("is [256, 256] here but [400, 300] in the run being resumed"), "{}", err.message);
+        let other = RunConfig { algo: "d2q".into(), ..saved.clone() };
+        assert_eq!(other.check_resumable_from(&saved).unwrap_err().path, "algo");
+        let extra = RunConfig { env_options: table("g = 9.0"), ..saved.clone() };
+        let err = extra.check_resumable_from(&saved).unwrap_err();
+        assert_eq!((err.path.as_str(), err.message.starts_with("is 9.0 here but (absent)")), ("env_options.g", true), "{}", err.message);
     }
 
     #[test]

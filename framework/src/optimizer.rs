@@ -15,6 +15,8 @@
 use tch::nn::VarStore;
 use tch::Tensor;
 
+use crate::checkpoint::State;
+
 /// Adam over every trainable variable of a [`VarStore`].
 #[derive(Debug)]
 pub struct Adam {
@@ -90,6 +92,29 @@ impl Adam {
         });
         self.steps = steps;
         Ok(())
+    }
+
+    /// Stores the moments under `name` (a tensor section: `exp_avg.<i>`, `exp_avg_sq.<i>`) and
+    /// the step count under `name/steps`.
+    pub fn save_state(&self, state: &mut State, name: &str) -> anyhow::Result<()> {
+        let names: Vec<String> = (0..self.params.len()).flat_map(|i| [format!("exp_avg.{i}"), format!("exp_avg_sq.{i}")]).collect();
+        let moments = self.exp_avg.iter().zip(&self.exp_avg_sq).flat_map(|(m, v)| [m, v]);
+        state.put_tensors(name, names.iter().map(String::as_str).zip(moments))?;
+        state.put_json(format!("{name}/steps"), &self.steps);
+        Ok(())
+    }
+
+    /// Restores what [`Adam::save_state`] stored under `name`.
+    pub fn load_state(&mut self, state: &State, name: &str) -> anyhow::Result<()> {
+        let tensors = state.tensors(name)?;
+        let exp_avg: Vec<Tensor> = tensors.iter().step_by(2).map(|(_, t)| t.to_device(self.device())).collect();
+        let exp_avg_sq: Vec<Tensor> = tensors.iter().skip(1).step_by(2).map(|(_, t)| t.to_device(self.device())).collect();
+        let steps = state.json(&format!("{name}/steps"))?;
+        self.set_state(&exp_avg, &exp_avg_sq, steps).map_err(|e| anyhow::anyhow!("checkpoint section `{name}`: {e}"))
+    }
+
+    fn device(&self) -> tch::Device {
+        self.params.first().map_or(tch::Device::Cpu, Tensor::device)
     }
 }
 

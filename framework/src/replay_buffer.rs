@@ -2,7 +2,10 @@
 
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
 use tch::Tensor;
+
+use crate::checkpoint::{f32_bytes, f32s, State};
 
 /// One transition `(s, a, r, s', terminated)` as the trainer pushes it.
 ///
@@ -67,6 +70,16 @@ pub trait ReplayBuffer {
     /// # Panics
     /// If the buffer is empty.
     fn sample(&mut self, batch_size: usize) -> Batch;
+    /// Stores the sampling generator and, if `transitions`, every stored transition, in sections
+    /// named `buffer/...`.
+    fn checkpoint(&self, state: &mut State, transitions: bool);
+    /// Restores what [`ReplayBuffer::checkpoint`] stored into a buffer built with the same
+    /// capacity and dimensions; returns whether transitions were restored (without them the
+    /// buffer is left empty).
+    ///
+    /// # Errors
+    /// If the checkpoint's buffer has another capacity or other dimensions.
+    fn restore(&mut self, state: &State) -> anyhow::Result<bool>;
 }
 
 /// Registration of a replay buffer under a name; submit one with `inventory::submit!`.
@@ -124,6 +137,20 @@ impl UniformReplayBuffer {
     }
 }
 
+/// The counters of a [`UniformReplayBuffer`] in a checkpoint (`buffer/meta`).
+#[derive(Serialize, Deserialize)]
+struct UniformMeta {
+    capacity: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    len: usize,
+    next: usize,
+    rng: Pcg64,
+}
+
+/// Sections of a [`UniformReplayBuffer`]'s transitions, with each array's row width.
+const FIELDS: [&str; 5] = ["buffer/obs", "buffer/action", "buffer/reward", "buffer/next_obs", "buffer/terminated"];
+
 /// Copies rows `indices` of a row-major `[_, width]` array into one `[indices.len(), width]` tensor.
 fn gather_rows(data: &[f32], width: usize, indices: &[usize]) -> Tensor {
     let mut rows = Vec::with_capacity(indices.len() * width);
@@ -165,6 +192,59 @@ impl ReplayBuffer for UniformReplayBuffer {
             next_obs: gather_rows(&self.next_obs, self.obs_dim, &indices),
             terminated: gather_rows(&self.terminated, 1, &indices),
         }
+    }
+
+    fn checkpoint(&self, state: &mut State, transitions: bool) {
+        let meta = UniformMeta { capacity: self.capacity, obs_dim: self.obs_dim, act_dim: self.act_dim, len: self.len, next: self.next, rng: self.rng.clone() };
+        state.put_json("buffer/meta", &meta);
+        if transitions {
+            // Only the filled rows: a ring that has not wrapped holds rows 0..len.
+            for (name, (data, width)) in FIELDS.iter().zip(self.fields()) {
+                state.put(*name, f32_bytes(&data[..self.len * width]));
+            }
+        }
+    }
+
+    fn restore(&mut self, state: &State) -> anyhow::Result<bool> {
+        let meta: UniformMeta = state.json("buffer/meta")?;
+        anyhow::ensure!(
+            (meta.capacity, meta.obs_dim, meta.act_dim) == (self.capacity, self.obs_dim, self.act_dim),
+            "the checkpoint's replay buffer holds {} transitions of {}-dim observations and {}-dim actions, this one {} of {} and {}",
+            meta.capacity,
+            meta.obs_dim,
+            meta.act_dim,
+            self.capacity,
+            self.obs_dim,
+            self.act_dim
+        );
+        self.rng = meta.rng;
+        if !state.contains(FIELDS[0]) {
+            (self.len, self.next) = (0, 0);
+            return Ok(false);
+        }
+        let len = meta.len;
+        let mut arrays = Vec::with_capacity(FIELDS.len());
+        for (name, width) in FIELDS.iter().zip([self.obs_dim, self.act_dim, 1, self.obs_dim, 1]) {
+            let values = f32s(state.get(name)?)?;
+            anyhow::ensure!(values.len() == len * width, "checkpoint section `{name}` holds {} values, not {len} rows of {width}", values.len());
+            arrays.push(values);
+        }
+        for (field, values) in self.fields_mut().into_iter().zip(arrays) {
+            field[..values.len()].copy_from_slice(&values);
+        }
+        (self.len, self.next) = (len, meta.next);
+        Ok(true)
+    }
+}
+
+impl UniformReplayBuffer {
+    /// Each stored array with its row width, in [`FIELDS`]' order.
+    fn fields(&self) -> [(&[f32], usize); 5] {
+        [(&self.obs, self.obs_dim), (&self.action, self.act_dim), (&self.reward, 1), (&self.next_obs, self.obs_dim), (&self.terminated, 1)]
+    }
+
+    fn fields_mut(&mut self) -> [&mut Vec<f32>; 5] {
+        [&mut self.obs, &mut self.action, &mut self.reward, &mut self.next_obs, &mut self.terminated]
     }
 }
 
@@ -224,6 +304,37 @@ mod tests {
         for k in [2.0, 3.0, 4.0] {
             assert!(rewards.contains(&k), "transition {k} is still stored and gets sampled");
         }
+    }
+
+    #[test]
+    fn checkpoint_restores_transitions_and_the_sampling_stream() {
+        let mut original = UniformReplayBuffer::new(4, 2, 1, 3);
+        for k in 0..6 {
+            push_numbered(&mut original, k as f32);
+        }
+        original.sample(5);
+        let mut state = State::new();
+        original.checkpoint(&mut state, true);
+        let mut restored = UniformReplayBuffer::new(4, 2, 1, 99);
+        assert!(restored.restore(&state).unwrap());
+        assert_eq!(restored.len(), 4);
+        for _ in 0..3 {
+            let (a, b) = (original.sample(8), restored.sample(8));
+            assert_eq!((a.obs, a.action, a.reward), (b.obs, b.action, b.reward));
+            assert_eq!((a.next_obs, a.terminated), (b.next_obs, b.terminated));
+        }
+        // The next push lands in the same slot in both: the ring position was restored.
+        push_numbered(&mut original, 9.0);
+        push_numbered(&mut restored, 9.0);
+        assert_eq!(original.reward, restored.reward);
+
+        let mut without = State::new();
+        original.checkpoint(&mut without, false);
+        let mut empty = UniformReplayBuffer::new(4, 2, 1, 0);
+        assert!(!empty.restore(&without).unwrap());
+        assert!(empty.is_empty());
+        let err = UniformReplayBuffer::new(5, 2, 1, 0).restore(&state).unwrap_err().to_string();
+        assert!(err.contains("holds 4 transitions"), "{err}");
     }
 
     #[test]

@@ -7,7 +7,12 @@
 //!   eval.csv        step, return_mean, return_std, length_mean
 //!   events.out.tfevents.<time>.d2q   the same scalars for TensorBoard (`tensorboard --logdir runs/`)
 //!   *.safetensors   final weights of every network
+//!   checkpoints/step-<step>.ckpt   the newest checkpoints (see `checkpoint.rs`), for --resume
 //! ```
+//!
+//! `metrics.jsonl` and `eval.csv` hold only what the seed determines (no wall-clock numbers),
+//! so two runs with the same config, seed and thread count write identical files; throughput
+//! goes to TensorBoard (`time/steps_per_sec`) and the progress bar.
 
 pub mod event_file;
 
@@ -16,14 +21,31 @@ use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use serde::{Deserialize, Serialize};
 
+use crate::checkpoint::Checkpoints;
 use event_file::{EventFile, EVENT_FILE_PREFIX};
 
 /// Files a run writes; an existing directory holding any of them is refused unless forced.
 const RUN_FILES: [&str; 3] = ["config.toml", "metrics.jsonl", "eval.csv"];
 
+/// How long each log file was when a checkpoint was written; resuming cuts the files back to
+/// these lengths, which drops whatever was logged after the checkpoint (it is logged again)
+/// and a line half-written by a killed run.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LogLengths {
+    /// Bytes of `metrics.jsonl`.
+    pub metrics: u64,
+    /// Bytes of `eval.csv`.
+    pub eval: u64,
+    /// File name of the TensorBoard event file.
+    pub events_file: String,
+    /// Bytes of that event file.
+    pub events: u64,
+}
+
 /// One evaluation of the deterministic policy.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct EvalResult {
     /// Environment steps trained when the evaluation ran.
     pub step: u64,
@@ -54,6 +76,8 @@ impl RunDir {
         fs::create_dir_all(path).with_context(|| format!("cannot create run directory {}", path.display()))?;
         if force {
             remove_event_files(path)?;
+            // An old run's checkpoints would otherwise be what `--resume` finds.
+            Checkpoints::new(path, 1).prune(0)?;
         }
         let create = |name: &str| -> anyhow::Result<BufWriter<File>> {
             let file = path.join(name);
@@ -65,6 +89,58 @@ impl RunDir {
         writeln!(eval, "step,return_mean,return_std,length_mean")?;
         let events = EventFile::create(path)?;
         Ok(Self { path: path.to_owned(), metrics, eval, events })
+    }
+
+    /// Reopens the run in `path` to continue it from a checkpoint: cuts each log file back to
+    /// its length in `lengths` and appends from there, and rewrites `config.toml` (atomically)
+    /// with `config_toml`.
+    ///
+    /// # Errors
+    /// If a log file is missing or shorter than at the checkpoint (it was edited or replaced);
+    /// then no file is changed.
+    pub fn reopen(path: &Path, config_toml: &str, lengths: &LogLengths) -> anyhow::Result<Self> {
+        let files = [("metrics.jsonl", lengths.metrics), ("eval.csv", lengths.eval), (lengths.events_file.as_str(), lengths.events)];
+        for (name, len) in files {
+            let file = path.join(name);
+            let actual = fs::metadata(&file).with_context(|| format!("cannot resume: {} is missing", file.display()))?.len();
+            anyhow::ensure!(
+                actual >= len,
+                "cannot resume: {} has {actual} bytes, fewer than the {len} it had at the checkpoint (was it edited or replaced?)",
+                file.display()
+            );
+        }
+        let temporary = path.join(".config.toml.tmp");
+        fs::write(&temporary, config_toml).and_then(|()| fs::rename(&temporary, path.join("config.toml"))).with_context(|| format!("cannot write {}/config.toml", path.display()))?;
+        let open = |name: &str, len: u64| -> anyhow::Result<File> {
+            let file = path.join(name);
+            let handle = File::options().append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
+            handle.set_len(len).with_context(|| format!("cannot truncate {}", file.display()))?;
+            Ok(handle)
+        };
+        let metrics = BufWriter::new(open("metrics.jsonl", lengths.metrics)?);
+        let eval = BufWriter::new(open("eval.csv", lengths.eval)?);
+        let events_path = path.join(&lengths.events_file);
+        let events = EventFile::append(events_path, open(&lengths.events_file, lengths.events)?);
+        Ok(Self { path: path.to_owned(), metrics, eval, events })
+    }
+
+    /// Flushes every log file and returns their lengths, for a checkpoint.
+    pub fn lengths(&mut self) -> anyhow::Result<LogLengths> {
+        self.flush()?;
+        let len = |file: &Path| fs::metadata(file).map(|m| m.len()).with_context(|| format!("cannot stat {}", file.display()));
+        let events_file = self.events.path().file_name().and_then(|n| n.to_str()).context("event file name")?.to_owned();
+        Ok(LogLengths {
+            metrics: len(&self.path.join("metrics.jsonl"))?,
+            eval: len(&self.path.join("eval.csv"))?,
+            events: len(self.events.path())?,
+            events_file,
+        })
+    }
+
+    /// Adds scalars to the TensorBoard event file only (wall-clock numbers such as throughput,
+    /// which would make `metrics.jsonl` differ between identical runs).
+    pub fn log_tensorboard(&mut self, step: u64, scalars: &[(String, f64)]) -> anyhow::Result<()> {
+        self.events.scalars(step, scalars)
     }
 
     /// Fails if `path` already holds a run and `force` is not set.
@@ -121,8 +197,9 @@ impl RunDir {
 
     /// Flushes the log files.
     pub fn flush(&mut self) -> anyhow::Result<()> {
-        self.metrics.flush()?;
-        self.eval.flush()?;
+        let name = |file: &str| format!("cannot write {}/{file}", self.path.display());
+        self.metrics.flush().with_context(|| name("metrics.jsonl"))?;
+        self.eval.flush().with_context(|| name("eval.csv"))?;
         self.events.flush()
     }
 }
@@ -156,6 +233,36 @@ mod tests {
         let metrics = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
         assert_eq!(metrics, "{\"kind\":\"eval\",\"step\":5,\"return_mean\":-1.5,\"return_std\":0.5,\"length_mean\":200.0}\n");
         RunDir::create(&run, "steps = 2\n", true).unwrap();
+        assert_eq!(fs::read_to_string(run.join("config.toml")).unwrap(), "steps = 2\n");
+    }
+
+    #[test]
+    fn reopening_cuts_the_logs_back_to_the_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
+        let eval = |step| EvalResult { step, return_mean: -1.0, return_std: 0.0, length_mean: 1.0 };
+        rd.log_eval(&eval(0)).unwrap();
+        let lengths = rd.lengths().unwrap();
+        let before = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        rd.log_eval(&eval(10)).unwrap();
+        drop(rd);
+        // A killed run can leave half a line.
+        fs::OpenOptions::new().append(true).open(run.join("metrics.jsonl")).unwrap().write_all(b"{\"kind\":\"tr").unwrap();
+
+        let mut rd = RunDir::reopen(&run, "steps = 2\n", &lengths).unwrap();
+        assert_eq!(fs::read_to_string(run.join("metrics.jsonl")).unwrap(), before, "rows after the checkpoint and the half line are gone");
+        rd.log_eval(&eval(10)).unwrap();
+        drop(rd);
+        assert_eq!(fs::read_to_string(run.join("eval.csv")).unwrap().lines().count(), 3, "header, step 0, step 10 once");
+        assert_eq!(fs::read_to_string(run.join("config.toml")).unwrap(), "steps = 2\n");
+        let events = event_file::tests::decode(&event_files(&run)[0]);
+        assert_eq!(events.iter().map(|e| e.step).collect::<Vec<_>>(), [0, 0, 10], "version record, eval 0, eval 10 once");
+
+        // A log shorter than at the checkpoint was tampered with: refuse, change nothing.
+        fs::write(run.join("eval.csv"), "step\n").unwrap();
+        let err = RunDir::reopen(&run, "steps = 3\n", &lengths).err().unwrap().to_string();
+        assert!(err.contains("eval.csv has 5 bytes, fewer than"), "{err}");
         assert_eq!(fs::read_to_string(run.join("config.toml")).unwrap(), "steps = 2\n");
     }
 
@@ -204,7 +311,10 @@ mod tests {
         // A different name than the new file will get, whatever the clock says.
         fs::rename(&old[0], run.join(format!("{EVENT_FILE_PREFIX}1.d2q"))).unwrap();
         fs::write(run.join("notes.txt"), "mine").unwrap();
+        fs::create_dir(run.join("checkpoints")).unwrap();
+        fs::write(run.join("checkpoints/step-000000000001.ckpt"), "old").unwrap();
         drop(RunDir::create(&run, "steps = 2\n", true).unwrap());
+        assert!(!run.join("checkpoints/step-000000000001.ckpt").exists(), "the old run's checkpoints are gone");
         let files = event_files(&run);
         assert_eq!(files.len(), 1, "{files:?}");
         assert_ne!(files[0], run.join(format!("{EVENT_FILE_PREFIX}1.d2q")), "the old run's events are gone");

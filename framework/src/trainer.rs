@@ -7,40 +7,102 @@
 //! 4. Every `eval_every` steps (and once before training), run `eval_episodes` episodes of the
 //!    deterministic policy on a separate env, reseeded with `seed + 100` each time as in the
 //!    reference, so every evaluation sees the same start states.
+//!
+//! Beyond the reference, for long runs that must survive a crash or a Ctrl-C:
+//!
+//! - Every episode starts with a reset seeded by [`episode_seed`] (the first with the run's
+//!   seed, as in the reference). A checkpoint then needs no env internals: resuming resets the
+//!   env with the current episode's seed and replays the episode's actions, which rebuilds the
+//!   physics state exactly.
+//! - Every `checkpoint_every` steps, at the end, and when interrupted, a checkpoint holds the
+//!   agent, the replay buffer, every generator and counter, and the log files' lengths
+//!   ([`crate::checkpoint`]). Resumed from it, a run continues bit for bit as if it had never
+//!   stopped (on the CPU with the same thread count).
+//! - A non-finite action, reward, observation, loss or Q value stops the run with an error that
+//!   names the step and the quantity, before anything of that step is checkpointed.
 
-use std::path::Path;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
 
 use crate::agent::{ActMode, Agent, AgentContext};
-use crate::config::{ConfigError, ResolvedConfig};
+use crate::checkpoint::{f32_bytes, f32s, Checkpoints, State};
+use crate::config::{ConfigError, ResolvedConfig, RunConfig};
 use crate::env::Env;
 use crate::registry;
 use crate::replay_buffer::{ReplayBuffer, ReplayBufferPlugin, Transition};
-use crate::run_dir::{EvalResult, RunDir};
+use crate::run_dir::{EvalResult, LogLengths, RunDir};
+use crate::space::BoxSpace;
 
 /// Offset of the evaluation env's seed from the run seed (the TD3 reference's `seed + 100`).
 pub const EVAL_SEED_OFFSET: u64 = 100;
 
-/// How a training run reports while it works.
+/// The seed of the reset that starts episode `episode` (0-based) of a run seeded `seed`: the
+/// run's seed itself for the first, as in the reference, then a fixed odd stride apart.
+pub fn episode_seed(seed: u64, episode: u64) -> u64 {
+    seed.wrapping_add(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// How a training run starts, stops and reports.
 #[derive(Clone, Debug, Default)]
 pub struct TrainOptions {
     /// Show a progress bar on stderr (hidden anyway when stderr is not a terminal).
     pub progress: bool,
     /// Overwrite an existing run directory.
     pub force: bool,
+    /// Continue the run in the directory from its newest good checkpoint.
+    pub resume: bool,
+    /// When this becomes true (a Ctrl-C or SIGTERM handler sets it), the run finishes its
+    /// current step, writes a checkpoint, flushes the logs and returns [`Interrupted`].
+    pub interrupt: Option<Arc<AtomicBool>>,
+    /// Stop as an interrupt would once this many steps are done (to train in slices, and for
+    /// tests of resumption).
+    pub stop_after: Option<u64>,
 }
+
+/// The error a run returns when it was interrupted: it stopped after a step and wrote a
+/// checkpoint there.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Interrupted {
+    /// Steps done.
+    pub step: u64,
+    /// The checkpoint written.
+    pub checkpoint: PathBuf,
+    /// The run directory (what `--resume` takes).
+    pub run_dir: PathBuf,
+}
+
+impl fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "interrupted after step {}; checkpoint {} written; continue with: d2q train --resume {}",
+            self.step,
+            self.checkpoint.display(),
+            self.run_dir.display()
+        )
+    }
+}
+
+impl std::error::Error for Interrupted {}
 
 /// What a finished run reports.
 #[derive(Clone, Debug)]
 pub struct TrainSummary {
-    /// Every evaluation, the untrained policy's first.
+    /// Every evaluation, the untrained policy's first (those before a resume included).
     pub evals: Vec<EvalResult>,
-    /// Environment steps per second over the whole run (evaluations included).
+    /// Environment steps trained by this call (fewer than `steps` after a resume; 0 when the
+    /// run had already finished).
+    pub steps_trained: u64,
+    /// Environment steps per second of this call (evaluations included).
     pub steps_per_sec: f64,
 }
 
@@ -60,7 +122,7 @@ pub fn build_env(name: &str, options: &toml::Table) -> anyhow::Result<Box<dyn En
 /// Averages of named values since the last log line: update metrics (a metric an update did not
 /// report, the delayed actor loss, is averaged over the updates that did) and the env's `info`
 /// numbers (as `info.<name>`).
-#[derive(Default)]
+#[derive(Default, Serialize, Deserialize)]
 struct MetricsWindow {
     sums: Vec<(String, f64, u32)>,
 }
@@ -128,102 +190,328 @@ fn progress_bar(steps: u64, show: bool) -> ProgressBar {
     bar
 }
 
-/// Trains the agent a resolved config describes, writing everything into `run_dir`.
+/// The trainer's own state between two steps: what a checkpoint holds besides the agent and
+/// the replay buffer (section `trainer`).
+#[derive(Serialize, Deserialize)]
+struct Progress {
+    /// Steps done.
+    step: u64,
+    /// Episodes finished.
+    episodes: u64,
+    /// Return of the episode in progress so far.
+    episode_return: f64,
+    /// Env-unit actions applied since the current episode's reset, concatenated: replayed on
+    /// resume to rebuild the env's state.
+    episode_actions: Vec<f64>,
+    /// Returns of the episodes finished since the last log row.
+    returns_window: Vec<f64>,
+    /// Update and info averages since the last log row.
+    window: MetricsWindow,
+    /// Generator of the uniform actions of the first `start_steps` steps.
+    rng: Pcg64,
+    /// Every evaluation so far.
+    evals: Vec<EvalResult>,
+    /// The log files' lengths when the checkpoint was written.
+    logs: Option<LogLengths>,
+}
+
+/// Checkpoint sections the trainer owns (the agent's start with `agent/`, the buffer's with
+/// `buffer/`).
+const CONFIG_SECTION: &str = "run/config";
+const PROGRESS_SECTION: &str = "trainer";
+const OBS_SECTION: &str = "trainer/obs";
+
+/// Trains the agent a resolved config describes, writing everything into `run_dir`; with
+/// `options.resume`, continues the run there from its newest good checkpoint.
+///
+/// # Errors
+/// [`Interrupted`] when stopped by `options.interrupt` or `options.stop_after`; otherwise a
+/// one-line message (a bad checkpoint, a config that changes what the resumed run trains, an
+/// env error, a diverged update). A resume that fails changes no file.
 pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) -> anyhow::Result<TrainSummary> {
     let run = &config.run;
     tch::set_num_threads(run.threads as i32);
+    let checkpoints = Checkpoints::new(run_dir, run.keep_checkpoints);
+    // Read and check the checkpoint before anything is built or written, so that a bad one, or
+    // a config that does not fit it, changes no file.
+    let resumed = match options.resume {
+        true => Some(read_checkpoint(&checkpoints, run, run_dir)?),
+        false => None,
+    };
 
-    let mut env = build_env(&run.env, &run.env_options)?;
-    let mut eval_env = build_env(&run.env, &run.env_options)?;
+    let env = build_env(&run.env, &run.env_options)?;
+    let eval_env = build_env(&run.env, &run.env_options)?;
     let obs_dim = env.observation_space().dim();
     let act_space = env.action_space().clone();
     anyhow::ensure!(act_space.is_bounded(), "{}: the action space must be bounded to train a deterministic policy", run.env);
-
     let (device, warning) = run.device.resolve();
     if let Some(warning) = warning {
         eprintln!("warning: {warning}");
     }
     tch::manual_seed(run.seed as i64);
     let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
-    let mut agent = (config.algorithm.build)(&ctx, &run.agent).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
+    let agent = (config.algorithm.build)(&ctx, &run.agent).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
     let replay = agent.replay_settings();
     let buffer_plugin = registry::find::<ReplayBufferPlugin>(&replay.buffer)?;
-    let mut buffer: Box<dyn ReplayBuffer> = (buffer_plugin.build)(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
-    let mut rng = Pcg64::seed_from_u64(run.seed.wrapping_add(2));
+    let buffer = (buffer_plugin.build)(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
 
-    let mut dir = RunDir::create(run_dir, &run.to_toml(), options.force)?;
-    let bar = progress_bar(run.steps, options.progress);
-    let started = Instant::now();
-    let eval_seed = run.seed.wrapping_add(EVAL_SEED_OFFSET);
-
-    let mut evals = vec![evaluate(agent.as_mut(), eval_env.as_mut(), run.eval_episodes, eval_seed, 0)?];
-    dir.log_eval(&evals[0])?;
-    bar.set_message(format!("eval {:.1}", evals[0].return_mean));
-
-    let mut obs = to_f32(&env.reset(Some(run.seed))?);
-    let (mut episode_return, mut episodes, mut returns_window) = (0.0, 0u64, Vec::new());
-    let mut window = MetricsWindow::default();
-    let mut window_start = (Instant::now(), 0u64);
-    let mut unit_action = vec![0f32; act_space.dim()];
-    for t in 0..run.steps {
-        if t < run.start_steps {
-            unit_action.iter_mut().for_each(|a| *a = rng.random_range(-1.0..=1.0));
-        } else {
-            unit_action = agent.act(&obs, ActMode::Explore);
-        }
-        let step = env.step(&act_space.from_unit(&unit_action)).with_context(|| format!("step {t}"))?;
-        let next_obs = to_f32(&step.obs);
-        buffer.push(Transition { obs: &obs, action: &unit_action, reward: step.reward as f32, next_obs: &next_obs, terminated: step.terminated });
-        episode_return += step.reward;
-        obs = next_obs;
-        window.add("info.", step.info.iter().map(|(k, v)| (k.as_str(), *v)));
-
-        if t >= run.start_steps {
-            let batch = buffer.sample(replay.batch_size);
-            window.add("", agent.update(&batch));
-        }
-        if step.terminated || step.truncated {
-            returns_window.push(episode_return);
-            episodes += 1;
-            episode_return = 0.0;
-            obs = to_f32(&env.reset(None)?);
-        }
-
-        let done = t + 1;
-        if done % run.log_every == 0 {
-            let elapsed = window_start.0.elapsed().as_secs_f64().max(1e-9);
-            let mut row = serde_json::Map::new();
-            row.insert("kind".into(), "train".into());
-            row.insert("step".into(), done.into());
-            row.insert("episodes".into(), episodes.into());
-            row.insert("steps_per_sec".into(), ((done - window_start.1) as f64 / elapsed).into());
-            if !returns_window.is_empty() {
-                let mean = returns_window.iter().sum::<f64>() / returns_window.len() as f64;
-                row.insert("train_return_mean".into(), mean.into());
-                returns_window.clear();
+    let mut trainer = Trainer {
+        run,
+        run_dir: run_dir.to_owned(),
+        env,
+        eval_env,
+        act_space,
+        agent,
+        buffer,
+        batch_size: replay.batch_size,
+        checkpoints,
+        obs: Vec::new(),
+        refill_to: 0,
+        progress: Progress {
+            step: 0,
+            episodes: 0,
+            episode_return: 0.0,
+            episode_actions: Vec::new(),
+            returns_window: Vec::new(),
+            window: MetricsWindow::default(),
+            rng: Pcg64::seed_from_u64(run.seed.wrapping_add(2)),
+            evals: Vec::new(),
+            logs: None,
+        },
+    };
+    let dir = match resumed {
+        None => trainer.start(options.force)?,
+        Some(state) => {
+            trainer.restore(&state)?;
+            if trainer.progress.step == run.steps {
+                eprintln!("{} already finished its {} steps; pass a larger --steps to train on", run_dir.display(), run.steps);
+                return Ok(TrainSummary { evals: trainer.progress.evals, steps_trained: 0, steps_per_sec: 0.0 });
             }
-            window.drain_into(&mut row);
-            dir.log(&row)?;
-            window_start = (Instant::now(), done);
+            let logs = trainer.progress.logs.clone().context("the checkpoint does not record the log files' lengths")?;
+            eprintln!("resuming {} at step {} of {}", run_dir.display(), trainer.progress.step, run.steps);
+            RunDir::reopen(run_dir, &run.to_toml(), &logs)?
         }
-        if done % run.eval_every == 0 {
-            let eval = evaluate(agent.as_mut(), eval_env.as_mut(), run.eval_episodes, eval_seed, done)?;
-            dir.log_eval(&eval)?;
-            bar.set_message(format!("eval {:.1} @ {done}", eval.return_mean));
-            evals.push(eval);
-        }
-        if done % 100 == 0 || done == run.steps {
-            bar.set_position(done);
-        }
+    };
+    trainer.train(dir, options)
+}
+
+/// The newest good checkpoint of a run, after checking that `run` may continue it.
+fn read_checkpoint(checkpoints: &Checkpoints, run: &RunConfig, run_dir: &Path) -> anyhow::Result<State> {
+    let (_, path, state) = checkpoints.latest_good().with_context(|| format!("--resume {}", run_dir.display()))?;
+    let saved = std::str::from_utf8(state.get(CONFIG_SECTION)?).ok().and_then(|text| toml::from_str::<RunConfig>(text).ok());
+    let saved = saved.with_context(|| format!("checkpoint {} holds no readable config", path.display()))?;
+    run.check_resumable_from(&saved).map_err(|e| anyhow::anyhow!("--resume {}: {e}", run_dir.display()))?;
+    let step = state.json::<Progress>(PROGRESS_SECTION)?.step;
+    anyhow::ensure!(
+        step <= run.steps,
+        "--resume {}: the checkpoint is at step {step}, past steps = {}; pass --steps {step} or more",
+        run_dir.display(),
+        run.steps
+    );
+    Ok(state)
+}
+
+/// One run in progress: everything the loop touches.
+struct Trainer<'a> {
+    run: &'a RunConfig,
+    run_dir: PathBuf,
+    env: Box<dyn Env>,
+    eval_env: Box<dyn Env>,
+    act_space: BoxSpace,
+    agent: Box<dyn Agent>,
+    buffer: Box<dyn ReplayBuffer>,
+    batch_size: usize,
+    checkpoints: Checkpoints,
+    /// The current observation.
+    obs: Vec<f32>,
+    /// Updates wait until the buffer holds this many transitions: 0, except after resuming from
+    /// a checkpoint without the buffer.
+    refill_to: usize,
+    progress: Progress,
+}
+
+impl Trainer<'_> {
+    /// Evaluates the policy on the eval env, reseeded with `seed + 100`.
+    fn evaluate(&mut self, step: u64) -> anyhow::Result<EvalResult> {
+        let seed = self.run.seed.wrapping_add(EVAL_SEED_OFFSET);
+        evaluate(self.agent.as_mut(), self.eval_env.as_mut(), self.run.eval_episodes, seed, step)
     }
-    if run.steps % run.eval_every != 0 {
-        let eval = evaluate(agent.as_mut(), eval_env.as_mut(), run.eval_episodes, eval_seed, run.steps)?;
+
+    /// A new run: creates the run directory, evaluates the untrained policy, resets the env.
+    fn start(&mut self, force: bool) -> anyhow::Result<RunDir> {
+        let mut dir = RunDir::create(&self.run_dir, &self.run.to_toml(), force)?;
+        let eval = self.evaluate(0)?;
         dir.log_eval(&eval)?;
-        evals.push(eval);
+        self.progress.evals.push(eval);
+        self.obs = to_f32(&self.env.reset(Some(episode_seed(self.run.seed, 0)))?);
+        Ok(dir)
     }
-    bar.finish_and_clear();
-    agent.save(dir.path()).context("saving the final weights")?;
-    dir.flush()?;
-    let elapsed = started.elapsed().max(Duration::from_nanos(1)).as_secs_f64();
-    Ok(TrainSummary { evals, steps_per_sec: run.steps as f64 / elapsed })
+
+    /// Restores agent, buffer and counters from a checkpoint and rebuilds the env's episode by
+    /// replaying its actions from the episode's seeded reset.
+    fn restore(&mut self, state: &State) -> anyhow::Result<()> {
+        self.agent.restore(state).context("restoring the agent from the checkpoint")?;
+        let transitions = self.buffer.restore(state).context("restoring the replay buffer from the checkpoint")?;
+        self.progress = state.json(PROGRESS_SECTION)?;
+        if !transitions && self.progress.step > 0 {
+            self.refill_to = (self.run.start_steps as usize).max(self.batch_size).min(self.buffer.capacity());
+            eprintln!(
+                "note: the checkpoint holds no replay buffer (checkpoint_buffer = false); updates pause until {} new transitions are collected",
+                self.refill_to
+            );
+        }
+        let mut obs = self.env.reset(Some(episode_seed(self.run.seed, self.progress.episodes)))?;
+        for action in self.progress.episode_actions.chunks(self.act_space.dim()) {
+            match self.env.step(action) {
+                Ok(step) => obs = step.obs,
+                Err(_) => break, // a replay that ends early fails the comparison below
+            }
+        }
+        self.obs = to_f32(&obs);
+        if self.obs != f32s(state.get(OBS_SECTION)?)? {
+            eprintln!(
+                "warning: replaying the current episode's {} actions on {} did not reproduce the observation at the checkpoint (is the env deterministic?); the resumed run goes on from the replayed state and will differ from an uninterrupted one",
+                self.progress.episode_actions.len() / self.act_space.dim().max(1),
+                self.run.env
+            );
+        }
+        Ok(())
+    }
+
+    /// The loop, from the current step to the end; `dir` is flushed whatever happens.
+    fn train(mut self, mut dir: RunDir, options: &TrainOptions) -> anyhow::Result<TrainSummary> {
+        let bar = progress_bar(self.run.steps, options.progress);
+        bar.set_position(self.progress.step);
+        if let Some(eval) = self.progress.evals.last() {
+            bar.set_message(format!("eval {:.1} @ {}", eval.return_mean, eval.step));
+        }
+        let (started, first_step) = (Instant::now(), self.progress.step);
+        let result = self.train_loop(&mut dir, options, &bar);
+        bar.finish_and_clear();
+        let flushed = dir.flush();
+        result?;
+        flushed?;
+        self.agent.save(dir.path()).context("saving the final weights")?;
+        self.checkpoints.prune(1)?;
+        let steps_trained = self.run.steps - first_step;
+        let elapsed = started.elapsed().max(Duration::from_nanos(1)).as_secs_f64();
+        Ok(TrainSummary { evals: self.progress.evals, steps_trained, steps_per_sec: steps_trained as f64 / elapsed })
+    }
+
+    fn train_loop(&mut self, dir: &mut RunDir, options: &TrainOptions, bar: &ProgressBar) -> anyhow::Result<()> {
+        let run = self.run;
+        let mut window_start = (Instant::now(), self.progress.step);
+        while self.progress.step < run.steps {
+            self.step()?;
+            let done = self.progress.step;
+            if done % run.log_every == 0 {
+                self.log(dir, done)?;
+                let elapsed = window_start.0.elapsed().as_secs_f64().max(1e-9);
+                dir.log_tensorboard(done, &[("time/steps_per_sec".into(), (done - window_start.1) as f64 / elapsed)])?;
+                window_start = (Instant::now(), done);
+            }
+            if done % run.eval_every == 0 || done == run.steps {
+                let eval = self.evaluate(done)?;
+                dir.log_eval(&eval)?;
+                bar.set_message(format!("eval {:.1} @ {done}", eval.return_mean));
+                self.progress.evals.push(eval);
+            }
+            let interrupted = options.interrupt.as_ref().is_some_and(|flag| flag.load(Ordering::SeqCst)) || options.stop_after == Some(done);
+            let scheduled = run.checkpoint_every > 0 && done % run.checkpoint_every == 0;
+            if interrupted || scheduled || done == run.steps {
+                let checkpoint = self.checkpoint(dir)?;
+                if interrupted && done < run.steps {
+                    return Err(Interrupted { step: done, checkpoint, run_dir: self.run_dir.clone() }.into());
+                }
+            }
+            if done % 100 == 0 || done == run.steps {
+                bar.set_position(done);
+            }
+        }
+        Ok(())
+    }
+
+    /// One env step, its transition, and (after `start_steps`) one update.
+    fn step(&mut self) -> anyhow::Result<()> {
+        let (run, t) = (self.run, self.progress.step);
+        let unit_action = if t < run.start_steps {
+            (0..self.act_space.dim()).map(|_| self.progress.rng.random_range(-1.0..=1.0)).collect()
+        } else {
+            let action = self.agent.act(&self.obs, ActMode::Explore);
+            if let Some(bad) = action.iter().find(|a| !a.is_finite()) {
+                anyhow::bail!("step {}: the policy's action is {bad}: the run diverged; {}", t + 1, self.kept());
+            }
+            action
+        };
+        let env_action = self.act_space.from_unit(&unit_action);
+        let step = self.env.step(&env_action).with_context(|| format!("step {}", t + 1))?;
+        if !step.reward.is_finite() || step.obs.iter().any(|o| !o.is_finite()) {
+            anyhow::bail!("step {}: {} returned a non-finite reward or observation (reward {}); {}", t + 1, run.env, step.reward, self.kept());
+        }
+        let next_obs = to_f32(&step.obs);
+        self.buffer.push(Transition { obs: &self.obs, action: &unit_action, reward: step.reward as f32, next_obs: &next_obs, terminated: step.terminated });
+        self.obs = next_obs;
+        let p = &mut self.progress;
+        p.episode_return += step.reward;
+        p.episode_actions.extend_from_slice(&env_action);
+        p.window.add("info.", step.info.iter().map(|(k, v)| (k.as_str(), *v)));
+
+        if t >= run.start_steps && self.buffer.len() >= self.refill_to {
+            let batch = self.buffer.sample(self.batch_size);
+            let metrics = self.agent.update(&batch);
+            if let Some((name, value)) = metrics.iter().find(|(_, v)| !v.is_finite()) {
+                anyhow::bail!("step {}: the update's {name} is {value}: the run diverged; {}", t + 1, self.kept());
+            }
+            self.progress.window.add("", metrics);
+        }
+        let p = &mut self.progress;
+        p.step += 1;
+        if step.terminated || step.truncated {
+            p.returns_window.push(p.episode_return);
+            p.episodes += 1;
+            p.episode_return = 0.0;
+            p.episode_actions.clear();
+            self.obs = to_f32(&self.env.reset(Some(episode_seed(run.seed, p.episodes)))?);
+        }
+        Ok(())
+    }
+
+    /// What a divergence error says about the checkpoints left.
+    fn kept(&self) -> String {
+        match self.checkpoints.list().ok().and_then(|all| all.last().cloned()) {
+            Some((_, path)) => format!(
+                "the last good checkpoint {} is kept (resuming it repeats the divergence unless its cause changes, for example the env's rewards)",
+                path.display()
+            ),
+            None => "no checkpoint was written yet; a smaller agent.lr may help".into(),
+        }
+    }
+
+    /// Appends the averaged window to `metrics.jsonl`.
+    fn log(&mut self, dir: &mut RunDir, done: u64) -> anyhow::Result<()> {
+        let p = &mut self.progress;
+        let mut row = serde_json::Map::new();
+        row.insert("kind".into(), "train".into());
+        row.insert("step".into(), done.into());
+        row.insert("episodes".into(), p.episodes.into());
+        if !p.returns_window.is_empty() {
+            let mean = p.returns_window.iter().sum::<f64>() / p.returns_window.len() as f64;
+            row.insert("train_return_mean".into(), mean.into());
+            p.returns_window.clear();
+        }
+        p.window.drain_into(&mut row);
+        dir.log(&row)
+    }
+
+    /// Writes a checkpoint of the current step.
+    fn checkpoint(&mut self, dir: &mut RunDir) -> anyhow::Result<PathBuf> {
+        self.progress.logs = Some(dir.lengths()?);
+        let mut state = State::new();
+        state.put(CONFIG_SECTION, self.run.to_toml().into_bytes());
+        state.put_json(PROGRESS_SECTION, &self.progress);
+        state.put(OBS_SECTION, f32_bytes(&self.obs));
+        self.agent.checkpoint(&mut state).context("checkpointing the agent")?;
+        self.buffer.checkpoint(&mut state, self.run.checkpoint_buffer);
+        self.checkpoints.save(self.progress.step, &state)
+    }
 }

@@ -41,6 +41,11 @@ impl EventFile {
         Ok(events)
     }
 
+    /// Continues the event file at `path`, already open for appending as `file`.
+    pub fn append(path: PathBuf, file: File) -> Self {
+        Self { path, out: BufWriter::new(file) }
+    }
+
     /// The file's path.
     pub fn path(&self) -> &Path {
         &self.path
