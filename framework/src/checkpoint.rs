@@ -307,7 +307,19 @@ impl<'a> ByteReader<'a> {
 
 /// Encodes `f32`s as little-endian bytes (replay buffer arrays).
 pub fn f32_bytes(values: &[f32]) -> Vec<u8> {
-    values.iter().flat_map(|v| v.to_le_bytes()).collect()
+    let mut bytes = Vec::with_capacity(values.len() * 4);
+    for value in values {
+        bytes.extend_from_slice(&value.to_le_bytes());
+    }
+    bytes
+}
+
+/// Decodes the little-endian `f32`s of `bytes` into the front of `out` (which must be long
+/// enough); the check of the byte count is the caller's.
+pub fn read_f32s_into(bytes: &[u8], out: &mut [f32]) {
+    for (value, chunk) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+        *value = f32::from_le_bytes(chunk.try_into().expect("chunks of 4"));
+    }
 }
 
 /// Decodes little-endian `f32`s written by [`f32_bytes`].

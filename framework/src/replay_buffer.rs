@@ -5,7 +5,7 @@ use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
-use crate::checkpoint::{f32_bytes, f32s, State};
+use crate::checkpoint::{f32_bytes, read_f32s_into, State};
 
 /// One transition `(s, a, r, s', terminated)` as the trainer pushes it.
 ///
@@ -223,14 +223,13 @@ impl ReplayBuffer for UniformReplayBuffer {
             return Ok(false);
         }
         let len = meta.len;
-        let mut arrays = Vec::with_capacity(FIELDS.len());
         for (name, width) in FIELDS.iter().zip([self.obs_dim, self.act_dim, 1, self.obs_dim, 1]) {
-            let values = f32s(state.get(name)?)?;
-            anyhow::ensure!(values.len() == len * width, "checkpoint section `{name}` holds {} values, not {len} rows of {width}", values.len());
-            arrays.push(values);
+            let bytes = state.get(name)?;
+            anyhow::ensure!(bytes.len() == len * width * 4, "checkpoint section `{name}` holds {} bytes, not {len} rows of {width} floats", bytes.len());
         }
-        for (field, values) in self.fields_mut().into_iter().zip(arrays) {
-            field[..values.len()].copy_from_slice(&values);
+        for (name, field) in FIELDS.iter().zip(self.fields_mut()) {
+            // Decoded in place: a full buffer's sections are as large as the buffer itself.
+            read_f32s_into(state.get(name)?, &mut field[..]);
         }
         (self.len, self.next) = (len, meta.next);
         Ok(true)
