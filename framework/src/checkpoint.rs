@@ -385,8 +385,16 @@ impl Checkpoints {
         Ok(path)
     }
 
-    /// Removes all but the newest `keep` checkpoints (0: all of them).
+    /// Removes all but the newest `keep` checkpoints (0: all of them), and the temporary file
+    /// of a write that a kill interrupted.
     pub fn prune(&self, keep: usize) -> anyhow::Result<()> {
+        if let Ok(entries) = fs::read_dir(&self.dir) {
+            for path in entries.flatten().map(|e| e.path()) {
+                if path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(".step-") && n.ends_with(".ckpt.tmp")) {
+                    let _ = fs::remove_file(path);
+                }
+            }
+        }
         let all = self.list()?;
         for (_, old) in &all[..all.len().saturating_sub(keep)] {
             fs::remove_file(old).with_context(|| format!("cannot remove old checkpoint {}", old.display()))?;
@@ -492,8 +500,11 @@ mod tests {
             state.put_json("step", &step);
             checkpoints.save(step, &state).unwrap();
         }
+        fs::write(checkpoints.dir().join(".step-000000000400.ckpt.tmp"), "killed while writing").unwrap();
+        checkpoints.prune(2).unwrap();
         let steps: Vec<u64> = checkpoints.list().unwrap().into_iter().map(|(s, _)| s).collect();
         assert_eq!(steps, [200, 300], "only the newest two are kept");
+        assert_eq!(fs::read_dir(checkpoints.dir()).unwrap().count(), 2, "and the temporary file of an interrupted write is gone");
 
         let (step, _, state) = checkpoints.latest_good().unwrap();
         assert_eq!((step, state.json::<u64>("step").unwrap()), (300, 300));
