@@ -101,5 +101,34 @@ fn env_step(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, updates, training_loop, replay_sample, env_step);
+/// Forward and backward of twin 400-300 critics at Hopper's sizes (batch 100): two separate
+/// critics against the fused ensemble, in float32 and bfloat16.
+fn twin_critics(c: &mut Criterion) {
+    use d2q_framework::critic::{build_ensemble, CriticPlugin, CriticSpec, SeparateCritics};
+    use d2q_framework::layers::Precision;
+    use tch::{nn::VarStore, Device, Kind, Tensor};
+    tch::set_num_threads(1);
+    let plugin = registry::find::<CriticPlugin>("mlp").unwrap();
+    let obs = Tensor::randn([100, 11], (Kind::Float, Device::Cpu));
+    let act = Tensor::randn([100, 3], (Kind::Float, Device::Cpu));
+    for precision in [Precision::F32, Precision::Bf16] {
+        let spec = CriticSpec { obs_dim: 11, act_dim: 3, hidden: vec![400, 300], precision };
+        let separate_vs = VarStore::new(Device::Cpu);
+        let separate = SeparateCritics::new(plugin, &separate_vs.root(), &spec, 2);
+        let fused_vs = VarStore::new(Device::Cpu);
+        let fused = build_ensemble(plugin, &fused_vs.root(), &spec, 2);
+        let name = if precision == Precision::F32 { "f32" } else { "bf16" };
+        for (kind, critics, vs) in [("separate", &separate as &dyn d2q_framework::CriticEnsemble, &separate_vs), ("fused", fused.as_ref(), &fused_vs)] {
+            let params: Vec<Tensor> = vs.trainable_variables();
+            c.bench_function(&format!("twin_critics/{kind}/{name}/hopper"), |b| {
+                b.iter(|| {
+                    let q = critics.forward(&obs, &act).q;
+                    Tensor::run_backward(&[q.square().mean(Kind::Float)], &params, false, false)
+                })
+            });
+        }
+    }
+}
+
+criterion_group!(benches, updates, twin_critics, training_loop, replay_sample, env_step);
 criterion_main!(benches);

@@ -382,12 +382,12 @@ impl Agent for D2q {
         let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
         let c = self.config.clone();
-        let (q1, q2) = (&self.critics.online[0], &self.critics.online[1]);
-        let (q1_target, q2_target) = (&self.critics.target[0], &self.critics.target[1]);
+        let (critics, critics_target) = (&self.critics.online, &self.critics.target);
 
-        // Current estimates, their correlation and beta (Section 3.2).
-        let out1 = q1.forward(&batch.obs, &batch.action);
-        let out2 = q2.forward(&batch.obs, &batch.action);
+        // Current estimates, their correlation and beta (Section 3.2). One pass of the fused
+        // twin critics gives both, `[2, batch, ...]`.
+        let out = critics.forward(&batch.obs, &batch.action);
+        let (out1, out2) = (out.member(0), out.member(1));
         let corr = correlation(c.corr_features, &out1, &out2);
         let beta = beta_coefficient(&c.beta, &corr, &out1.q, &out2.q);
         let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
@@ -400,8 +400,8 @@ impl Agent for D2q {
         let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
         let y = tch::no_grad(|| {
             let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
-            let q1_next = q1_target.forward(&batch.next_obs, &next_action).q;
-            let q2_next = q2_target.forward(&batch.next_obs, &next_action).q;
+            let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
+            let (q1_next, q2_next) = (q_next.get(0), q_next.get(1));
             // E[q2'(s', a')]: the target critic estimates itself here, so "target" gives Q' = q1'.
             let expected = self.expected_q2(&q2_next, || q2_next.shallow_clone());
             let q_next = decorrelated_q(&q1_next, &q2_next, &expected, &beta);
@@ -410,7 +410,7 @@ impl Agent for D2q {
 
         // Q(s, a) for the log only.
         let q_value = tch::no_grad(|| {
-            let expected = self.expected_q2(&out2.q, || q2_target.forward(&batch.obs, &batch.action).q);
+            let expected = self.expected_q2(&out2.q, || critics_target.forward_member(1, &batch.obs, &batch.action).q);
             decorrelated_q(&out1.q, &out2.q, &expected, &beta)
         });
 
@@ -435,16 +435,16 @@ impl Agent for D2q {
 
         // Algorithm 1: the actor maximises Q(s, pi(s)); then the targets follow.
         if self.updates % c.policy_delay == 0 {
-            let (q1, q2, q2_target) = (&self.critics.online[0], &self.critics.online[1], &self.critics.target[1]);
+            let (critics, critics_target) = (&self.critics.online, &self.critics.target);
             let action = self.actor.online.forward(&batch.obs);
-            let q1_pi = q1.forward(&batch.obs, &action).q;
             let objective = match c.actor_objective {
-                ActorObjective::Q1 => q1_pi,
+                ActorObjective::Q1 => critics.forward_member(0, &batch.obs, &action).q,
                 ActorObjective::Q => {
-                    let q2_pi = q2.forward(&batch.obs, &action).q;
+                    let q_pi = critics.forward(&batch.obs, &action).q;
+                    let (q1_pi, q2_pi) = (q_pi.get(0), q_pi.get(1));
                     // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed,
                     // the gradient reaches the actor through the action.
-                    let expected = self.expected_q2(&q2_pi, || q2_target.forward(&batch.obs, &action).q);
+                    let expected = self.expected_q2(&q2_pi, || critics_target.forward_member(1, &batch.obs, &action).q);
                     decorrelated_q(&q1_pi, &q2_pi, &expected, &beta)
                 }
             };
@@ -643,13 +643,14 @@ mod tests {
     fn one_update_logs_the_loss_of_eq_qdloss() {
         let mut agent = tiny(D2qConfig { policy_delay: 1000, ..D2qConfig::default() });
         let batch = tiny_batch(3, 2);
-        let (q1, q2) = (&agent.critics.online[0], &agent.critics.online[1]);
-        let (out1, out2) = (q1.forward(&batch.obs, &batch.action), q2.forward(&batch.obs, &batch.action));
+        // Each member on its own (not the fused pass the update takes).
+        let critics = &agent.critics.online;
+        let (out1, out2) = (critics.forward_member(0, &batch.obs, &batch.action), critics.forward_member(1, &batch.obs, &batch.action));
         let corr = correlation(CorrFeatures::LastHidden, &out1, &out2).detach();
         let noise = Tensor::from_slice(&gaussian(&mut Pcg64::seed_from_u64(NOISE_SEED), 8, 0.2)).view([4, 2]);
         let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, 0.5);
-        let q1n = agent.critics.target[0].forward(&batch.next_obs, &next_action).q.detach();
-        let q2n = agent.critics.target[1].forward(&batch.next_obs, &next_action).q.detach();
+        let q1n = agent.critics.target.forward_member(0, &batch.next_obs, &next_action).q.detach();
+        let q2n = agent.critics.target.forward_member(1, &batch.next_obs, &next_action).q.detach();
         // expectation "target": Q' = q1' - beta (q2' - q2') = q1'
         let y = d2q_target(&batch.reward, &batch.terminated, &NextValues { q: q1n.shallow_clone(), q1: q1n, q2: q2n }, TargetMin::QAndQ2, 0.99);
         let want = CriticLoss::new(&out1.q.detach(), &out2.q.detach(), &y, &corr, 2.0);

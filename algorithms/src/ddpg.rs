@@ -127,17 +127,18 @@ impl Agent for Ddpg {
     fn update(&mut self, batch: &Batch) -> Metrics {
         let batch = &batch.to_device(self.actor.vs.device());
         let c = &self.config;
-        let (q, q_target) = (&self.critics.online[0], &self.critics.target[0]);
+        // One critic: member 0 of a one-member ensemble.
+        let (q, q_target) = (&self.critics.online, &self.critics.target);
 
         let target = tch::no_grad(|| {
             let next_action = self.actor.target.forward(&batch.next_obs);
-            td_target(&batch.reward, &batch.terminated, &q_target.forward(&batch.next_obs, &next_action).q, c.gamma)
+            td_target(&batch.reward, &batch.terminated, &q_target.forward_member(0, &batch.next_obs, &next_action).q, c.gamma)
         });
-        let q_value = q.forward(&batch.obs, &batch.action).q;
+        let q_value = q.forward_member(0, &batch.obs, &batch.action).q;
         let critic_loss = q_value.mse_loss(&target, Reduction::Mean);
         self.critics.opt.minimize(&critic_loss);
 
-        let actor_loss = -q.forward(&batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
+        let actor_loss = -q.forward_member(0, &batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
         self.actor.opt.minimize(&actor_loss);
         self.critics.soft_update(c.tau);
         self.actor.soft_update(c.tau);
@@ -207,11 +208,11 @@ mod tests {
     #[test]
     fn one_critic_and_every_network_steps_every_update() {
         let mut agent = tiny();
-        assert_eq!(agent.critics.online.len(), 1);
+        assert_eq!(agent.critics.online.members(), 1);
         let batch = tiny_batch(3, 2);
-        let q_value = agent.critics.online[0].forward(&batch.obs, &batch.action).q.detach();
+        let q_value = agent.critics.online.forward_member(0, &batch.obs, &batch.action).q.detach();
         let next_action = agent.actor.target.forward(&batch.next_obs);
-        let y = td_target(&batch.reward, &batch.terminated, &agent.critics.target[0].forward(&batch.next_obs, &next_action).q, 0.99).detach();
+        let y = td_target(&batch.reward, &batch.terminated, &agent.critics.target.forward_member(0, &batch.next_obs, &next_action).q, 0.99).detach();
         let expected_loss = (&q_value - &y).square().mean(Kind::Float).double_value(&[]);
         let before = [&agent.actor.vs, &agent.critics.vs, &agent.actor.target_vs, &agent.critics.target_vs].map(snapshot);
 

@@ -8,12 +8,12 @@ use std::path::Path;
 
 use anyhow::Context;
 use d2q_framework::checkpoint::State;
-use d2q_framework::critic::{CriticPlugin, CriticSpec};
+use d2q_framework::critic::{build_ensemble, CriticEnsemble, CriticPlugin, CriticSpec};
 use d2q_framework::layers::Precision;
 use d2q_framework::optimizer::Adam;
 use d2q_framework::registry;
 use d2q_framework::target_network::{hard_update, soft_update};
-use d2q_framework::{ActMode, AgentContext, ConfigError, Critic};
+use d2q_framework::{ActMode, AgentContext, ConfigError};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
 use tch::nn::VarStore;
@@ -36,15 +36,18 @@ pub struct ActorNetworks {
 }
 
 /// `n` critics `q_1..q_n`, their targets, and one Adam over all online critics.
+///
+/// The critics are an ensemble: with the `mlp` plugin one fused network whose layers carry a
+/// leading member dimension, so `q1` and `q2` cost one op sequence.
 pub struct CriticNetworks {
-    /// Parameters of every online critic (`q1/...`, `q2/...`).
+    /// Parameters of every online critic.
     pub vs: VarStore,
     /// Parameters of every target critic (frozen).
     pub target_vs: VarStore,
     /// `q_1..q_n`.
-    pub online: Vec<Box<dyn Critic>>,
+    pub online: Box<dyn CriticEnsemble>,
     /// `q_1'..q_n'`.
-    pub target: Vec<Box<dyn Critic>>,
+    pub target: Box<dyn CriticEnsemble>,
     /// Adam over `vs`.
     pub opt: Adam,
 }
@@ -70,9 +73,7 @@ pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks
     let plugin = registry::find::<CriticPlugin>(spec.critic).map_err(|e| ConfigError::new("critic", e.to_string()))?;
     let (obs_dim, act_dim) = (ctx.obs_dim as i64, ctx.act_dim as i64);
     let critic_spec = CriticSpec { obs_dim, act_dim, hidden: spec.hidden.to_vec(), precision: spec.precision };
-    let critics = |vs: &VarStore| -> Vec<Box<dyn Critic>> {
-        (1..=spec.critics).map(|i| (plugin.build)(&(vs.root() / format!("q{i}")), &critic_spec)).collect()
-    };
+    let critics = |vs: &VarStore| build_ensemble(plugin, &vs.root(), &critic_spec, spec.critics);
     let adam = |vs: &VarStore| Adam::new(vs, spec.lr);
 
     // Online networks first, actor then critics as in the reference, so the initial weights

@@ -168,19 +168,18 @@ impl Agent for Td3 {
         let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
         let c = &self.config;
-        let (q1, q2) = (&self.critics.online[0], &self.critics.online[1]);
-        let (q1_target, q2_target) = (&self.critics.target[0], &self.critics.target[1]);
+        let (critics, critics_target) = (&self.critics.online, &self.critics.target);
 
         let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
         let target = tch::no_grad(|| {
             let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
-            let q1_next = q1_target.forward(&batch.next_obs, &next_action).q;
-            let q2_next = q2_target.forward(&batch.next_obs, &next_action).q;
-            clipped_double_q_target(&batch.reward, &batch.terminated, &q1_next, &q2_next, c.gamma)
+            // q1' and q2' in one pass of the fused twin critics: [2, batch, 1].
+            let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
+            clipped_double_q_target(&batch.reward, &batch.terminated, &q_next.get(0), &q_next.get(1), c.gamma)
         });
 
-        let q1_value = q1.forward(&batch.obs, &batch.action).q;
-        let q2_value = q2.forward(&batch.obs, &batch.action).q;
+        let q_values = critics.forward(&batch.obs, &batch.action).q;
+        let (q1_value, q2_value) = (q_values.get(0), q_values.get(1));
         let critic_loss = q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean);
         self.critics.opt.minimize(&critic_loss);
 
@@ -192,7 +191,7 @@ impl Agent for Td3 {
         ];
 
         if self.updates % c.policy_delay == 0 {
-            let actor_loss = -q1.forward(&batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
+            let actor_loss = -critics.forward_member(0, &batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
             self.actor.opt.minimize(&actor_loss);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
@@ -304,17 +303,18 @@ mod tests {
     fn critic_loss_matches_the_definition() {
         let mut agent = tiny(1000);
         let batch = tiny_batch(3, 2);
-        let (q1, q2) = (&agent.critics.online[0], &agent.critics.online[1]);
-        let q1_value = q1.forward(&batch.obs, &batch.action).q.detach();
-        let q2_value = q2.forward(&batch.obs, &batch.action).q.detach();
+        // Each member on its own (not the fused pass the update takes).
+        let critics = &agent.critics.online;
+        let q1_value = critics.forward_member(0, &batch.obs, &batch.action).q.detach();
+        let q2_value = critics.forward_member(1, &batch.obs, &batch.action).q.detach();
         // The agent's first noise draws, reproduced from its seed.
         let noise = Tensor::from_slice(&gaussian(&mut Pcg64::seed_from_u64(NOISE_SEED), 8, 0.2)).view([4, 2]);
         let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, 0.5);
         let y = clipped_double_q_target(
             &batch.reward,
             &batch.terminated,
-            &agent.critics.target[0].forward(&batch.next_obs, &next_action).q,
-            &agent.critics.target[1].forward(&batch.next_obs, &next_action).q,
+            &agent.critics.target.forward_member(0, &batch.next_obs, &next_action).q,
+            &agent.critics.target.forward_member(1, &batch.next_obs, &next_action).q,
             0.99,
         )
         .detach();

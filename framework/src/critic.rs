@@ -2,7 +2,7 @@
 
 use tch::{nn, Tensor};
 
-use crate::layers::{linear, linear_stack, Dense, Precision};
+use crate::layers::{linear, linear_stack, pytorch_init, Dense, EnsembleDense, Precision};
 
 /// What a critic computes for a batch of (observation, action) pairs.
 pub struct CriticOutput {
@@ -13,6 +13,13 @@ pub struct CriticOutput {
     pub features: Tensor,
 }
 
+impl CriticOutput {
+    /// Member `i` of an ensemble's output (`q` `[members, batch, 1]` to `[batch, 1]`).
+    pub fn member(&self, i: usize) -> CriticOutput {
+        CriticOutput { q: self.q.select(0, i as i64), features: self.features.select(0, i as i64) }
+    }
+}
+
 /// A Q-network `Q(s, a)`.
 ///
 /// Implementations hold their parameters in the `nn::Path` they were built on, so the owning
@@ -21,6 +28,55 @@ pub trait Critic: Send {
     /// Q values and last-hidden-layer features for `obs` `[batch, obs_dim]` and `action`
     /// `[batch, act_dim]`.
     fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput;
+}
+
+/// Several critics over the same batch, evaluated together: the twin critics of TD3 and D2Q.
+pub trait CriticEnsemble: Send {
+    /// Number of critics.
+    fn members(&self) -> usize;
+    /// Every member's output: `q` `[members, batch, 1]`, `features` `[members, batch, f]`.
+    fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput;
+    /// Member `i` alone (TD3's actor follows `q1` only), as `[batch, ...]`.
+    fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor) -> CriticOutput;
+}
+
+/// Critics built one by one under `q1/`, `q2/`, ... and evaluated one after the other: the
+/// ensemble of a critic plugin that has no fused one.
+pub struct SeparateCritics {
+    members: Vec<Box<dyn Critic>>,
+}
+
+impl SeparateCritics {
+    /// `members` critics of `plugin` under `path / "q1"`, `path / "q2"`, ...
+    pub fn new(plugin: &CriticPlugin, path: &nn::Path, spec: &CriticSpec, members: usize) -> Self {
+        Self { members: (1..=members).map(|i| (plugin.build)(&(path / format!("q{i}")), spec)).collect() }
+    }
+}
+
+impl CriticEnsemble for SeparateCritics {
+    fn members(&self) -> usize {
+        self.members.len()
+    }
+
+    fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput {
+        let outputs: Vec<CriticOutput> = self.members.iter().map(|c| c.forward(obs, action)).collect();
+        let q: Vec<&Tensor> = outputs.iter().map(|o| &o.q).collect();
+        let features: Vec<&Tensor> = outputs.iter().map(|o| &o.features).collect();
+        CriticOutput { q: Tensor::stack(&q, 0), features: Tensor::stack(&features, 0) }
+    }
+
+    fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor) -> CriticOutput {
+        self.members[i].forward(obs, action)
+    }
+}
+
+/// Builds `members` critics of `plugin`: its fused ensemble when it has one, else
+/// [`SeparateCritics`].
+pub fn build_ensemble(plugin: &CriticPlugin, path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble> {
+    match plugin.build_ensemble {
+        Some(build) => build(path, spec, members),
+        None => Box::new(SeparateCritics::new(plugin, path, spec, members)),
+    }
 }
 
 /// The shape of the critic an algorithm asks for.
@@ -45,6 +101,10 @@ pub struct CriticPlugin {
     pub description: &'static str,
     /// Builds the critic's layers under `path`.
     pub build: fn(path: &nn::Path, spec: &CriticSpec) -> Box<dyn Critic>,
+    /// Builds `members` critics as one fused network under `path`, or `None` to evaluate
+    /// separately built critics one after the other ([`SeparateCritics`]). A fused ensemble
+    /// must compute what the separate critics compute, from the same initial weights.
+    pub build_ensemble: Option<fn(path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble>>,
 }
 
 inventory::collect!(CriticPlugin);
@@ -75,11 +135,69 @@ impl Critic for MlpCritic {
     }
 }
 
+/// `members` [`MlpCritic`]s fused: every layer is one batched product over a leading member
+/// dimension, so twin critics cost one op sequence.
+#[derive(Debug)]
+pub struct MlpEnsemble {
+    hidden: Vec<EnsembleDense>,
+    out: EnsembleDense,
+}
+
+impl MlpEnsemble {
+    /// Builds the layers under `path` (`hidden/0`, ..., `out`, each with a leading member
+    /// dimension). The initial weights are drawn member by member in the order `members`
+    /// separate [`MlpCritic`]s would draw them, so equal seeds give equal critics either way.
+    pub fn new(path: &nn::Path, spec: &CriticSpec, members: usize) -> Self {
+        let mut widths = vec![spec.obs_dim + spec.act_dim];
+        widths.extend(&spec.hidden);
+        widths.push(1);
+        let layers = widths.len() - 1;
+        let mut drawn: Vec<Vec<(Tensor, Tensor)>> = (0..layers).map(|_| Vec::with_capacity(members)).collect();
+        for _ in 0..members {
+            for (layer, pair) in widths.windows(2).enumerate() {
+                drawn[layer].push(pytorch_init(pair[0], pair[1], path.device()));
+            }
+        }
+        let out_members = drawn.pop().expect("an output layer");
+        let hidden = drawn
+            .iter()
+            .enumerate()
+            .map(|(i, members)| EnsembleDense::from_members(&(path / "hidden" / i.to_string()), members, spec.precision))
+            .collect();
+        Self { hidden, out: EnsembleDense::from_members(&(path / "out"), &out_members, Precision::F32) }
+    }
+}
+
+impl CriticEnsemble for MlpEnsemble {
+    fn members(&self) -> usize {
+        self.out.ws.size()[0] as usize
+    }
+
+    fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput {
+        let input = Tensor::cat(&[obs, action], 1);
+        let size = input.size();
+        let mut x = input.unsqueeze(0).expand([self.members() as i64, size[0], size[1]], false);
+        for layer in &self.hidden {
+            x = layer.forward(&x).relu();
+        }
+        CriticOutput { q: self.out.forward(&x), features: x }
+    }
+
+    fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor) -> CriticOutput {
+        let mut x = Tensor::cat(&[obs, action], 1);
+        for layer in &self.hidden {
+            x = layer.forward_member(i, &x).relu();
+        }
+        CriticOutput { q: self.out.forward_member(i, &x), features: x }
+    }
+}
+
 inventory::submit! {
     CriticPlugin {
         name: "mlp",
-        description: "MLP over concat(obs, action) with ReLU hidden layers (the TD3 paper's critic)",
+        description: "MLP over concat(obs, action) with ReLU hidden layers (the TD3 paper's critic); twin critics fused",
         build: |path, spec| Box::new(MlpCritic::new(path, spec)),
+        build_ensemble: Some(|path, spec, members| Box::new(MlpEnsemble::new(path, spec, members))),
     }
 }
 
@@ -102,5 +220,71 @@ mod tests {
         // q is the output layer applied to the features.
         let q = out.features.apply(&critic.out);
         assert!(q.allclose(&out.q, 1e-6, 1e-6, false));
+    }
+
+    /// Two separate MLP critics and the fused ensemble, built from the same seed, on one batch.
+    fn separate_and_fused(precision: Precision) -> (VarStore, SeparateCritics, VarStore, MlpEnsemble, Tensor, Tensor) {
+        let spec = CriticSpec { obs_dim: 11, act_dim: 3, hidden: vec![40, 30], precision };
+        let plugin = crate::registry::find::<CriticPlugin>("mlp").unwrap();
+        tch::manual_seed(7);
+        let separate_vs = VarStore::new(Device::Cpu);
+        let separate = SeparateCritics::new(plugin, &separate_vs.root(), &spec, 2);
+        tch::manual_seed(7);
+        let fused_vs = VarStore::new(Device::Cpu);
+        let fused = MlpEnsemble::new(&fused_vs.root(), &spec, 2);
+        let obs = Tensor::randn([64, 11], (Kind::Float, Device::Cpu));
+        let act = Tensor::randn([64, 3], (Kind::Float, Device::Cpu)).tanh();
+        (separate_vs, separate, fused_vs, fused, obs, act)
+    }
+
+    #[test]
+    fn the_fused_ensemble_equals_two_separate_critics_in_weights_outputs_and_gradients() {
+        let (separate_vs, separate, fused_vs, fused, obs, act) = separate_and_fused(Precision::F32);
+        let theirs = separate_vs.variables();
+        let ours = fused_vs.variables();
+        assert_eq!(ours.len(), 6);
+        for (name, fused_var) in &ours {
+            for member in 0..2 {
+                let separate_var = &theirs[&format!("q{}.{name}", member + 1)];
+                assert!(fused_var.get(member as i64).equal(separate_var), "{name} of member {member}: same initial values");
+            }
+        }
+
+        let (a, b) = (separate.forward(&obs, &act), fused.forward(&obs, &act));
+        assert_eq!(b.q.size(), [2, 64, 1]);
+        assert_eq!(b.features.size(), [2, 64, 30]);
+        assert!(a.q.allclose(&b.q, 1e-5, 1e-6, false) && a.features.allclose(&b.features, 1e-5, 1e-6, false));
+        for member in 0..2 {
+            assert!(fused.forward_member(member, &obs, &act).q.allclose(&b.member(member).q, 1e-5, 1e-6, false), "member {member} alone");
+        }
+
+        // A loss that weighs the members differently and uses the features (as D2Q's does).
+        let loss = |out: &CriticOutput| {
+            (out.q.select(0, 0) - 1.0).square().mean(Kind::Float) + out.q.select(0, 1).square().mean(Kind::Float) * 3.0
+                + (out.features.select(0, 0) * out.features.select(0, 1)).mean(Kind::Float)
+        };
+        loss(&a).backward();
+        loss(&b).backward();
+        for (name, fused_var) in &ours {
+            for member in 0..2 {
+                let separate_grad = theirs[&format!("q{}.{name}", member + 1)].grad();
+                let fused_grad = fused_var.grad().get(member as i64);
+                assert!(fused_grad.allclose(&separate_grad, 1e-4, 1e-6, false), "gradient of {name}, member {member}");
+                assert!(separate_grad.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} gets a gradient");
+            }
+        }
+    }
+
+    #[test]
+    fn the_fused_ensemble_in_bf16_stays_close_to_float32() {
+        let (_, separate, _, fused, obs, act) = separate_and_fused(Precision::Bf16);
+        let exact = separate.forward(&obs, &act).q;
+        let (_, _, _, fused_f32, _, _) = separate_and_fused(Precision::F32);
+        let reference = fused_f32.forward(&obs, &act).q;
+        let approx = fused.forward(&obs, &act).q;
+        let scale = reference.abs().max().double_value(&[]);
+        let rel = (&approx - &reference).abs().max().double_value(&[]) / scale;
+        assert!(rel > 0.0 && rel < 3e-2, "bfloat16 rounding only: {rel}");
+        assert!(exact.allclose(&approx, 3e-2 * scale, 3e-2 * scale, false));
     }
 }

@@ -75,6 +75,56 @@ pub fn linear_stack(path: &nn::Path, in_dim: i64, hidden: &[i64], precision: Pre
     layers
 }
 
+/// `members` linear layers of the same shape applied together: `y_i = x_i W_i^T + b_i`, one
+/// batched matrix product (`baddbmm`) for all of them. Twin critics are an ensemble of two; the
+/// same layers could carry several seeds at once.
+#[derive(Debug)]
+pub struct EnsembleDense {
+    /// `[members, out, in]`, float32.
+    pub ws: Tensor,
+    /// `[members, out]`, float32.
+    pub bs: Tensor,
+    /// What the product runs in.
+    pub precision: Precision,
+}
+
+/// One member's initial weight and bias, drawn as [`Dense::new`] draws them.
+pub fn pytorch_init(in_dim: i64, out_dim: i64, device: tch::Device) -> (Tensor, Tensor) {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let draw = |shape: &[i64]| Tensor::zeros(shape, (Kind::Float, device)).uniform_(-bound, bound);
+    (draw(&[out_dim, in_dim]), draw(&[out_dim]))
+}
+
+impl EnsembleDense {
+    /// Creates `weight` and `bias` under `path` from each member's initial weight and bias
+    /// (see [`pytorch_init`]).
+    pub fn from_members(path: &nn::Path, members: &[(Tensor, Tensor)], precision: Precision) -> Self {
+        let (ws, bs): (Vec<&Tensor>, Vec<&Tensor>) = members.iter().map(|(w, b)| (w, b)).unzip();
+        let ws = path.var_copy("weight", &Tensor::stack(&ws, 0));
+        let bs = path.var_copy("bias", &Tensor::stack(&bs, 0));
+        Self { ws, bs, precision }
+    }
+
+    /// Every member on its own input: `x` `[members, batch, in]` to `[members, batch, out]`.
+    pub fn forward(&self, x: &Tensor) -> Tensor {
+        let weights = self.ws.transpose(1, 2);
+        match self.precision {
+            Precision::F32 => self.bs.unsqueeze(1).baddbmm(x, &weights, 1, 1),
+            Precision::Bf16 => {
+                let bf16 = |t: &Tensor| t.to_kind(Kind::BFloat16);
+                bf16(&self.bs.unsqueeze(1)).baddbmm(&bf16(x), &bf16(&weights), 1, 1).to_kind(Kind::Float)
+            }
+        }
+    }
+
+    /// Member `i` alone: `x` `[batch, in]` to `[batch, out]`, the same numbers as a [`Dense`]
+    /// with member `i`'s parameters.
+    pub fn forward_member(&self, i: usize, x: &Tensor) -> Tensor {
+        let member = Dense { ws: self.ws.select(0, i as i64), bs: self.bs.select(0, i as i64), precision: self.precision };
+        nn::Module::forward(&member, x)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

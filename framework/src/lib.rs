@@ -22,7 +22,7 @@ pub mod trainer;
 
 pub use agent::{ActMode, Agent, AgentContext, AlgorithmPlugin, Metrics, ReplaySettings};
 pub use config::{ConfigError, Override, RunConfig};
-pub use critic::{Critic, CriticOutput, CriticPlugin, CriticSpec, MlpCritic};
+pub use critic::{Critic, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, MlpCritic};
 pub use env::{Env, EnvError, EnvPlugin, Step};
 pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferPlugin, Transition, UniformReplayBuffer};
 pub use space::BoxSpace;

@@ -44,6 +44,8 @@ d2q_framework::inventory::submit! {
         name: "layernorm-mlp",
         description: "MLP with layer normalisation before each ReLU (example plugin crate)",
         build: |path, spec| Box::new(LayerNormCritic::new(path, spec)),
+        // No fused version: twin critics are built one by one and run one after the other.
+        build_ensemble: None,
     }
 }
 
