@@ -170,7 +170,7 @@ impl MlpEnsemble {
 
 impl CriticEnsemble for MlpEnsemble {
     fn members(&self) -> usize {
-        self.out.ws.size()[0] as usize
+        self.out.bs.size()[0] as usize
     }
 
     fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput {
@@ -246,7 +246,10 @@ mod tests {
         for (name, fused_var) in &ours {
             for member in 0..2 {
                 let separate_var = &theirs[&format!("q{}.{name}", member + 1)];
-                assert!(fused_var.get(member as i64).equal(separate_var), "{name} of member {member}: same initial values");
+                let fused_member = fused_var.get(member as i64);
+                // Fused weights are stored transposed, `[in, out]`.
+                let fused_member = if name.ends_with("weight") { fused_member.transpose(0, 1) } else { fused_member };
+                assert!(fused_member.equal(separate_var), "{name} of member {member}: same initial values");
             }
         }
 
@@ -269,6 +272,7 @@ mod tests {
             for member in 0..2 {
                 let separate_grad = theirs[&format!("q{}.{name}", member + 1)].grad();
                 let fused_grad = fused_var.grad().get(member as i64);
+                let fused_grad = if name.ends_with("weight") { fused_grad.transpose(0, 1) } else { fused_grad };
                 assert!(fused_grad.allclose(&separate_grad, 1e-4, 1e-6, false), "gradient of {name}, member {member}");
                 assert!(separate_grad.abs().sum(Kind::Float).double_value(&[]) > 0.0, "{name} gets a gradient");
             }

@@ -80,7 +80,8 @@ pub fn linear_stack(path: &nn::Path, in_dim: i64, hidden: &[i64], precision: Pre
 /// same layers could carry several seeds at once.
 #[derive(Debug)]
 pub struct EnsembleDense {
-    /// `[members, out, in]`, float32.
+    /// `[members, in, out]`, float32: each member's [`Dense`] weight transposed, so that the
+    /// batched product and its weight gradient need no transposes.
     pub ws: Tensor,
     /// `[members, out]`, float32.
     pub bs: Tensor,
@@ -99,7 +100,7 @@ impl EnsembleDense {
     /// Creates `weight` and `bias` under `path` from each member's initial weight and bias
     /// (see [`pytorch_init`]).
     pub fn from_members(path: &nn::Path, members: &[(Tensor, Tensor)], precision: Precision) -> Self {
-        let (ws, bs): (Vec<&Tensor>, Vec<&Tensor>) = members.iter().map(|(w, b)| (w, b)).unzip();
+        let (ws, bs): (Vec<Tensor>, Vec<&Tensor>) = members.iter().map(|(w, b)| (w.transpose(0, 1), b)).unzip();
         let ws = path.var_copy("weight", &Tensor::stack(&ws, 0));
         let bs = path.var_copy("bias", &Tensor::stack(&bs, 0));
         Self { ws, bs, precision }
@@ -107,12 +108,11 @@ impl EnsembleDense {
 
     /// Every member on its own input: `x` `[members, batch, in]` to `[members, batch, out]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
-        let weights = self.ws.transpose(1, 2);
         match self.precision {
-            Precision::F32 => self.bs.unsqueeze(1).baddbmm(x, &weights, 1, 1),
+            Precision::F32 => self.bs.unsqueeze(1).baddbmm(x, &self.ws, 1, 1),
             Precision::Bf16 => {
                 let bf16 = |t: &Tensor| t.to_kind(Kind::BFloat16);
-                bf16(&self.bs.unsqueeze(1)).baddbmm(&bf16(x), &bf16(&weights), 1, 1).to_kind(Kind::Float)
+                bf16(&self.bs.unsqueeze(1)).baddbmm(&bf16(x), &bf16(&self.ws), 1, 1).to_kind(Kind::Float)
             }
         }
     }
@@ -120,7 +120,7 @@ impl EnsembleDense {
     /// Member `i` alone: `x` `[batch, in]` to `[batch, out]`, the same numbers as a [`Dense`]
     /// with member `i`'s parameters.
     pub fn forward_member(&self, i: usize, x: &Tensor) -> Tensor {
-        let member = Dense { ws: self.ws.select(0, i as i64), bs: self.bs.select(0, i as i64), precision: self.precision };
+        let member = Dense { ws: self.ws.select(0, i as i64).transpose(0, 1), bs: self.bs.select(0, i as i64), precision: self.precision };
         nn::Module::forward(&member, x)
     }
 }

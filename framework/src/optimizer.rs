@@ -10,12 +10,73 @@
 //! gradients and no `.grad` buffers need zeroing; and the state (moments, step count) is plain
 //! tensors that a checkpoint can save and restore. Updates run tensor by tensor, as libtorch's
 //! own Adam does: one pass over a flat buffer of all parameters measured slower here (the
-//! per-tensor passes stay in cache).
+//! per-tensor passes stay in cache). On the CPU each tensor's step is one fused pass in Rust
+//! ([`fused_step`]) rather than seven libtorch ops.
 
 use tch::nn::VarStore;
 use tch::Tensor;
 
 use crate::checkpoint::State;
+
+/// One parameter's Adam step as libtorch ops (seven passes over the tensor): the path for
+/// tensors [`fused_step`] does not take (on a GPU).
+#[allow(clippy::too_many_arguments)]
+fn aten_step(p: &mut Tensor, m: &mut Tensor, v: &mut Tensor, g: &Tensor, beta1: f64, beta2: f64, scale: f64, offset: f64) {
+    let _ = m.lerp_(g, 1.0 - beta1); // beta1 m + (1 - beta1) g
+    let _ = v.lerp_(&g.square(), 1.0 - beta2); // beta2 v + (1 - beta2) g^2
+    let scaled_denom = v.sqrt().g_mul_scalar_(scale).g_add_scalar_(offset);
+    let _ = p.addcdiv_(m, &scaled_denom);
+}
+
+/// One parameter's Adam step in a single pass over contiguous float32 CPU tensors (what
+/// PyTorch's `fused=True` Adam does on a GPU); `false`, with nothing changed, for other
+/// tensors. The element-wise ops are the same as [`aten_step`]'s, in float32.
+#[allow(clippy::too_many_arguments)]
+fn fused_step(p: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, beta1: f64, beta2: f64, scale: f64, offset: f64) -> bool {
+    let (w1, w2, scale, offset) = ((1.0 - beta1) as f32, (1.0 - beta2) as f32, scale as f32, offset as f32);
+    with_cpu_slices([p, m, v, g], |[p, m, v, g]| {
+        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g.iter()) {
+            // lerp as libtorch computes it for weights below 0.5: a + w (b - a).
+            *m += w1 * (g - *m);
+            *v += w2 * (g * g - *v);
+            *p += *m / (v.sqrt() * scale + offset);
+        }
+    })
+}
+
+/// Runs `f` on the elements of `tensors` as mutable slices, when every one is a contiguous
+/// float32 CPU tensor of the same length and no two share memory; otherwise returns `false`
+/// without running it.
+///
+/// This is how the optimizer and the soft update make one pass over their tensors instead of
+/// one libtorch op (and one temporary) per arithmetic step. Callers run under `no_grad` on
+/// tensors no graph will use again (autograd's version counters do not see these writes).
+#[allow(unsafe_code)]
+pub(crate) fn with_cpu_slices<const N: usize>(tensors: [&Tensor; N], f: impl FnOnce([&mut [f32]; N])) -> bool {
+    let n = tensors[0].numel();
+    if tensors.iter().any(|t| t.device() != tch::Device::Cpu || t.kind() != tch::Kind::Float || !t.is_contiguous() || t.numel() != n) {
+        return false;
+    }
+    if n == 0 {
+        return true;
+    }
+    let starts = tensors.map(|t| t.data_ptr() as usize);
+    let bytes = n * std::mem::size_of::<f32>();
+    for i in 0..N {
+        for j in i + 1..N {
+            if starts[i] < starts[j] + bytes && starts[j] < starts[i] + bytes {
+                return false;
+            }
+        }
+    }
+    // SAFETY: each start is the first of `n` initialised, contiguous, aligned f32 elements owned
+    // by a tensor borrowed for the whole call (checked above: CPU, float32, contiguous, numel n);
+    // the ranges are pairwise disjoint (checked above), so the slices do not alias each other;
+    // and the trainer is single-threaded, so no other code reads or writes them while `f` runs.
+    let slices = starts.map(|start| unsafe { std::slice::from_raw_parts_mut(start as *mut f32, n) });
+    f(slices);
+    true
+}
 
 /// Adam over every trainable variable of a [`VarStore`].
 #[derive(Debug)]
@@ -52,15 +113,18 @@ impl Adam {
         // p += m / (denom k) with denom = sqrt(v) / sqrt(1 - beta2^t) + eps and
         // k = -(1 - beta1^t) / lr, folded into two scalar operations on sqrt(v).
         let k = -bias_correction1 / self.lr;
+        let (scale, offset) = (k / bias_correction2_sqrt, self.eps * k);
         tch::no_grad(|| {
             for (((p, m), v), g) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq).zip(&grads) {
                 if !g.defined() {
                     continue;
                 }
-                let _ = m.lerp_(g, 1.0 - self.beta1); // beta1 m + (1 - beta1) g
-                let _ = v.lerp_(&g.square(), 1.0 - self.beta2); // beta2 v + (1 - beta2) g^2
-                let scaled_denom = v.sqrt().g_mul_scalar_(k / bias_correction2_sqrt).g_add_scalar_(self.eps * k);
-                let _ = p.addcdiv_(m, &scaled_denom);
+                // A weight used transposed gets a transposed gradient: one copy makes it fit the
+                // fused pass.
+                let g = if g.is_contiguous() { g.shallow_clone() } else { g.contiguous() };
+                if !fused_step(p, m, v, &g, self.beta1, self.beta2, scale, offset) {
+                    aten_step(p, m, v, &g, self.beta1, self.beta2, scale, offset);
+                }
             }
         });
     }
@@ -136,7 +200,9 @@ mod tests {
             (vs, l1, l2)
         };
         let (ours_vs, o1, o2) = build(0);
-        let (ref_vs, r1, r2) = build(0);
+        let (mut ref_vs, r1, r2) = build(1);
+        // The same start (copied: other tests draw from torch's global generator meanwhile).
+        ref_vs.copy(&ours_vs).unwrap();
         let mut ours = Adam::new(&ours_vs, 1e-2);
         let mut reference = nn::Adam::default().build(&ref_vs, 1e-2).unwrap();
         let x = Tensor::from_slice(&[0.5f32, -1.0, 2.0, 1.5, 0.0, -0.5]).view([2, 3]);
@@ -151,6 +217,25 @@ mod tests {
         }
         assert_eq!(ours.steps(), 20);
         assert!(!o1.ws.grad().defined(), ".grad is never filled");
+    }
+
+    #[test]
+    fn the_fused_cpu_step_equals_libtorch_ops() {
+        // Deterministic values without torch's global generator (other tests use it meanwhile).
+        let make = || (1..=4).map(|k| (Tensor::arange(2100, (Kind::Float, Device::Cpu)) * (0.37 * k as f64)).sin().view([300, 7])).collect::<Vec<_>>();
+        let (fused, ops) = (make(), make());
+        let (mut p, mut m, mut v) = (ops[0].copy(), ops[1].copy(), ops[2].square() + 0.01);
+        let (fp, fm, fv) = (fused[0].copy(), fused[1].copy(), fused[2].square() + 0.01);
+        for _ in 0..3 {
+            assert!(fused_step(&fp, &fm, &fv, &fused[3], 0.9, 0.999, -0.2, -1e-9));
+            aten_step(&mut p, &mut m, &mut v, &ops[3], 0.9, 0.999, -0.2, -1e-9);
+        }
+        for (a, b) in [(&fp, &p), (&fm, &m), (&fv, &v)] {
+            let worst = ((a - b).abs() / (b.abs() + 1e-6)).max().double_value(&[]);
+            assert!(worst < 1e-5, "relative difference {worst}");
+        }
+        assert!(!fused_step(&fp, &fm, &fv, &fused[3].transpose(0, 1), 0.9, 0.999, -0.2, -1e-9), "a non-contiguous gradient takes the libtorch path");
+        assert!(!fused_step(&fp, &fp, &fv, &fused[3], 0.9, 0.999, -0.2, -1e-9), "aliased tensors are refused");
     }
 
     #[test]

@@ -13,8 +13,15 @@ pub fn soft_update(target: &VarStore, online: &VarStore, tau: f64) {
     tch::no_grad(|| {
         for (name, mut t) in target.variables() {
             let o = online_vars.get(&name).unwrap_or_else(|| panic!("soft_update: no online variable named {name}"));
-            // t += tau (o - t): one fused in-place op, so optimizers and views holding `t` see it.
-            let _ = t.lerp_(o, tau);
+            // t += tau (o - t), in place so that views holding `t` see it: one pass in Rust on
+            // the CPU, libtorch's lerp elsewhere.
+            let fused = crate::optimizer::with_cpu_slices([&t, o], |[t, o]| {
+                let tau = tau as f32;
+                t.iter_mut().zip(o.iter()).for_each(|(t, o)| *t += tau * (o - *t));
+            });
+            if !fused {
+                let _ = t.lerp_(o, tau);
+            }
         }
     });
 }
