@@ -37,11 +37,24 @@ fn fused_step(p: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, beta1: f64, beta2:
     with_cpu_slices([p, m, v, g], |[p, m, v, g]| {
         for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g.iter()) {
             // lerp as libtorch computes it for weights below 0.5: a + w (b - a).
-            *m += w1 * (g - *m);
-            *v += w2 * (g * g - *v);
+            *m = flush_subnormal(*m + w1 * (g - *m));
+            *v = flush_subnormal(*v + w2 * (g * g - *v));
             *p += *m / (v.sqrt() * scale + offset);
         }
     })
+}
+
+/// `x`, or 0 when `x` is subnormal. The moments of a parameter whose gradient stays 0 (a dead
+/// ReLU unit) decay geometrically into subnormal floats, and arithmetic on those runs about a
+/// hundred times slower on x86 CPUs: in a Hopper run, unflushed moments made this loop half of
+/// all the time. A subnormal moment is below 1.2e-38, far under `eps`, so the step is unchanged.
+#[inline]
+fn flush_subnormal(x: f32) -> f32 {
+    if x.abs() < f32::MIN_POSITIVE {
+        0.0
+    } else {
+        x
+    }
 }
 
 /// Runs `f` on the elements of `tensors` as mutable slices, when every one is a contiguous
