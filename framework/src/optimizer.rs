@@ -252,6 +252,22 @@ mod tests {
     }
 
     #[test]
+    fn the_moments_of_a_parameter_without_gradient_decay_to_zero_not_to_subnormals() {
+        let p = Tensor::from_slice(&[0.5f32]);
+        let (m, v) = (Tensor::from_slice(&[1e-36f32]), Tensor::from_slice(&[1e-36f32]));
+        let g = Tensor::from_slice(&[0.0f32]);
+        for _ in 0..60 {
+            assert!(fused_step(&p, &m, &v, &g, 0.9, 0.999, -0.1, -1e-9));
+            for x in [m.double_value(&[0]) as f32, v.double_value(&[0]) as f32] {
+                assert!(!x.is_subnormal(), "{x:e} is subnormal");
+            }
+        }
+        // 1e-36 * 0.9^60 is below f32::MIN_POSITIVE: the first moment reached 0 exactly.
+        assert_eq!(m.double_value(&[0]), 0.0);
+        assert!(v.double_value(&[0]) > 0.0, "0.999^60 keeps the second moment normal");
+    }
+
+    #[test]
     fn only_the_optimizers_parameters_are_differentiated_and_state_round_trips() {
         let vs_a = VarStore::new(Device::Cpu);
         let a = vs_a.root().randn("a", &[4], 0.0, 1.0);
