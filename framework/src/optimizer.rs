@@ -34,14 +34,23 @@ fn aten_step(p: &mut Tensor, m: &mut Tensor, v: &mut Tensor, g: &Tensor, beta1: 
 #[allow(clippy::too_many_arguments)]
 fn fused_step(p: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, beta1: f64, beta2: f64, scale: f64, offset: f64) -> bool {
     let (w1, w2, scale, offset) = ((1.0 - beta1) as f32, (1.0 - beta2) as f32, scale as f32, offset as f32);
-    with_cpu_slices([p, m, v, g], |[p, m, v, g]| {
-        for (((p, m), v), &g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(g.iter()) {
-            // lerp as libtorch computes it for weights below 0.5: a + w (b - a).
-            *m = flush_subnormal(*m + w1 * (g - *m));
-            *v = flush_subnormal(*v + w2 * (g * g - *v));
-            *p += *m / (v.sqrt() * scale + offset);
-        }
-    })
+    with_cpu_slices([p, m, v, g], |[p, m, v, g]| adam_kernel(p, m, v, g, w1, w2, scale, offset))
+}
+
+/// The fused step's loop. A function of its own, so that its slice arguments are known not to
+/// alias and the loop is vectorised.
+#[allow(clippy::too_many_arguments)]
+#[inline(never)]
+fn adam_kernel(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], w1: f32, w2: f32, scale: f32, offset: f32) {
+    let n = p.len();
+    let (m, v, g) = (&mut m[..n], &mut v[..n], &g[..n]);
+    for i in 0..n {
+        // lerp as libtorch computes it for weights below 0.5: a + w (b - a).
+        let m_i = flush_subnormal(m[i] + w1 * (g[i] - m[i]));
+        let v_i = flush_subnormal(v[i] + w2 * (g[i] * g[i] - v[i]));
+        p[i] += m_i / (v_i.sqrt() * scale + offset);
+        (m[i], v[i]) = (m_i, v_i);
+    }
 }
 
 /// `x`, or 0 when `x` is subnormal. The moments of a parameter whose gradient stays 0 (a dead
