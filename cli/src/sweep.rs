@@ -200,8 +200,8 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     }
     fs::create_dir_all(dir.join("logs")).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", dir.join("logs").display()))?;
 
-    // Ctrl-C or SIGTERM: start no more runs, let the running ones checkpoint (the terminal's
-    // Ctrl-C reaches them too) and wait for them.
+    // Ctrl-C or SIGTERM: start no more runs, pass it on to the running ones (which checkpoint
+    // and exit) and wait for them.
     let interrupt = crate::interrupt_flag()?;
     let trained = train_all(&dir, &runs, &found, &to_train, &mut manifest, &Pool { jobs, quiet: args.quiet, interrupt: &interrupt })?;
     if interrupt.load(Ordering::SeqCst) {
