@@ -104,8 +104,11 @@ pub struct CriticPlugin {
     /// Builds `members` critics as one fused network under `path`, or `None` to evaluate
     /// separately built critics one after the other ([`SeparateCritics`]). A fused ensemble
     /// must compute what the separate critics compute, from the same initial weights.
-    pub build_ensemble: Option<fn(path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble>>,
+    pub build_ensemble: Option<BuildEnsemble>,
 }
+
+/// Builds `members` critics as one network under a path (see [`CriticPlugin::build_ensemble`]).
+pub type BuildEnsemble = fn(path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble>;
 
 inventory::collect!(CriticPlugin);
 
