@@ -14,8 +14,9 @@ use d2q_framework::trainer::{self, Interrupted, TrainOptions, TrainSummary};
 
 static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-/// A small Pendulum-v1 run of `algo`: 700 steps (episodes of 200, so a stop at a step that is
-/// not a multiple of 200 lands mid-episode), updates from step 150, checkpoints every 250.
+/// A small Pendulum-v1 run of `algo` (another env with `env=...` in `extra`): 700 steps
+/// (episodes of 200, so a stop at a step that is not a multiple of 200 lands mid-episode),
+/// updates from step 150, checkpoints every 250.
 fn config(algo: &str, extra: &[&str]) -> config::ResolvedConfig {
     let base = [
         format!("algo={algo}"),
@@ -86,6 +87,18 @@ fn d2q_with_a_running_mean_resumes_bit_for_bit() {
 #[test]
 fn ddpg_resumes_bit_for_bit() {
     assert_resumes_exactly("ddpg", &[], 250);
+}
+
+#[test]
+fn a_native_mujoco_env_resumes_bit_for_bit() {
+    // Hopper-v5 episodes end early under a poor policy: the stop lands in a later episode, whose
+    // state the resume rebuilds by replaying its actions through MuJoCo.
+    assert_resumes_exactly("td3", &["env=Hopper-v5"], 333);
+}
+
+#[test]
+fn a_gymnasium_env_resumes_bit_for_bit() {
+    assert_resumes_exactly("td3", &["env=gym:Pendulum-v1"], 333);
 }
 
 #[test]
