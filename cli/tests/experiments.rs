@@ -9,7 +9,7 @@ use d2q_framework::config;
 use d2q_framework::trainer::{self, TrainOptions};
 
 mod common;
-use common::{assert_one_line_error, d2q};
+use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint};
 
 fn stdout(out: &Output) -> String {
     assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
@@ -150,24 +150,6 @@ fn plot_writes_a_valid_png_and_svg_of_the_learning_curves() {
 /// A tiny D2Q config on Pendulum-v1 for sweeps: 300 steps, an evaluation every 100.
 const TINY: &str = "algo = \"d2q\"\nenv = \"Pendulum-v1\"\nsteps = 300\nstart_steps = 100\neval_every = 100\neval_episodes = 1\nlog_every = 100\n\n[agent]\nhidden = [16, 16]\n";
 
-fn snapshot(sweep: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut files = Vec::new();
-    for run in fs::read_dir(sweep.join("runs")).unwrap() {
-        let mut folders = vec![run.unwrap().path()];
-        while let Some(folder) = folders.pop() {
-            for file in fs::read_dir(folder).unwrap() {
-                let path = file.unwrap().path();
-                if path.is_dir() {
-                    folders.push(path);
-                } else {
-                    files.push((path.clone(), fs::read(&path).unwrap()));
-                }
-            }
-        }
-    }
-    files.sort();
-    files
-}
 
 #[test]
 fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
@@ -196,10 +178,10 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
         assert_eq!(events, 1, "a TensorBoard event file in {}", run_dir.display());
     }
 
-    let before = snapshot(&sweep);
+    let before = snapshot(&sweep.join("runs"));
     let printed = stdout(&d2q(&args, dir.path()));
     assert!(printed.contains("4 runs: 0 trained now, 4 already finished, 0 failed"), "{printed}");
-    assert!(snapshot(&sweep) == before, "no run directory changed");
+    assert!(snapshot(&sweep.join("runs")) == before, "no run directory changed");
 
     // An interrupted run (its last evaluation missing) is trained again, the others are not.
     let eval = sweep.join("runs/lambda2_seed1/eval.csv");
@@ -238,12 +220,12 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
     assert!(colours > 20 && has_blue, "an ablation line is drawn ({colours} colours)");
 
     // The same directory with another grid is refused before anything changes.
-    let before = snapshot(&sweep);
+    let before = snapshot(&sweep.join("runs"));
     let out = d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,4", "--out", "sw"], dir.path());
     assert_one_line_error(&out, &["sweep directory sw", "lambda2_seed0", "does not plan", "another --out"]);
     let out = d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--set", "agent.lr=0.01", "--out", "sw"], dir.path());
     assert_one_line_error(&out, &["run `lambda0_seed0`", "different config", "`agent.lr` (0.001 vs 0.01"]);
-    assert!(snapshot(&sweep) == before, "nothing changed");
+    assert!(snapshot(&sweep.join("runs")) == before, "nothing changed");
 }
 
 #[test]
@@ -375,11 +357,7 @@ fn an_interrupted_sweep_stops_its_runs_with_checkpoints_and_resumes_them() {
         .spawn()
         .unwrap();
     let first = dir.path().join("sw/runs/seed0");
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
-    while !first.join("checkpoints/step-000000000500.ckpt").exists() {
-        assert!(sweep.try_wait().unwrap().is_none() && std::time::Instant::now() < deadline, "no checkpoint at 500");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    wait_for_checkpoint(&first, 500, &mut sweep);
     // What a Ctrl-C in the terminal does: SIGINT to the sweep (its runs have their own group).
     assert!(std::process::Command::new("kill").arg("-INT").arg(sweep.id().to_string()).status().unwrap().success());
     let out = sweep.wait_with_output().unwrap();

@@ -2,14 +2,13 @@
 //! where an uninterrupted run ends; bad input, including bad checkpoints and resumes that would
 //! change what is trained, gives one line and leaves every existing file as it was.
 
-use std::collections::BTreeMap;
 use std::fs;
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 mod common;
-use common::{assert_one_line_error, d2q, write};
+use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint, write};
 
 /// A Pendulum-v1 TD3 run of about three seconds, checkpointing every 500 steps.
 const RUN: [&str; 22] = [
@@ -24,17 +23,6 @@ fn run_args(run_dir: &str) -> Vec<&str> {
 
 fn spawn(args: &[&str], cwd: &Path) -> Child {
     Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
-}
-
-/// Waits until `run_dir` holds the checkpoint of `step` (the child is still training then).
-fn wait_for_checkpoint(run_dir: &Path, step: u64, child: &mut Child) {
-    let path = run_dir.join(format!("checkpoints/step-{step:012}.ckpt"));
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !path.exists() {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before writing {}", path.display());
-        assert!(Instant::now() < deadline, "no {} after two minutes", path.display());
-        std::thread::sleep(Duration::from_millis(20));
-    }
 }
 
 /// Steps of the `kind` rows of a `metrics.jsonl`, every line parsed as JSON.
@@ -70,14 +58,20 @@ fn assert_matches_reference(run_dir: &Path) {
     }
 }
 
-#[test]
-fn a_run_killed_with_sigkill_resumes_and_logs_every_step_once() {
+/// Starts [`RUN`] in a new folder and kills it (SIGKILL) once it has checkpointed `step`.
+fn killed_after_checkpoint(step: u64) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
     let mut child = spawn(&run_args("run"), dir.path());
     let run_dir = dir.path().join("run");
-    wait_for_checkpoint(&run_dir, 1000, &mut child);
+    wait_for_checkpoint(&run_dir, step, &mut child);
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
+    (dir, run_dir)
+}
+
+#[test]
+fn a_run_killed_with_sigkill_resumes_and_logs_every_step_once() {
+    let (dir, run_dir) = killed_after_checkpoint(1000);
     let metrics = fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     assert!(steps(&metrics, "eval").contains(&1000), "the kill came after the checkpoint at 1000");
 
@@ -90,12 +84,7 @@ fn a_run_killed_with_sigkill_resumes_and_logs_every_step_once() {
 
 #[test]
 fn a_half_written_last_line_is_dropped_on_resume() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut child = spawn(&run_args("run"), dir.path());
-    let run_dir = dir.path().join("run");
-    wait_for_checkpoint(&run_dir, 500, &mut child);
-    child.kill().unwrap();
-    child.wait().unwrap();
+    let (dir, run_dir) = killed_after_checkpoint(500);
     // What a kill in the middle of a write leaves.
     fs::OpenOptions::new().append(true).open(run_dir.join("metrics.jsonl")).unwrap().write_all(b"{\"kind\":\"train\",\"st").unwrap();
     let out = d2q(&["train", "--resume", "run", "--quiet"], dir.path());
@@ -103,7 +92,6 @@ fn a_half_written_last_line_is_dropped_on_resume() {
     assert_matches_reference(&run_dir);
 }
 
-use std::io::Write as _;
 
 #[test]
 fn ctrl_c_and_sigterm_checkpoint_say_how_to_resume_and_exit_130() {
@@ -144,23 +132,6 @@ fn a_finished_run_resumed_with_more_steps_trains_on() {
     assert_eq!(steps(&metrics, "train"), (1..=30).map(|k| k * 100).collect::<Vec<_>>());
     let config = fs::read_to_string(dir.path().join("run/config.toml")).unwrap();
     assert!(config.contains("steps = 3000"), "config.toml shows the new length: {config}");
-}
-
-/// Every file under `dir` with its bytes.
-fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut files = BTreeMap::new();
-    let mut stack = vec![dir.to_owned()];
-    while let Some(folder) = stack.pop() {
-        for entry in fs::read_dir(&folder).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                files.insert(path.clone(), fs::read(&path).unwrap());
-            }
-        }
-    }
-    files
 }
 
 #[test]

@@ -2,9 +2,11 @@
 
 #![allow(dead_code)] // each test file uses its own subset
 
+use std::collections::BTreeMap;
 use std::fs;
-use std::path::Path;
-use std::process::{Command, Output};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output};
+use std::time::{Duration, Instant};
 
 /// Runs the `d2q` binary with `args` in `cwd`.
 pub fn d2q(args: &[&str], cwd: &Path) -> Output {
@@ -30,4 +32,33 @@ pub fn write(dir: &Path, name: &str, text: &str) -> String {
     let path = dir.join(name);
     fs::write(&path, text).unwrap();
     path.to_str().unwrap().to_owned()
+}
+
+/// Every file under `dir` with its bytes.
+pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    let mut files = BTreeMap::new();
+    let mut stack = vec![dir.to_owned()];
+    while let Some(folder) = stack.pop() {
+        for entry in fs::read_dir(&folder).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                files.insert(path.clone(), fs::read(&path).unwrap());
+            }
+        }
+    }
+    files
+}
+
+/// Waits until `run_dir` holds the checkpoint of `step`, while `child` (the run, or the sweep
+/// that trains it) keeps running.
+pub fn wait_for_checkpoint(run_dir: &Path, step: u64, child: &mut Child) {
+    let path = run_dir.join(format!("checkpoints/step-{step:012}.ckpt"));
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !path.exists() {
+        assert!(child.try_wait().unwrap().is_none(), "the run ended before writing {}", path.display());
+        assert!(Instant::now() < deadline, "no {} after two minutes", path.display());
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
