@@ -11,7 +11,7 @@
 //! tensors that a checkpoint can save and restore. Updates run tensor by tensor, as libtorch's
 //! own Adam does: one pass over a flat buffer of all parameters measured slower here (the
 //! per-tensor passes stay in cache). On the CPU each tensor's step is one fused pass in Rust
-//! ([`fused_step`]) rather than seven libtorch ops.
+//! (`fused_step`) rather than seven libtorch ops.
 
 use tch::nn::VarStore;
 use tch::Tensor;
