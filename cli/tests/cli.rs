@@ -199,14 +199,15 @@ fn gym_env_without_gymnasium_says_how_to_get_it() {
 fn unknown_gym_id_shows_gymnasiums_message() {
     let dir = tempfile::tempdir().unwrap();
     let out = d2q(&["train", "--env", "gym:Pendulum-v9", "--steps", "10"], dir.path());
-    assert_run_error(&out, &["gym:Pendulum-v9: VersionNotFound: Environment version `v9` for environment `Pendulum` doesn't exist"]);
+    assert_run_error(&out, &["--env gym:Pendulum-v9: VersionNotFound: Environment version `v9` for environment `Pendulum` doesn't exist"]);
+    assert_eq!(String::from_utf8_lossy(&out.stderr).matches("gym:Pendulum-v9").count(), 1, "the name is said once");
 }
 
 #[test]
 fn discrete_gym_env_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let out = d2q(&["train", "--env", "gym:CartPole-v1", "--steps", "10"], dir.path());
-    assert_run_error(&out, &["gym:CartPole-v1: unsupported action space Discrete(2): d2q trains continuous-action agents"]);
+    assert_run_error(&out, &["--env gym:CartPole-v1: unsupported action space Discrete(2): d2q trains continuous-action agents"]);
 }
 
 #[test]

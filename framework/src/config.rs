@@ -361,7 +361,11 @@ impl Source<'_> {
     /// command-line override that set the key.
     fn locate(&self, err: ConfigError) -> anyhow::Error {
         if let Some(o) = self.overrides.iter().rev().find(|o| err.path == o.key || err.path.starts_with(&format!("{}.", o.key))) {
-            return anyhow::anyhow!("{}: {}", o.origin, err.message);
+            // A message that starts with the value itself (an env builder's "gym:X: ...") would
+            // repeat what the origin already says ("--env gym:X").
+            let repeated = o.value.as_str().map(|value| format!("{value}: "));
+            let message = repeated.and_then(|prefix| err.message.strip_prefix(&prefix)).unwrap_or(&err.message);
+            return anyhow::anyhow!("{}: {message}", o.origin);
         }
         match self.file {
             Some(file) => match line_of_key(self.text, &err.path) {
