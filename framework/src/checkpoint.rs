@@ -328,7 +328,9 @@ pub fn read_f32s_into(bytes: &[u8], out: &mut [f32]) {
 /// If the byte count is not a multiple of 4.
 pub fn f32s(bytes: &[u8]) -> anyhow::Result<Vec<f32>> {
     anyhow::ensure!(bytes.len() % 4 == 0, "a float32 array has {} bytes, not a multiple of 4", bytes.len());
-    Ok(bytes.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().expect("chunks of 4"))).collect())
+    let mut values = vec![0.0; bytes.len() / 4];
+    read_f32s_into(bytes, &mut values);
+    Ok(values)
 }
 
 /// The checkpoints of one run directory, `checkpoints/step-<step>.ckpt`, newest last.

@@ -223,7 +223,7 @@ impl ReplayBuffer for UniformReplayBuffer {
             return Ok(false);
         }
         let len = meta.len;
-        for (name, width) in FIELDS.iter().zip([self.obs_dim, self.act_dim, 1, self.obs_dim, 1]) {
+        for (name, (_, width)) in FIELDS.iter().zip(self.fields()) {
             let bytes = state.get(name)?;
             anyhow::ensure!(bytes.len() == len * width * 4, "checkpoint section `{name}` holds {} bytes, not {len} rows of {width} floats", bytes.len());
         }

@@ -281,8 +281,8 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     };
     let dir = match resumed {
         None => trainer.start(options.force)?,
-        Some(state) => {
-            trainer.restore(&state)?;
+        Some((state, progress)) => {
+            trainer.restore(&state, progress)?;
             if trainer.progress.step == run.steps {
                 eprintln!("{} already finished its {} steps; pass a larger --steps to train on", run_dir.display(), run.steps);
                 return Ok(TrainSummary { evals: trainer.progress.evals, steps_trained: 0, steps_per_sec: 0.0 });
@@ -295,20 +295,22 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     trainer.train(dir, options)
 }
 
-/// The newest good checkpoint of a run, after checking that `run` may continue it.
-fn read_checkpoint(checkpoints: &Checkpoints, run: &RunConfig, run_dir: &Path) -> anyhow::Result<State> {
+/// The newest good checkpoint of a run and the trainer's progress in it, after checking that
+/// `run` may continue it.
+fn read_checkpoint(checkpoints: &Checkpoints, run: &RunConfig, run_dir: &Path) -> anyhow::Result<(State, Progress)> {
     let (_, path, state) = checkpoints.latest_good().with_context(|| format!("--resume {}", run_dir.display()))?;
     let saved = std::str::from_utf8(state.get(CONFIG_SECTION)?).ok().and_then(|text| toml::from_str::<RunConfig>(text).ok());
     let saved = saved.with_context(|| format!("checkpoint {} holds no readable config", path.display()))?;
     run.check_resumable_from(&saved).map_err(|e| anyhow::anyhow!("--resume {}: {e}", run_dir.display()))?;
-    let step = state.json::<Progress>(PROGRESS_SECTION)?.step;
+    let progress: Progress = state.json(PROGRESS_SECTION)?;
+    let step = progress.step;
     anyhow::ensure!(
         step <= run.steps,
         "--resume {}: the checkpoint is at step {step}, past steps = {}; pass --steps {step} or more",
         run_dir.display(),
         run.steps
     );
-    Ok(state)
+    Ok((state, progress))
 }
 
 /// One run in progress: everything the loop touches.
@@ -347,12 +349,12 @@ impl Trainer<'_> {
         Ok(dir)
     }
 
-    /// Restores agent, buffer and counters from a checkpoint and rebuilds the env's episode by
-    /// replaying its actions from the episode's seeded reset.
-    fn restore(&mut self, state: &State) -> anyhow::Result<()> {
+    /// Restores agent, buffer and counters (`progress`, read from `state`) from a checkpoint and
+    /// rebuilds the env's episode by replaying its actions from the episode's seeded reset.
+    fn restore(&mut self, state: &State, progress: Progress) -> anyhow::Result<()> {
         self.agent.restore(state).context("restoring the agent from the checkpoint")?;
         let transitions = self.buffer.restore(state).context("restoring the replay buffer from the checkpoint")?;
-        self.progress = state.json(PROGRESS_SECTION)?;
+        self.progress = progress;
         if !transitions && self.progress.step > 0 {
             self.refill_to = (self.run.start_steps as usize).max(self.batch_size).min(self.buffer.capacity());
             eprintln!(
