@@ -382,12 +382,12 @@ impl Agent for D2q {
         let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
         let c = self.config.clone();
-        let (critics, critics_target) = (&self.critics.online, &self.critics.target);
+        let critics_target = &self.critics.target;
 
         // Current estimates, their correlation and beta (Section 3.2). One pass of the fused
         // twin critics gives both, `[2, batch, ...]`.
-        let out = critics.forward(&batch.obs, &batch.action);
-        let (out1, out2) = (out.member(0), out.member(1));
+        let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
+        let (out1, out2) = (pass.out.member(0), pass.out.member(1));
         let corr = correlation(c.corr_features, &out1, &out2);
         let beta = beta_coefficient(&c.beta, &corr, &out1.q, &out2.q);
         let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
@@ -417,7 +417,7 @@ impl Agent for D2q {
         // Eq. (qdloss): both critics and the decorrelation penalty, one Adam step.
         let loss = CriticLoss::new(&out1.q, &out2.q, &y, &corr, c.lambda);
         let critic_loss = loss.total();
-        self.critics.opt.minimize(&critic_loss);
+        self.critics.step(pass, &critic_loss);
 
         let scalar = |t: &Tensor| t.double_value(&[]);
         let mut metrics = vec![
@@ -435,21 +435,20 @@ impl Agent for D2q {
 
         // Algorithm 1: the actor maximises Q(s, pi(s)); then the targets follow.
         if self.updates % c.policy_delay == 0 {
-            let (critics, critics_target) = (&self.critics.online, &self.critics.target);
-            let action = self.actor.online.forward(&batch.obs);
+            let mut pass = self.actor.forward_for_step(&batch.obs);
             let objective = match c.actor_objective {
-                ActorObjective::Q1 => critics.forward_member(0, &batch.obs, &action).q,
+                ActorObjective::Q1 => pass.critic(&*self.critics.online, 0..1).q.get(0),
                 ActorObjective::Q => {
-                    let q_pi = critics.forward(&batch.obs, &action).q;
+                    let q_pi = pass.critic(&*self.critics.online, 0..2).q;
                     let (q1_pi, q2_pi) = (q_pi.get(0), q_pi.get(1));
                     // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed,
                     // the gradient reaches the actor through the action.
-                    let expected = self.expected_q2(&q2_pi, || critics_target.forward_member(1, &batch.obs, &action).q);
+                    let expected = self.expected_q2(&q2_pi, || pass.critic(&*self.critics.target, 1..2).q.get(0));
                     decorrelated_q(&q1_pi, &q2_pi, &expected, &beta)
                 }
             };
             let actor_loss = -objective.mean(Kind::Float);
-            self.actor.opt.minimize(&actor_loss);
+            self.actor.step(pass, &actor_loss);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
             metrics.push(("actor_loss", scalar(&actor_loss)));

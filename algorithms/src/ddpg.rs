@@ -128,18 +128,20 @@ impl Agent for Ddpg {
         let batch = &batch.to_device(self.actor.vs.device());
         let c = &self.config;
         // One critic: member 0 of a one-member ensemble.
-        let (q, q_target) = (&self.critics.online, &self.critics.target);
+        let q_target = &self.critics.target;
 
         let target = tch::no_grad(|| {
             let next_action = self.actor.target.forward(&batch.next_obs);
             td_target(&batch.reward, &batch.terminated, &q_target.forward_member(0, &batch.next_obs, &next_action).q, c.gamma)
         });
-        let q_value = q.forward_member(0, &batch.obs, &batch.action).q;
+        let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
+        let q_value = pass.out.q.get(0);
         let critic_loss = q_value.mse_loss(&target, Reduction::Mean);
-        self.critics.opt.minimize(&critic_loss);
+        self.critics.step(pass, &critic_loss);
 
-        let actor_loss = -q.forward_member(0, &batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
-        self.actor.opt.minimize(&actor_loss);
+        let mut pass = self.actor.forward_for_step(&batch.obs);
+        let actor_loss = -pass.critic(&*self.critics.online, 0..1).q.mean(Kind::Float);
+        self.actor.step(pass, &actor_loss);
         self.critics.soft_update(c.tau);
         self.actor.soft_update(c.tau);
 

@@ -8,7 +8,10 @@ use std::path::Path;
 
 use anyhow::Context;
 use d2q_framework::checkpoint::State;
-use d2q_framework::critic::{build_ensemble, CriticEnsemble, CriticPlugin, CriticSpec};
+use std::ops::Range;
+
+use d2q_framework::backprop::Tape;
+use d2q_framework::critic::{build_ensemble, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, ExplicitCritic};
 use d2q_framework::layers::Precision;
 use d2q_framework::optimizer::Adam;
 use d2q_framework::registry;
@@ -130,6 +133,118 @@ impl CriticNetworks {
     pub fn soft_update(&self, tau: f64) {
         soft_update(&self.target_vs, &self.vs, tau);
     }
+
+    /// Every online critic at `(obs, action)`, to build a loss from and then [`step`](Self::step).
+    pub fn forward_for_step(&self, obs: &Tensor, action: &Tensor) -> CriticPass {
+        match self.online.explicit() {
+            Some(critic) => {
+                let (out, tape) = critic.forward_recorded(0..self.online.members(), obs, action);
+                CriticPass { out: leaves(out), tape: Some(tape) }
+            }
+            None => CriticPass { out: self.online.forward(obs, action), tape: None },
+        }
+    }
+
+    /// One Adam step of every online critic on `loss`, computed from `pass.out`.
+    pub fn step(&mut self, pass: CriticPass, loss: &Tensor) {
+        match (pass.tape, self.online.explicit()) {
+            (Some(tape), Some(critic)) => {
+                // Autograd differentiates only the loss; the critics' own pass is written out.
+                let heads = Tensor::run_backward(&[loss], &[&pass.out.q, &pass.out.features], false, false);
+                let features = heads[1].defined().then_some(&heads[1]);
+                let grads = critic.backward(0..self.online.members(), &tape, &heads[0], features, true, false);
+                self.opt.step(&grads.params);
+            }
+            _ => self.opt.minimize(loss),
+        }
+    }
+}
+
+/// The online critics evaluated for a training step ([`CriticNetworks::forward_for_step`]).
+pub struct CriticPass {
+    /// `q` `[members, batch, 1]` and `features` `[members, batch, f]`: the loss is built from
+    /// these.
+    pub out: CriticOutput,
+    /// What the critics' own backward pass needs; `None` when autograd differentiates them.
+    tape: Option<Tape>,
+}
+
+/// `out`'s tensors as autograd leaves, so that the gradient of a loss built from them can be
+/// taken with respect to them.
+fn leaves(out: CriticOutput) -> CriticOutput {
+    CriticOutput { q: out.q.set_requires_grad(true), features: out.features.set_requires_grad(true) }
+}
+
+impl ActorNetworks {
+    /// `pi(obs)`, to evaluate critics at with [`ActorPass::critic`], build the actor's loss
+    /// from, and then [`step`](Self::step).
+    pub fn forward_for_step<'a>(&self, obs: &Tensor) -> ActorPass<'a> {
+        let (action, tape) = self.online.forward_recorded(obs);
+        ActorPass { action: action.set_requires_grad(true), obs: obs.shallow_clone(), tape, critics: Vec::new() }
+    }
+
+    /// One Adam step of the actor on `loss`, computed from critics evaluated through `pass`.
+    pub fn step(&mut self, pass: ActorPass<'_>, loss: &Tensor) {
+        let mut wanted = vec![&pass.action];
+        for evaluation in &pass.critics {
+            wanted.extend([&evaluation.out.q, &evaluation.out.features]);
+        }
+        let heads = Tensor::run_backward(&[loss], &wanted, false, false);
+        // dL/da: autograd's share (critics without their own backward pass), then each
+        // written-out critic's.
+        let mut grad_action = if heads[0].defined() { heads[0].shallow_clone() } else { pass.action.zeros_like() };
+        for (evaluation, grads) in pass.critics.iter().zip(heads[1..].chunks(2)) {
+            let (grad_q, grad_features) = (&grads[0], grads[1].defined().then_some(&grads[1]));
+            if !grad_q.defined() && grad_features.is_none() {
+                continue;
+            }
+            let grad_q = if grad_q.defined() { grad_q.shallow_clone() } else { evaluation.out.q.zeros_like() };
+            let from_critic = evaluation.critic.backward(evaluation.members.clone(), &evaluation.tape, &grad_q, grad_features, false, true);
+            grad_action = grad_action + from_critic.input.expect("the action's gradient");
+        }
+        let grads = self.online.backward(&pass.tape, &grad_action);
+        self.opt.step(&grads.params);
+    }
+}
+
+/// The actor evaluated for a training step ([`ActorNetworks::forward_for_step`]).
+pub struct ActorPass<'a> {
+    /// `pi(s)`, `[batch, act_dim]`.
+    pub action: Tensor,
+    obs: Tensor,
+    tape: Tape,
+    critics: Vec<CriticEvaluation<'a>>,
+}
+
+/// A written-out critic evaluated at `(s, pi(s))`, kept for its backward pass.
+struct CriticEvaluation<'a> {
+    critic: &'a dyn ExplicitCritic,
+    members: Range<usize>,
+    tape: Tape,
+    out: CriticOutput,
+}
+
+impl<'a> ActorPass<'a> {
+    /// Members `members` of `critics` at `(s, pi(s))`: `q` `[members, batch, 1]` and `features`
+    /// `[members, batch, f]`, through which the actor's loss reaches the actor. The critics'
+    /// parameters get no gradient.
+    pub fn critic(&mut self, critics: &'a dyn CriticEnsemble, members: Range<usize>) -> CriticOutput {
+        match critics.explicit() {
+            Some(critic) => {
+                let (out, tape) = critic.forward_recorded(members.clone(), &self.obs, &self.action);
+                let out = leaves(out);
+                let kept = CriticOutput { q: out.q.shallow_clone(), features: out.features.shallow_clone() };
+                self.critics.push(CriticEvaluation { critic, members, tape, out: kept });
+                out
+            }
+            None if members.len() == critics.members() => critics.forward(&self.obs, &self.action),
+            None => {
+                assert_eq!(members.len(), 1, "a critic ensemble evaluates all its members or one");
+                let out = critics.forward_member(members.start, &self.obs, &self.action);
+                CriticOutput { q: out.q.unsqueeze(0), features: out.features.unsqueeze(0) }
+            }
+        }
+    }
 }
 
 /// Seed offset of every agent's noise generator (exploration and target smoothing), so its
@@ -198,4 +313,88 @@ pub fn restore(state: &State, actor: &mut ActorNetworks, critics: &mut CriticNet
     critics.opt.load_state(state, "agent/critic_adam")?;
     *rng = state.json("agent/noise_rng")?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use d2q_framework::critic::SeparateCritics;
+    use tch::Kind;
+
+    /// Actor and twin critics of one seed; the critics fused (written-out backward pass) or
+    /// built separately (autograd).
+    fn networks(fused: bool) -> (ActorNetworks, CriticNetworks) {
+        let ctx = AgentContext { obs_dim: 5, act_dim: 2, seed: 0, device: Device::Cpu };
+        tch::manual_seed(11);
+        let (actor, fused_critics) = build(&ctx, NetworkSpec { hidden: &[16, 12], critic: "mlp", critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
+        if fused {
+            return (actor, fused_critics);
+        }
+        // The same initial values: the actor is drawn first (and dropped, the one above is
+        // used), then the critics; MlpEnsemble draws member by member, as separate critics do.
+        tch::manual_seed(11);
+        let _actor = Actor::new(&VarStore::new(Device::Cpu).root(), 5, 2, &[16, 12], Precision::F32);
+        let spec = CriticSpec { obs_dim: 5, act_dim: 2, hidden: vec![16, 12], precision: Precision::F32 };
+        let plugin = registry::find::<CriticPlugin>("mlp").unwrap();
+        let (vs, target_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
+        let online: Box<dyn CriticEnsemble> = Box::new(SeparateCritics::new(plugin, &vs.root(), &spec, 2));
+        let target: Box<dyn CriticEnsemble> = Box::new(SeparateCritics::new(plugin, &target_vs.root(), &spec, 2));
+        assert!(online.explicit().is_none(), "separate critics train through autograd");
+        (actor, CriticNetworks { opt: Adam::new(&vs, 1e-2), vs, target_vs, online, target })
+    }
+
+    /// Member `member`'s weight or bias of the fused critics, laid out as a separate critic's.
+    fn member_of(fused: &CriticNetworks, name: &str, member: i64) -> Tensor {
+        let t = fused.vs.variables()[name].get(member);
+        if name.ends_with("weight") {
+            t.transpose(0, 1)
+        } else {
+            t
+        }
+    }
+
+    #[test]
+    fn written_out_and_autograd_training_steps_agree() {
+        let (mut actor_a, mut fused) = networks(true);
+        let (mut actor_b, mut separate) = networks(false);
+        let obs = Tensor::randn([8, 5], (Kind::Float, Device::Cpu));
+        let action = Tensor::randn([8, 2], (Kind::Float, Device::Cpu)).tanh();
+        let y = Tensor::randn([8, 1], (Kind::Float, Device::Cpu));
+        // A critic loss with uneven member weights and a features term (as D2Q's), then an
+        // actor loss through both critics.
+        let critic_loss = |out: &CriticOutput| {
+            out.q.get(0).mse_loss(&y, tch::Reduction::Mean) + out.q.get(1).mse_loss(&y, tch::Reduction::Mean) * 0.5
+                + (out.features.get(0) * out.features.get(1)).mean(Kind::Float)
+        };
+        for _ in 0..3 {
+            for (actor, critics) in [(&mut actor_a, &mut fused), (&mut actor_b, &mut separate)] {
+                let pass = critics.forward_for_step(&obs, &action);
+                let loss = critic_loss(&pass.out);
+                critics.step(pass, &loss);
+                let mut pass = actor.forward_for_step(&obs);
+                let q = pass.critic(&*critics.online, 0..2).q;
+                let q1 = pass.critic(&*critics.online, 0..1).q;
+                let loss = -(q.get(1).mean(Kind::Float) * 0.3 + q1.mean(Kind::Float));
+                actor.step(pass, &loss);
+            }
+        }
+        let theirs = separate.vs.variables();
+        for name in fused.vs.variables().keys() {
+            for member in 0..2 {
+                let want = &theirs[&format!("q{}.{name}", member + 1)];
+                assert!(member_of(&fused, name, member).allclose(want, 1e-5, 1e-6, false), "critic {name}, member {member}");
+            }
+        }
+        let start = {
+            tch::manual_seed(11);
+            let vs = VarStore::new(Device::Cpu);
+            let _ = Actor::new(&vs.root(), 5, 2, &[16, 12], Precision::F32);
+            vs.variables()
+        };
+        for (name, a) in actor_a.vs.variables() {
+            let b = &actor_b.vs.variables()[&name];
+            assert!(a.allclose(b, 1e-5, 1e-6, false), "actor {name}");
+            assert!(!a.allclose(&start[&name], 1e-7, 1e-7, false), "actor {name} was trained");
+        }
+    }
 }

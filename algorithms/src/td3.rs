@@ -168,7 +168,7 @@ impl Agent for Td3 {
         let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
         let c = &self.config;
-        let (critics, critics_target) = (&self.critics.online, &self.critics.target);
+        let critics_target = &self.critics.target;
 
         let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
         let target = tch::no_grad(|| {
@@ -178,10 +178,10 @@ impl Agent for Td3 {
             clipped_double_q_target(&batch.reward, &batch.terminated, &q_next.get(0), &q_next.get(1), c.gamma)
         });
 
-        let q_values = critics.forward(&batch.obs, &batch.action).q;
-        let (q1_value, q2_value) = (q_values.get(0), q_values.get(1));
+        let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
+        let (q1_value, q2_value) = (pass.out.q.get(0), pass.out.q.get(1));
         let critic_loss = q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean);
-        self.critics.opt.minimize(&critic_loss);
+        self.critics.step(pass, &critic_loss);
 
         let mut metrics = vec![
             ("critic_loss", critic_loss.double_value(&[])),
@@ -191,8 +191,9 @@ impl Agent for Td3 {
         ];
 
         if self.updates % c.policy_delay == 0 {
-            let actor_loss = -critics.forward_member(0, &batch.obs, &self.actor.online.forward(&batch.obs)).q.mean(Kind::Float);
-            self.actor.opt.minimize(&actor_loss);
+            let mut pass = self.actor.forward_for_step(&batch.obs);
+            let actor_loss = -pass.critic(&*self.critics.online, 0..1).q.mean(Kind::Float);
+            self.actor.step(pass, &actor_loss);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));

@@ -1,7 +1,10 @@
 //! Critics: Q-networks over (observation, action) that also expose their last hidden layer.
 
+use std::ops::Range;
+
 use tch::{nn, Tensor};
 
+use crate::backprop::{Gradients, Mlp, OutputActivation, Tape};
 use crate::layers::{linear, linear_stack, pytorch_init, Dense, EnsembleDense, Precision};
 
 /// What a critic computes for a batch of (observation, action) pairs.
@@ -38,6 +41,25 @@ pub trait CriticEnsemble: Send {
     fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput;
     /// Member `i` alone (TD3's actor follows `q1` only), as `[batch, ...]`.
     fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor) -> CriticOutput;
+    /// This ensemble with a hand-written backward pass, if it has one: the algorithms then
+    /// train it without autograd (much faster at the paper's sizes). `None` (the default) makes
+    /// them differentiate [`CriticEnsemble::forward`] with autograd.
+    fn explicit(&self) -> Option<&dyn ExplicitCritic> {
+        None
+    }
+}
+
+/// A critic ensemble that computes its own gradients (see [`crate::backprop`]).
+///
+/// Outputs are `[members, batch, ...]` over the members asked for.
+pub trait ExplicitCritic {
+    /// Outputs of members `members` at `(obs, action)`, and what [`ExplicitCritic::backward`]
+    /// needs. Runs without autograd.
+    fn forward_recorded(&self, members: Range<usize>, obs: &Tensor, action: &Tensor) -> (CriticOutput, Tape);
+    /// Given `dL/dq` and (when the loss reads them) `dL/dfeatures` of a recorded pass: the
+    /// gradients of every parameter (with `weights`; the pass must cover every member) and of
+    /// the action (with `action`, `[batch, act_dim]`, summed over the members).
+    fn backward(&self, members: Range<usize>, tape: &Tape, grad_q: &Tensor, grad_features: Option<&Tensor>, weights: bool, action: bool) -> Gradients;
 }
 
 /// Critics built one by one under `q1/`, `q2/`, ... and evaluated one after the other: the
@@ -139,11 +161,14 @@ impl Critic for MlpCritic {
 }
 
 /// `members` [`MlpCritic`]s fused: every layer is one batched product over a leading member
-/// dimension, so twin critics cost one op sequence.
+/// dimension, so twin critics cost one op sequence; forward and backward are written out
+/// ([`crate::backprop`]), so training them needs no autograd.
 #[derive(Debug)]
 pub struct MlpEnsemble {
-    hidden: Vec<EnsembleDense>,
-    out: EnsembleDense,
+    /// The passes over every member, and over each member alone.
+    all: Mlp,
+    each: Vec<Mlp>,
+    obs_dim: i64,
 }
 
 impl MlpEnsemble {
@@ -162,36 +187,68 @@ impl MlpEnsemble {
             }
         }
         let out_members = drawn.pop().expect("an output layer");
-        let hidden = drawn
+        let hidden: Vec<EnsembleDense> = drawn
             .iter()
             .enumerate()
             .map(|(i, members)| EnsembleDense::from_members(&(path / "hidden" / i.to_string()), members, spec.precision))
             .collect();
-        Self { hidden, out: EnsembleDense::from_members(&(path / "out"), &out_members, Precision::F32) }
+        let out = EnsembleDense::from_members(&(path / "out"), &out_members, Precision::F32);
+        let mlp = |members: Range<usize>| Mlp::ensemble(&hidden, &out, OutputActivation::Linear, members);
+        let (all, each) = (mlp(0..members), (0..members).map(|i| mlp(i..i + 1)).collect());
+        Self { all, each, obs_dim: spec.obs_dim }
+    }
+
+    /// The pass over `members`.
+    fn mlp(&self, members: &Range<usize>) -> &Mlp {
+        if members.len() == self.all.members() {
+            &self.all
+        } else {
+            assert_eq!(members.len(), 1, "an ensemble evaluates all its members or one");
+            &self.each[members.start]
+        }
+    }
+
+    /// `[1, batch, obs + act]`: the input every member shares.
+    fn input(obs: &Tensor, action: &Tensor) -> Tensor {
+        Tensor::cat(&[obs, action], 1).unsqueeze(0)
     }
 }
 
 impl CriticEnsemble for MlpEnsemble {
     fn members(&self) -> usize {
-        self.out.bs.size()[0] as usize
+        self.all.members()
     }
 
     fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput {
-        let input = Tensor::cat(&[obs, action], 1);
-        let size = input.size();
-        let mut x = input.unsqueeze(0).expand([self.members() as i64, size[0], size[1]], false);
-        for layer in &self.hidden {
-            x = layer.forward(&x).relu();
-        }
-        CriticOutput { q: self.out.forward(&x), features: x }
+        let (out, _) = self.all.forward(&Self::input(obs, action), false);
+        CriticOutput { q: out.y, features: out.features }
     }
 
     fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor) -> CriticOutput {
-        let mut x = Tensor::cat(&[obs, action], 1);
-        for layer in &self.hidden {
-            x = layer.forward_member(i, &x).relu();
-        }
-        CriticOutput { q: self.out.forward_member(i, &x), features: x }
+        let (out, _) = self.each[i].forward(&Self::input(obs, action), false);
+        CriticOutput { q: out.y.squeeze_dim(0), features: out.features.squeeze_dim(0) }
+    }
+
+    fn explicit(&self) -> Option<&dyn ExplicitCritic> {
+        Some(self)
+    }
+}
+
+impl ExplicitCritic for MlpEnsemble {
+    fn forward_recorded(&self, members: Range<usize>, obs: &Tensor, action: &Tensor) -> (CriticOutput, Tape) {
+        let (out, tape) = tch::no_grad(|| self.mlp(&members).forward(&Self::input(obs, action), true));
+        (CriticOutput { q: out.y, features: out.features }, tape.expect("a recorded pass"))
+    }
+
+    fn backward(&self, members: Range<usize>, tape: &Tape, grad_q: &Tensor, grad_features: Option<&Tensor>, weights: bool, action: bool) -> Gradients {
+        tch::no_grad(|| {
+            let mut grads = self.mlp(&members).backward(tape, grad_q, grad_features, weights, action);
+            grads.input = grads.input.map(|input| {
+                let width = input.size()[2];
+                input.sum_dim_intlist(0, false, tch::Kind::Float).narrow(1, self.obs_dim, width - self.obs_dim)
+            });
+            grads
+        })
     }
 }
 

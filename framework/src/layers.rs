@@ -105,24 +105,6 @@ impl EnsembleDense {
         let bs = path.var_copy("bias", &Tensor::stack(&bs, 0));
         Self { ws, bs, precision }
     }
-
-    /// Every member on its own input: `x` `[members, batch, in]` to `[members, batch, out]`.
-    pub fn forward(&self, x: &Tensor) -> Tensor {
-        match self.precision {
-            Precision::F32 => self.bs.unsqueeze(1).baddbmm(x, &self.ws, 1, 1),
-            Precision::Bf16 => {
-                let bf16 = |t: &Tensor| t.to_kind(Kind::BFloat16);
-                bf16(&self.bs.unsqueeze(1)).baddbmm(&bf16(x), &bf16(&self.ws), 1, 1).to_kind(Kind::Float)
-            }
-        }
-    }
-
-    /// Member `i` alone: `x` `[batch, in]` to `[batch, out]`, the same numbers as a [`Dense`]
-    /// with member `i`'s parameters.
-    pub fn forward_member(&self, i: usize, x: &Tensor) -> Tensor {
-        let member = Dense { ws: self.ws.select(0, i as i64).transpose(0, 1), bs: self.bs.select(0, i as i64), precision: self.precision };
-        nn::Module::forward(&member, x)
-    }
 }
 
 #[cfg(test)]

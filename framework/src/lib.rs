@@ -7,6 +7,7 @@
 //! buffers see `tch` tensors.
 
 pub mod agent;
+pub mod backprop;
 pub mod checkpoint;
 pub mod config;
 pub mod critic;

@@ -128,6 +128,16 @@ impl Adam {
     /// A parameter the loss does not depend on is left as it is.
     pub fn minimize(&mut self, loss: &Tensor) {
         let grads = Tensor::run_backward(&[loss], &self.params, false, false);
+        let pairs: Vec<(Tensor, Tensor)> = self.params.iter().zip(grads).filter(|(_, g)| g.defined()).map(|(p, g)| (p.shallow_clone(), g)).collect();
+        self.step(&pairs);
+    }
+
+    /// One Adam step with gradients already computed (by a hand-written backward pass):
+    /// `(parameter, gradient)` pairs, in any order. A parameter not listed is left as it is.
+    ///
+    /// # Panics
+    /// If a listed parameter is not one of this optimizer's (a programming error).
+    pub fn step(&mut self, grads: &[(Tensor, Tensor)]) {
         self.steps += 1;
         let t = self.steps as f64;
         let bias_correction1 = 1.0 - self.beta1.powf(t);
@@ -137,10 +147,9 @@ impl Adam {
         let k = -bias_correction1 / self.lr;
         let (scale, offset) = (k / bias_correction2_sqrt, self.eps * k);
         tch::no_grad(|| {
-            for (((p, m), v), g) in self.params.iter_mut().zip(&mut self.exp_avg).zip(&mut self.exp_avg_sq).zip(&grads) {
-                if !g.defined() {
-                    continue;
-                }
+            for (param, g) in grads {
+                let i = self.params.iter().position(|p| p.data_ptr() == param.data_ptr()).expect("Adam::step: a gradient for a parameter this optimizer does not hold");
+                let (p, m, v) = (&mut self.params[i], &mut self.exp_avg[i], &mut self.exp_avg_sq[i]);
                 // A weight used transposed gets a transposed gradient: one copy makes it fit the
                 // fused pass.
                 let g = if g.is_contiguous() { g.shallow_clone() } else { g.contiguous() };
