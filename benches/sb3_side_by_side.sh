@@ -2,7 +2,9 @@
 # Trains Stable-Baselines3's TD3 and d2q's TD3 and D2Q on Hopper-v5 with identical settings
 # (400-300 networks, batch 100, Adam 1e-3, one update per env step, 1000 random steps first,
 # one torch thread) for the same number of steps, alternating, and prints env-steps/s of each
-# and the ratios. Not part of the test suite.
+# and the ratios. d2q runs twice: with float32 products (the default, as SB3) and with
+# `agent.precision = "bf16"` (bfloat16 products, float32 everything else). Not part of the
+# test suite.
 #
 #   benches/sb3_side_by_side.sh [STEPS] [ROUNDS]      (defaults: 6000 steps, 2 rounds)
 #
@@ -45,31 +47,35 @@ PY
 }
 
 d2q() {
-  local algo="$1" dir
+  local algo="$1" precision="$2" dir
   dir="$(mktemp -d)"
   local start end
   start=$(date +%s.%N)
   "$root/target/release/d2q" train --algo "$algo" --env Hopper-v5 --steps "$steps" --seed 0 --quiet --run-dir "$dir/run" \
-    --set start_steps=1000 --set eval_every="$steps" --set eval_episodes=1 --set threads=1 >/dev/null 2>&1
+    --set start_steps=1000 --set eval_every="$steps" --set eval_episodes=1 --set threads=1 --set agent.precision="$precision" >/dev/null 2>&1
   end=$(date +%s.%N)
   rm -rf "$dir"
   python3 -c "print(f'{$steps / ($end - $start):.1f}')"
 }
 
-declare -A total=([sb3]=0 [td3]=0 [d2q]=0)
+trainers=(sb3 td3/f32 d2q/f32 td3/bf16 d2q/bf16)
+declare -A total
+for who in "${trainers[@]}"; do total[$who]=0; done
 for round in $(seq 1 "$rounds"); do
-  for who in sb3 td3 d2q; do
-    if [ "$who" = sb3 ]; then rate=$(sb3); else rate=$(d2q "$who"); fi
+  for who in "${trainers[@]}"; do
+    if [ "$who" = sb3 ]; then rate=$(sb3); else rate=$(d2q "${who%/*}" "${who#*/}"); fi
     echo "round $round: $who $rate env-steps/s" >&2
     total[$who]=$(python3 -c "print(${total[$who]} + $rate)")
   done
 done
-python3 - "${total[sb3]}" "${total[td3]}" "${total[d2q]}" "$rounds" "$steps" <<'PY'
+python3 - "$rounds" "$steps" "${total[sb3]}" "${total[td3/f32]}" "${total[d2q/f32]}" "${total[td3/bf16]}" "${total[d2q/bf16]}" <<'PY'
 import sys
-sb3, td3, d2q, rounds, steps = (float(x) for x in sys.argv[1:])
-sb3, td3, d2q = sb3 / rounds, td3 / rounds, d2q / rounds
-print(f"Hopper-v5, {int(steps)} steps, mean of {int(rounds)} alternating rounds, one torch thread")
-print(f"| trainer | env-steps/s | vs SB3 TD3 |\n| --- | --- | --- |")
-for name, rate in [("Stable-Baselines3 2.9.2 TD3", sb3), ("d2q td3", td3), ("d2q d2q", d2q)]:
+rounds, steps = int(sys.argv[1]), int(sys.argv[2])
+sb3, td3, d2q, td3_bf16, d2q_bf16 = (float(x) / rounds for x in sys.argv[3:])
+print(f"Hopper-v5, {steps} steps, mean of {rounds} alternating rounds, one torch thread")
+print("| trainer | env-steps/s | vs SB3 TD3 |\n| --- | --- | --- |")
+rows = [("Stable-Baselines3 2.9.2 TD3", sb3), ("d2q td3, float32", td3), ("d2q d2q, float32", d2q),
+        ("d2q td3, bf16 products", td3_bf16), ("d2q d2q, bf16 products", d2q_bf16)]
+for name, rate in rows:
     print(f"| {name} | {rate:.0f} | {rate / sb3:.2f}x |")
 PY

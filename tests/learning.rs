@@ -15,8 +15,9 @@ use d2q_framework::trainer::{self, TrainOptions};
 
 static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
 
-/// Trains `algo` on Pendulum-v1 with the budget above; returns the first and last evaluation.
-fn train_pendulum(algo: &str) -> (f64, f64) {
+/// Trains `algo` on Pendulum-v1 with the budget above and the hidden layers' products in
+/// `precision`; returns the first and last evaluation.
+fn train_pendulum(algo: &str, precision: &str) -> (f64, f64) {
     let _turn = ONE_RUN_AT_A_TIME.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     d2q_cli::link_plugins();
     let overrides: Vec<Override> = [
@@ -27,6 +28,7 @@ fn train_pendulum(algo: &str) -> (f64, f64) {
         "start_steps=1000".into(),
         "eval_every=4000".into(),
         "eval_episodes=10".into(),
+        format!("agent.precision={precision}"),
     ]
     .iter()
     .map(|entry| entry.parse().unwrap())
@@ -37,8 +39,8 @@ fn train_pendulum(algo: &str) -> (f64, f64) {
     (summary.evals.first().unwrap().return_mean, summary.final_eval().return_mean)
 }
 
-fn assert_learns(algo: &str, threshold: f64, margin: f64) {
-    let (first, last) = train_pendulum(algo);
+fn assert_learns(algo: &str, precision: &str, threshold: f64, margin: f64) {
+    let (first, last) = train_pendulum(algo, precision);
     assert!(first < -900.0, "{algo}: the untrained policy is poor: {first}");
     assert!(last > threshold, "{algo} reaches a return above {threshold} on Pendulum-v1 in 8000 steps, got {last}");
     assert!(last - first > margin, "{algo} improves the evaluation return by more than {margin}: {first} -> {last}");
@@ -46,15 +48,26 @@ fn assert_learns(algo: &str, threshold: f64, margin: f64) {
 
 #[test]
 fn td3_learns_pendulum() {
-    assert_learns("td3", -400.0, 700.0);
+    assert_learns("td3", "f32", -400.0, 700.0);
 }
 
 #[test]
 fn d2q_learns_pendulum() {
-    assert_learns("d2q", -400.0, 700.0);
+    assert_learns("d2q", "f32", -400.0, 700.0);
 }
 
 #[test]
 fn ddpg_learns_pendulum() {
-    assert_learns("ddpg", -400.0, 700.0);
+    assert_learns("ddpg", "f32", -400.0, 700.0);
+}
+
+/// bfloat16 products (`agent.precision = "bf16"`) learn to the same thresholds.
+#[test]
+fn td3_learns_pendulum_with_bf16_products() {
+    assert_learns("td3", "bf16", -400.0, 700.0);
+}
+
+#[test]
+fn d2q_learns_pendulum_with_bf16_products() {
+    assert_learns("d2q", "bf16", -400.0, 700.0);
 }

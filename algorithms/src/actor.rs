@@ -30,6 +30,12 @@ impl Actor {
         self.mlp.forward(&obs.unsqueeze(0), false).0.y.squeeze_dim(0)
     }
 
+    /// [`Actor::forward`] with float32 products whatever the precision: for acting on one
+    /// observation, where bfloat16 casts cost more than they save.
+    pub fn forward_float32(&self, obs: &Tensor) -> Tensor {
+        self.mlp.forward_float32(&obs.unsqueeze(0)).squeeze_dim(0)
+    }
+
     /// Actions as [`Actor::forward`] gives them, and what [`Actor::backward`] needs.
     pub fn forward_recorded(&self, obs: &Tensor) -> (Tensor, Tape) {
         let (out, tape) = tch::no_grad(|| self.mlp.forward(&obs.unsqueeze(0), true));

@@ -111,7 +111,7 @@ impl ActorNetworks {
     /// `noise_std` clipped back into `[-1, 1]` (the reference's `(pi(s) + N(0, sigma)).clip`).
     pub fn act(&self, obs: &[f32], mode: ActMode, noise_std: f64, rng: &mut Pcg64) -> Vec<f32> {
         let obs = Tensor::from_slice(obs).view([1, -1]).to_device(self.vs.device());
-        let action = tch::no_grad(|| self.online.forward(&obs)).to_device(Device::Cpu);
+        let action = tch::no_grad(|| self.online.forward_float32(&obs)).to_device(Device::Cpu);
         let mut action = Vec::<f32>::try_from(action.view([-1])).expect("actor output is float32");
         if mode == ActMode::Explore {
             let noise = gaussian(rng, action.len(), noise_std);
@@ -321,25 +321,29 @@ mod tests {
     use d2q_framework::critic::SeparateCritics;
     use tch::Kind;
 
-    /// Actor and twin critics of one seed; the critics fused (written-out backward pass) or
-    /// built separately (autograd).
-    fn networks(fused: bool) -> (ActorNetworks, CriticNetworks) {
+    /// Actor and twin critics; the critics fused (written-out backward pass) or built
+    /// separately (autograd), with initial values copied from `like` when given (other tests
+    /// draw from torch's global generator meanwhile, so seeding alone does not make them equal).
+    fn networks(like: Option<&(ActorNetworks, CriticNetworks)>) -> (ActorNetworks, CriticNetworks) {
         let ctx = AgentContext { obs_dim: 5, act_dim: 2, seed: 0, device: Device::Cpu };
-        tch::manual_seed(11);
-        let (actor, fused_critics) = build(&ctx, NetworkSpec { hidden: &[16, 12], critic: "mlp", critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
-        if fused {
-            return (actor, fused_critics);
-        }
-        // The same initial values: the actor is drawn first (and dropped, the one above is
-        // used), then the critics; MlpEnsemble draws member by member, as separate critics do.
-        tch::manual_seed(11);
-        let _actor = Actor::new(&VarStore::new(Device::Cpu).root(), 5, 2, &[16, 12], Precision::F32);
+        let (mut actor, fused) = build(&ctx, NetworkSpec { hidden: &[16, 12], critic: "mlp", critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
+        let Some((like_actor, like_critics)) = like else {
+            return (actor, fused);
+        };
+        actor.vs.copy(&like_actor.vs).unwrap();
         let spec = CriticSpec { obs_dim: 5, act_dim: 2, hidden: vec![16, 12], precision: Precision::F32 };
         let plugin = registry::find::<CriticPlugin>("mlp").unwrap();
         let (vs, target_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
         let online: Box<dyn CriticEnsemble> = Box::new(SeparateCritics::new(plugin, &vs.root(), &spec, 2));
         let target: Box<dyn CriticEnsemble> = Box::new(SeparateCritics::new(plugin, &target_vs.root(), &spec, 2));
         assert!(online.explicit().is_none(), "separate critics train through autograd");
+        tch::no_grad(|| {
+            for (name, mut var) in vs.variables() {
+                let (member, name) = name.split_once('.').unwrap();
+                let member = if member == "q1" { 0 } else { 1 };
+                var.copy_(&member_of(like_critics, name, member));
+            }
+        });
         (actor, CriticNetworks { opt: Adam::new(&vs, 1e-2), vs, target_vs, online, target })
     }
 
@@ -355,8 +359,10 @@ mod tests {
 
     #[test]
     fn written_out_and_autograd_training_steps_agree() {
-        let (mut actor_a, mut fused) = networks(true);
-        let (mut actor_b, mut separate) = networks(false);
+        let first = networks(None);
+        let start: std::collections::HashMap<String, Tensor> = first.0.vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
+        let (mut actor_b, mut separate) = networks(Some(&first));
+        let (mut actor_a, mut fused) = first;
         let obs = Tensor::randn([8, 5], (Kind::Float, Device::Cpu));
         let action = Tensor::randn([8, 2], (Kind::Float, Device::Cpu)).tanh();
         let y = Tensor::randn([8, 1], (Kind::Float, Device::Cpu));
@@ -385,12 +391,6 @@ mod tests {
                 assert!(member_of(&fused, name, member).allclose(want, 1e-5, 1e-6, false), "critic {name}, member {member}");
             }
         }
-        let start = {
-            tch::manual_seed(11);
-            let vs = VarStore::new(Device::Cpu);
-            let _ = Actor::new(&vs.root(), 5, 2, &[16, 12], Precision::F32);
-            vs.variables()
-        };
         for (name, a) in actor_a.vs.variables() {
             let b = &actor_b.vs.variables()[&name];
             assert!(a.allclose(b, 1e-5, 1e-6, false), "actor {name}");

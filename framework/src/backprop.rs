@@ -24,6 +24,7 @@ use std::ops::Range;
 use tch::{Kind, Tensor};
 
 use crate::layers::{Dense, EnsembleDense, Precision};
+use crate::mkl::{self, Gemm};
 
 /// The activation after the output layer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -85,14 +86,14 @@ impl Layer {
         }
     }
 
-    /// The weight and bias in the product's kind. A bfloat16 weight is cast from the stored
+    /// The weight and bias in `kind`. A bfloat16 weight is cast from the stored
     /// (contiguous) tensor and then viewed as `[members, in, out]`: casting the transposed view
     /// instead is a strided copy, ten times slower.
-    fn operands(&self) -> (Tensor, Tensor) {
-        if self.kind == Kind::Float {
+    fn operands(&self, kind: Kind) -> (Tensor, Tensor) {
+        if kind == Kind::Float {
             return (self.weight.shallow_clone(), self.bias.shallow_clone());
         }
-        let (weight, bias) = (self.stored.0.to_kind(self.kind), self.stored.1.to_kind(self.kind));
+        let (weight, bias) = (self.stored.0.to_kind(kind), self.stored.1.to_kind(kind));
         if self.transposed {
             let out = bias.size()[0];
             (weight.transpose(0, 1).unsqueeze(0), bias.view([1, 1, out]))
@@ -116,7 +117,18 @@ pub struct Mlp {
 
 /// What a recorded forward pass keeps for the backward pass.
 #[derive(Debug)]
-pub struct Tape {
+pub struct Tape(Saved);
+
+#[derive(Debug)]
+enum Saved {
+    /// From the pass in libtorch ops.
+    Ops(OpsTape),
+    /// From the pass on the CPU in MKL products and Rust loops.
+    Cpu(CpuTape),
+}
+
+#[derive(Debug)]
+struct OpsTape {
     /// Each layer's input, in the kind its product runs in (the ReLU masks are read from them).
     inputs: Vec<Tensor>,
     /// Each layer's weight in that kind (bfloat16 weights are cast once per pass).
@@ -167,18 +179,46 @@ impl Mlp {
     /// members), float32. With `record`, also what [`Mlp::backward`] needs; run that under
     /// `no_grad`. Without it, the ops are libtorch's and autograd can differentiate them.
     pub fn forward(&self, x: &Tensor, record: bool) -> (MlpOutput, Option<Tape>) {
+        self.pass(x, record, false)
+    }
+
+    /// `y` for `x` as [`Mlp::forward`] gives it, but with every product in float32: for one
+    /// observation (acting) the casts to bfloat16 cost far more than the products save.
+    pub fn forward_float32(&self, x: &Tensor) -> Tensor {
+        self.pass(x, false, true).0.y
+    }
+
+    fn pass(&self, x: &Tensor, record: bool, float32: bool) -> (MlpOutput, Option<Tape>) {
+        // Without autograd (a recorded pass, acting, or frozen target networks), the CPU pass.
+        let untracked = record || float32 || (!x.requires_grad() && self.layers.iter().all(|l| !l.stored.0.requires_grad()));
+        if untracked && self.on_cpu() && x.device() == tch::Device::Cpu {
+            let (out, tape) = self.cpu_pass(&x.to_kind(Kind::Float).contiguous(), record, float32);
+            return (out, tape.map(|t| Tape(Saved::Cpu(t))));
+        }
+        let (out, tape) = self.ops_pass(x, record, float32);
+        (out, tape.map(|t| Tape(Saved::Ops(t))))
+    }
+
+    /// Whether every parameter is a contiguous float32 CPU tensor (the CPU pass reads them in
+    /// place).
+    fn on_cpu(&self) -> bool {
+        self.layers.iter().all(|l| mkl::f32_slice(&l.stored.0).is_some() && mkl::f32_slice(&l.stored.1).is_some())
+    }
+
+    fn ops_pass(&self, x: &Tensor, record: bool, float32: bool) -> (MlpOutput, Option<OpsTape>) {
         let members = self.members() as i64;
         let size = x.size();
         let last = self.layers.len() - 1;
         let mut h = x.shallow_clone();
-        let mut tape = Tape { inputs: Vec::with_capacity(self.layers.len()), weights: Vec::with_capacity(self.layers.len()), output: Tensor::new() };
+        let mut tape = OpsTape { inputs: Vec::with_capacity(self.layers.len()), weights: Vec::with_capacity(self.layers.len()), output: Tensor::new() };
         for (l, layer) in self.layers.iter().enumerate() {
-            let mut input = h.to_kind(layer.kind);
+            let kind = if float32 { Kind::Float } else { layer.kind };
+            let mut input = h.to_kind(kind);
             if l == 0 && size[0] != members {
                 input = input.expand([members, size[1], size[2]], false);
             }
-            let (weight, bias) = layer.operands();
-            let mut z = bias.baddbmm(&input, &weight, 1, 1);
+            let (weight, bias) = layer.operands(kind);
+            let mut z = add_product(&bias, &input, &weight);
             if l < last {
                 let _ = z.relu_();
             }
@@ -207,6 +247,17 @@ impl Mlp {
     /// `input`), given `dy = dL/dy` and, when the loss also reads the features, `dfeatures`.
     pub fn backward(&self, tape: &Tape, dy: &Tensor, dfeatures: Option<&Tensor>, weights: bool, input: bool) -> Gradients {
         assert!(!weights || self.members.len() == self.stored_members, "weight gradients need every member of the ensemble");
+        match &tape.0 {
+            Saved::Ops(tape) => self.ops_backward(tape, dy, dfeatures, weights, input),
+            Saved::Cpu(tape) => {
+                let dy = dy.to_kind(Kind::Float).contiguous();
+                let dfeatures = dfeatures.map(|df| df.to_kind(Kind::Float).contiguous());
+                self.cpu_backward(tape, &dy, dfeatures.as_ref(), weights, input)
+            }
+        }
+    }
+
+    fn ops_backward(&self, tape: &OpsTape, dy: &Tensor, dfeatures: Option<&Tensor>, weights: bool, input: bool) -> Gradients {
         let mut dz = match self.activation {
             OutputActivation::Linear => dy.shallow_clone(),
             OutputActivation::Tanh => dy * (1.0 - tape.output.square()),
@@ -215,7 +266,7 @@ impl Mlp {
         for (l, layer) in self.layers.iter().enumerate().rev() {
             let h = &tape.inputs[l];
             if weights {
-                let dw = if layer.transposed { dz.transpose(1, 2).bmm(h) } else { h.transpose(1, 2).bmm(&dz) };
+                let dw = if layer.transposed { product(&dz.transpose(1, 2), h) } else { product(&h.transpose(1, 2), &dz) };
                 let db = dz.sum_dim_intlist(1, false, Kind::Float);
                 let (w, b) = &layer.stored;
                 grads.params.push((w.shallow_clone(), dw.to_kind(Kind::Float).view(w.size().as_slice())));
@@ -224,7 +275,7 @@ impl Mlp {
             if l == 0 && !input {
                 break;
             }
-            let mut dh = dz.bmm(&tape.weights[l].transpose(1, 2));
+            let mut dh = product(&dz, &tape.weights[l].transpose(1, 2));
             if l == 0 {
                 grads.input = Some(dh.to_kind(Kind::Float));
                 break;
@@ -239,6 +290,265 @@ impl Mlp {
             dz = h.threshold_backward(&dh, 0.0).to_kind(below.kind);
         }
         grads
+    }
+}
+
+/// What the CPU pass keeps: plain buffers, `[members, batch, width]` row-major.
+#[derive(Debug)]
+struct CpuTape {
+    batch: usize,
+    /// Each layer's input in float32 (the first layer's may be one member shared by all).
+    inputs: Vec<Vec<f32>>,
+    /// The same in bfloat16, for bfloat16 layers (else empty).
+    inputs_bf16: Vec<Vec<u16>>,
+    /// Each bfloat16 layer's weights (the members passed) in bfloat16 (else empty).
+    weights_bf16: Vec<Vec<u16>>,
+    /// `y`, after the output activation.
+    output: Vec<f32>,
+}
+
+/// One layer of the CPU pass: sizes and the parameters read in place.
+struct CpuLayer<'a> {
+    inputs: usize,
+    outputs: usize,
+    /// Every stored member's weight, float32.
+    weight: &'a [f32],
+    /// Every stored member's bias, float32.
+    bias: &'a [f32],
+    transposed: bool,
+    bf16: bool,
+}
+
+impl CpuLayer<'_> {
+    fn weight_len(&self) -> usize {
+        self.inputs * self.outputs
+    }
+
+    /// `h w` of one member: `h` `[batch, in]`, its weight stored `[in, out]` or (transposed)
+    /// `[out, in]`.
+    fn forward_product(&self, batch: usize) -> Gemm {
+        Gemm { transpose_a: false, transpose_b: self.transposed, m: batch, n: self.outputs, k: self.inputs, beta: 0.0 }
+    }
+
+    /// `dz w^T`, `[batch, in]`.
+    fn input_product(&self, batch: usize) -> Gemm {
+        Gemm { transpose_a: false, transpose_b: !self.transposed, m: batch, n: self.inputs, k: self.outputs, beta: 0.0 }
+    }
+
+    /// `h^T dz` (`[in, out]`) or, for a transposed weight, `dz^T h` (`[out, in]`).
+    fn weight_product(&self, batch: usize) -> Gemm {
+        let (m, n) = if self.transposed { (self.outputs, self.inputs) } else { (self.inputs, self.outputs) };
+        Gemm { transpose_a: true, transpose_b: false, m, n, k: batch, beta: 0.0 }
+    }
+}
+
+/// Rows `member` of a `[members, rows, width]` buffer; a one-member buffer is shared.
+fn member<T>(buffer: &[T], member: usize, rows: usize, width: usize) -> &[T] {
+    let len = rows * width;
+    if buffer.len() == len {
+        buffer
+    } else {
+        &buffer[member * len..(member + 1) * len]
+    }
+}
+
+impl Mlp {
+    fn cpu_layers(&self, float32: bool) -> Vec<CpuLayer<'_>> {
+        self.layers
+            .iter()
+            .map(|layer| {
+                let size = layer.weight.size();
+                CpuLayer {
+                    inputs: size[1] as usize,
+                    outputs: size[2] as usize,
+                    weight: mkl::f32_slice(&layer.stored.0).expect("checked by on_cpu"),
+                    bias: mkl::f32_slice(&layer.stored.1).expect("checked by on_cpu"),
+                    transposed: layer.transposed,
+                    bf16: layer.kind == Kind::BFloat16 && !float32,
+                }
+            })
+            .collect()
+    }
+
+    /// [`Mlp::forward`] on the CPU: MKL products, bias and ReLU in one Rust loop, nothing
+    /// allocated but the activations. Its loops are compiled for AVX-512 too (16 lanes; the
+    /// default target has 4) and that version runs where the CPU has it.
+    fn cpu_pass(&self, x: &Tensor, record: bool, float32: bool) -> (MlpOutput, Option<CpuTape>) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512bw") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            #[allow(unsafe_code)]
+            return unsafe { self.cpu_pass_avx512(x, record, float32) };
+        }
+        self.cpu_pass_loops(x, record, float32)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn cpu_pass_avx512(&self, x: &Tensor, record: bool, float32: bool) -> (MlpOutput, Option<CpuTape>) {
+        self.cpu_pass_loops(x, record, float32)
+    }
+
+    #[inline(always)]
+    fn cpu_pass_loops(&self, x: &Tensor, record: bool, float32: bool) -> (MlpOutput, Option<CpuTape>) {
+        let (members, first) = (self.members(), self.members.start);
+        let size = x.size();
+        let batch = size[1] as usize;
+        let layers = self.cpu_layers(float32);
+        let last = layers.len() - 1;
+        let mut tape = CpuTape { batch, inputs: Vec::new(), inputs_bf16: Vec::new(), weights_bf16: Vec::new(), output: Vec::new() };
+        let mut h = mkl::f32_slice(x).expect("a contiguous float32 CPU input").to_vec();
+        for (l, layer) in layers.iter().enumerate() {
+            let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
+            let (h_bf16, w_bf16) = if layer.bf16 { (mkl::bf16_vec(&h), mkl::bf16_vec(weights)) } else { (Vec::new(), Vec::new()) };
+            let mut z = vec![0f32; members * batch * layer.outputs];
+            let product = layer.forward_product(batch);
+            for m in 0..members {
+                let out = &mut z[m * batch * layer.outputs..(m + 1) * batch * layer.outputs];
+                if layer.bf16 {
+                    product.bf16(member(&h_bf16, m, batch, layer.inputs), member(&w_bf16, m, layer.inputs, layer.outputs), out);
+                } else {
+                    product.f32(member(&h, m, batch, layer.inputs), member(weights, m, layer.inputs, layer.outputs), out);
+                }
+                let bias = &layer.bias[(first + m) * layer.outputs..(first + m + 1) * layer.outputs];
+                for row in out.chunks_exact_mut(layer.outputs) {
+                    for (v, b) in row.iter_mut().zip(bias) {
+                        *v += b;
+                        if l < last {
+                            *v = v.max(0.0);
+                        }
+                    }
+                }
+            }
+            if record || l == last {
+                tape.inputs.push(h);
+                tape.inputs_bf16.push(h_bf16);
+                tape.weights_bf16.push(w_bf16);
+            }
+            h = z;
+        }
+        if self.activation == OutputActivation::Tanh {
+            h.iter_mut().for_each(|v| *v = v.tanh());
+        }
+        let (out_width, feature_width) = (layers[last].outputs as i64, layers[last].inputs as i64);
+        let (members, batch) = (members as i64, batch as i64);
+        let features = tape.inputs.last().expect("an output layer");
+        let output = MlpOutput {
+            y: Tensor::from_slice(&h).view([members, batch, out_width]),
+            features: Tensor::from_slice(features).view([features.len() as i64 / (batch * feature_width), batch, feature_width]),
+        };
+        tape.output = h;
+        (output, record.then_some(tape))
+    }
+
+    /// [`Mlp::backward`] of a [`Mlp::cpu_pass`] (with AVX-512 loops where the CPU has it).
+    fn cpu_backward(&self, tape: &CpuTape, dy: &Tensor, dfeatures: Option<&Tensor>, weights: bool, input: bool) -> Gradients {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512bw") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            #[allow(unsafe_code)]
+            return unsafe { self.cpu_backward_avx512(tape, dy, dfeatures, weights, input) };
+        }
+        self.cpu_backward_loops(tape, dy, dfeatures, weights, input)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    #[target_feature(enable = "avx512f,avx512bw")]
+    unsafe fn cpu_backward_avx512(&self, tape: &CpuTape, dy: &Tensor, dfeatures: Option<&Tensor>, weights: bool, input: bool) -> Gradients {
+        self.cpu_backward_loops(tape, dy, dfeatures, weights, input)
+    }
+
+    #[inline(always)]
+    fn cpu_backward_loops(&self, tape: &CpuTape, dy: &Tensor, dfeatures: Option<&Tensor>, weights: bool, input: bool) -> Gradients {
+        let (members, first, batch) = (self.members(), self.members.start, tape.batch);
+        let layers = self.cpu_layers(false);
+        let last = layers.len() - 1;
+        let mut dz = mkl::f32_slice(dy).expect("a contiguous float32 gradient").to_vec();
+        if self.activation == OutputActivation::Tanh {
+            dz.iter_mut().zip(&tape.output).for_each(|(d, y)| *d *= 1.0 - y * y);
+        }
+        let mut grads = Gradients::default();
+        for (l, layer) in layers.iter().enumerate().rev() {
+            let (h, h_bf16, w_bf16) = (&tape.inputs[l], &tape.inputs_bf16[l], &tape.weights_bf16[l]);
+            let dz_bf16 = if layer.bf16 { mkl::bf16_vec(&dz) } else { Vec::new() };
+            let rows = |m: usize| m * batch * layer.outputs..(m + 1) * batch * layer.outputs;
+            if weights {
+                let (w, b) = &self.layers[l].stored;
+                let product = layer.weight_product(batch);
+                let dw = mkl::tensor_from_overwritten(&w.size(), |dw| {
+                    for (m, dw) in dw.chunks_exact_mut(layer.weight_len()).enumerate() {
+                        let (a, b) = if layer.transposed { (0, 1) } else { (1, 0) };
+                        if layer.bf16 {
+                            let operands = [&dz_bf16[rows(m)], member(h_bf16, m, batch, layer.inputs)];
+                            product.bf16(operands[a], operands[b], dw);
+                        } else {
+                            let operands = [&dz[rows(m)], member(h, m, batch, layer.inputs)];
+                            product.f32(operands[a], operands[b], dw);
+                        }
+                    }
+                });
+                let db = mkl::tensor_from(&b.size(), |db| {
+                    for (m, db) in db.chunks_exact_mut(layer.outputs).enumerate() {
+                        for row in dz[rows(m)].chunks_exact(layer.outputs) {
+                            db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
+                        }
+                    }
+                });
+                grads.params.push((w.shallow_clone(), dw));
+                grads.params.push((b.shallow_clone(), db));
+            }
+            if l == 0 && !input {
+                break;
+            }
+            let mut dh = vec![0f32; members * batch * layer.inputs];
+            let product = layer.input_product(batch);
+            for m in 0..members {
+                let out = &mut dh[m * batch * layer.inputs..(m + 1) * batch * layer.inputs];
+                if layer.bf16 {
+                    product.bf16(&dz_bf16[rows(m)], member(w_bf16, m, layer.inputs, layer.outputs), out);
+                } else {
+                    let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
+                    product.f32(&dz[rows(m)], member(weights, m, layer.inputs, layer.outputs), out);
+                }
+            }
+            if l == 0 {
+                let shape = [members as i64, batch as i64, layer.inputs as i64];
+                grads.input = Some(Tensor::from_slice(&dh).view(shape));
+                break;
+            }
+            if l == last {
+                if let Some(df) = dfeatures {
+                    let df = mkl::f32_slice(df).expect("a contiguous float32 gradient");
+                    dh.iter_mut().zip(df).for_each(|(d, g)| *d += g);
+                }
+            }
+            // Through the ReLU below: its output is this layer's input.
+            // A select rather than a branch, so that the loop vectorises.
+            dh.iter_mut().zip(h).for_each(|(d, &h)| *d = if h > 0.0 { *d } else { 0.0 });
+            dz = dh;
+        }
+        grads
+    }
+}
+
+/// `a b` for `[members, m, k]` by `[members, k, n]`. With one member, a 2-D product: oneDNN's
+/// batched bfloat16 product is about twice as slow on a transposed operand, the 2-D one is not.
+fn product(a: &Tensor, b: &Tensor) -> Tensor {
+    if a.size()[0] == 1 {
+        a.squeeze_dim(0).mm(&b.squeeze_dim(0)).unsqueeze(0)
+    } else {
+        a.bmm(b)
+    }
+}
+
+/// `bias + a b`, with `bias` `[members, 1, n]` (see [`product`]).
+fn add_product(bias: &Tensor, a: &Tensor, b: &Tensor) -> Tensor {
+    if a.size()[0] == 1 {
+        bias.squeeze_dim(0).addmm(&a.squeeze_dim(0), &b.squeeze_dim(0)).unsqueeze(0)
+    } else {
+        bias.baddbmm(a, b, 1, 1)
     }
 }
 
@@ -288,6 +598,7 @@ mod tests {
 
     #[test]
     fn dense_tanh_mlp_gradients_equal_autograds() {
+        let _turn = crate::torch_generator_turn();
         tch::manual_seed(3);
         let vs = VarStore::new(Device::Cpu);
         let hidden = linear_stack(&(vs.root() / "h"), 5, &[16, 12], Precision::F32);
@@ -320,6 +631,7 @@ mod tests {
 
     #[test]
     fn ensemble_mlp_gradients_equal_autograds_with_shared_and_own_inputs() {
+        let _turn = crate::torch_generator_turn();
         tch::manual_seed(4);
         let vs = VarStore::new(Device::Cpu);
         let (mlp, params) = ensemble(&vs, Precision::F32);
@@ -329,6 +641,7 @@ mod tests {
 
     #[test]
     fn bf16_gradients_equal_autograds_up_to_bfloat16_rounding() {
+        let _turn = crate::torch_generator_turn();
         tch::manual_seed(5);
         let vs = VarStore::new(Device::Cpu);
         let (mlp, params) = ensemble(&vs, Precision::Bf16);

@@ -268,6 +268,7 @@ mod tests {
 
     #[test]
     fn mlp_critic_shapes_and_features_are_the_last_relu_layer() {
+        let _turn = crate::torch_generator_turn();
         let vs = VarStore::new(Device::Cpu);
         let spec = CriticSpec { obs_dim: 3, act_dim: 2, hidden: vec![8, 6], precision: Precision::F32 };
         let critic = MlpCritic::new(&vs.root(), &spec);
@@ -299,6 +300,7 @@ mod tests {
 
     #[test]
     fn the_fused_ensemble_equals_two_separate_critics_in_weights_outputs_and_gradients() {
+        let _turn = crate::torch_generator_turn();
         let (separate_vs, separate, fused_vs, fused, obs, act) = separate_and_fused(Precision::F32);
         let theirs = separate_vs.variables();
         let ours = fused_vs.variables();
@@ -341,6 +343,7 @@ mod tests {
 
     #[test]
     fn the_fused_ensemble_in_bf16_stays_close_to_float32() {
+        let _turn = crate::torch_generator_turn();
         let (_, separate, _, fused, obs, act) = separate_and_fused(Precision::Bf16);
         let exact = separate.forward(&obs, &act).q;
         let (_, _, _, fused_f32, _, _) = separate_and_fused(Precision::F32);

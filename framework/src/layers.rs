@@ -114,6 +114,7 @@ mod tests {
 
     #[test]
     fn linear_init_matches_pytorch_bounds() {
+        let _turn = crate::torch_generator_turn();
         tch::manual_seed(0);
         let vs = VarStore::new(Device::Cpu);
         let layer = linear(&vs.root(), 16, 300);
@@ -126,6 +127,7 @@ mod tests {
 
     #[test]
     fn bf16_products_stay_close_to_f32_and_give_float32_gradients() {
+        let _turn = crate::torch_generator_turn();
         use tch::nn::Module;
         let vs = VarStore::new(Device::Cpu);
         let mut layer = Dense::new(&vs.root(), 64, 32, Precision::F32);

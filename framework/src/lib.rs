@@ -13,6 +13,7 @@ pub mod config;
 pub mod critic;
 pub mod env;
 pub mod layers;
+pub mod mkl;
 pub mod optimizer;
 pub mod registry;
 pub mod replay_buffer;
@@ -27,6 +28,14 @@ pub use critic::{Critic, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec,
 pub use env::{Env, EnvError, EnvPlugin, Step};
 pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferPlugin, Transition, UniformReplayBuffer};
 pub use space::BoxSpace;
+
+/// Makes this crate's tests that seed or draw from torch's global generator take turns (cargo
+/// runs tests in parallel threads, and a draw by one would change what another seeded).
+#[cfg(test)]
+pub(crate) fn torch_generator_turn() -> std::sync::MutexGuard<'static, ()> {
+    static TURN: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    TURN.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
 
 /// Re-exported so plugin crates register with the same `inventory` version as the registry.
 pub use inventory;

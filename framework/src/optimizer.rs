@@ -37,11 +37,31 @@ fn fused_step(p: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, beta1: f64, beta2:
     with_cpu_slices([p, m, v, g], |[p, m, v, g]| adam_kernel(p, m, v, g, w1, w2, scale, offset))
 }
 
-/// The fused step's loop. A function of its own, so that its slice arguments are known not to
-/// alias and the loop is vectorised.
+/// The fused step's loop, compiled for AVX-512 when the CPU has it (16 lanes; the default
+/// target has 4). A function of its own, so that its slice arguments are known not to alias
+/// and the loop is vectorised.
 #[allow(clippy::too_many_arguments)]
 #[inline(never)]
 fn adam_kernel(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], w1: f32, w2: f32, scale: f32, offset: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has the feature the function is compiled for.
+        #[allow(unsafe_code)]
+        return unsafe { adam_kernel_avx512(p, m, v, g, w1, w2, scale, offset) };
+    }
+    adam_loop(p, m, v, g, w1, w2, scale, offset);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments, unsafe_code)]
+#[target_feature(enable = "avx512f")]
+unsafe fn adam_kernel_avx512(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], w1: f32, w2: f32, scale: f32, offset: f32) {
+    adam_loop(p, m, v, g, w1, w2, scale, offset);
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn adam_loop(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], w1: f32, w2: f32, scale: f32, offset: f32) {
     let n = p.len();
     let (m, v, g) = (&mut m[..n], &mut v[..n], &g[..n]);
     for i in 0..n {
@@ -223,6 +243,7 @@ mod tests {
     /// from the same start: the parameters agree after every step.
     #[test]
     fn matches_libtorchs_adam_step_for_step() {
+        let _turn = crate::torch_generator_turn();
         let build = |seed: i64| {
             tch::manual_seed(seed);
             let vs = VarStore::new(Device::Cpu);
@@ -287,6 +308,7 @@ mod tests {
 
     #[test]
     fn only_the_optimizers_parameters_are_differentiated_and_state_round_trips() {
+        let _turn = crate::torch_generator_turn();
         let vs_a = VarStore::new(Device::Cpu);
         let a = vs_a.root().randn("a", &[4], 0.0, 1.0);
         let vs_b = VarStore::new(Device::Cpu);
