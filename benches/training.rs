@@ -102,7 +102,8 @@ fn env_step(c: &mut Criterion) {
 }
 
 /// Forward and backward of twin 400-300 critics at Hopper's sizes (batch 100): two separate
-/// critics against the fused ensemble, in float32 and bfloat16.
+/// critics and the fused ensemble through autograd, and the fused ensemble's written-out passes
+/// (what training runs), in float32 and bfloat16.
 fn twin_critics(c: &mut Criterion) {
     use d2q_framework::critic::{build_ensemble, CriticPlugin, CriticSpec, SeparateCritics};
     use d2q_framework::layers::Precision;
@@ -127,6 +128,15 @@ fn twin_critics(c: &mut Criterion) {
                 })
             });
         }
+        let explicit = fused.explicit().expect("the mlp ensemble has written-out passes");
+        c.bench_function(&format!("twin_critics/written-out/{name}/hopper"), |b| {
+            b.iter(|| {
+                let (out, tape) = explicit.forward_recorded(0..2, &obs, &act);
+                let q = out.q.set_requires_grad(true);
+                let grad_q = Tensor::run_backward(&[q.square().mean(Kind::Float)], &[&q], false, false);
+                explicit.backward(0..2, &tape, &grad_q[0], None, true, false)
+            })
+        });
     }
 }
 

@@ -419,19 +419,19 @@ impl Agent for D2q {
         let critic_loss = loss.total();
         self.critics.step(pass, &critic_loss);
 
-        let scalar = |t: &Tensor| t.double_value(&[]);
-        let mut metrics = vec![
-            ("critic_loss", scalar(&critic_loss)),
-            ("q1_loss", scalar(&loss.q1)),
-            ("q2_loss", scalar(&loss.q2)),
-            ("decorrelation_loss", scalar(&loss.decorrelation)),
-            ("corr", scalar(&corr)),
-            ("beta", scalar(&beta)),
-            ("q1_mean", scalar(&out1.q.mean(Kind::Float))),
-            ("q2_mean", scalar(&out2.q.mean(Kind::Float))),
-            ("Q_mean", scalar(&q_value.mean(Kind::Float))),
-            ("target_mean", scalar(&y.mean(Kind::Float))),
-        ];
+        let means = tch::no_grad(|| [&out1.q, &out2.q, &q_value, &y].map(|t| t.mean(Kind::Float)));
+        let mut metrics = networks::scalars(&[
+            ("critic_loss", &critic_loss),
+            ("q1_loss", &loss.q1),
+            ("q2_loss", &loss.q2),
+            ("decorrelation_loss", &loss.decorrelation),
+            ("corr", &corr),
+            ("beta", &beta),
+            ("q1_mean", &means[0]),
+            ("q2_mean", &means[1]),
+            ("Q_mean", &means[2]),
+            ("target_mean", &means[3]),
+        ]);
 
         // Algorithm 1: the actor maximises Q(s, pi(s)); then the targets follow.
         if self.updates % c.policy_delay == 0 {
@@ -451,7 +451,7 @@ impl Agent for D2q {
             self.actor.step(pass, &actor_loss);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
-            metrics.push(("actor_loss", scalar(&actor_loss)));
+            metrics.push(("actor_loss", actor_loss.double_value(&[])));
         }
         metrics
     }

@@ -16,11 +16,11 @@ use d2q_framework::layers::Precision;
 use d2q_framework::optimizer::Adam;
 use d2q_framework::registry;
 use d2q_framework::target_network::{hard_update, soft_update};
-use d2q_framework::{ActMode, AgentContext, ConfigError};
+use d2q_framework::{ActMode, AgentContext, ConfigError, Metrics};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
 use tch::nn::VarStore;
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 use crate::actor::Actor;
 
@@ -245,6 +245,18 @@ impl<'a> ActorPass<'a> {
             }
         }
     }
+}
+
+/// The single value of each named tensor, read in one copy: a read per value costs a libtorch op
+/// each (and a device synchronisation each on a GPU). Every tensor has one element.
+pub fn scalars(named: &[(&'static str, &Tensor)]) -> Metrics {
+    let device = named.first().map_or(Device::Cpu, |(_, t)| t.device());
+    let values = tch::no_grad(|| {
+        let flat: Vec<Tensor> = named.iter().map(|(_, t)| t.detach().to_device(device).to_kind(Kind::Double).reshape([1])).collect();
+        Tensor::cat(&flat, 0).to_device(Device::Cpu)
+    });
+    let values = Vec::<f64>::try_from(&values).expect("float64 values");
+    named.iter().zip(values).map(|((name, _), value)| (*name, value)).collect()
 }
 
 /// Seed offset of every agent's noise generator (exploration and target smoothing), so its

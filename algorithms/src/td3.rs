@@ -183,12 +183,9 @@ impl Agent for Td3 {
         let critic_loss = q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean);
         self.critics.step(pass, &critic_loss);
 
-        let mut metrics = vec![
-            ("critic_loss", critic_loss.double_value(&[])),
-            ("q1_mean", q1_value.mean(Kind::Float).double_value(&[])),
-            ("q2_mean", q2_value.mean(Kind::Float).double_value(&[])),
-            ("target_mean", target.mean(Kind::Float).double_value(&[])),
-        ];
+        let means = tch::no_grad(|| [&q1_value, &q2_value, &target].map(|t| t.mean(Kind::Float)));
+        let mut metrics =
+            networks::scalars(&[("critic_loss", &critic_loss), ("q1_mean", &means[0]), ("q2_mean", &means[1]), ("target_mean", &means[2])]);
 
         if self.updates % c.policy_delay == 0 {
             let mut pass = self.actor.forward_for_step(&batch.obs);

@@ -402,15 +402,14 @@ impl Mlp {
         for (l, layer) in layers.iter().enumerate() {
             let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
             let (h_bf16, w_bf16) = if layer.bf16 { (mkl::bf16_vec(&h), mkl::bf16_vec(weights)) } else { (Vec::new(), Vec::new()) };
-            let mut z = vec![0f32; members * batch * layer.outputs];
             let product = layer.forward_product(batch);
+            let mut z = if layer.bf16 {
+                product.many(members, |m| (member(&h_bf16, m, batch, layer.inputs), member(&w_bf16, m, layer.inputs, layer.outputs)))
+            } else {
+                product.many(members, |m| (member(&h, m, batch, layer.inputs), member(weights, m, layer.inputs, layer.outputs)))
+            };
             for m in 0..members {
                 let out = &mut z[m * batch * layer.outputs..(m + 1) * batch * layer.outputs];
-                if layer.bf16 {
-                    product.bf16(member(&h_bf16, m, batch, layer.inputs), member(&w_bf16, m, layer.inputs, layer.outputs), out);
-                } else {
-                    product.f32(member(&h, m, batch, layer.inputs), member(weights, m, layer.inputs, layer.outputs), out);
-                }
                 let bias = &layer.bias[(first + m) * layer.outputs..(first + m + 1) * layer.outputs];
                 for row in out.chunks_exact_mut(layer.outputs) {
                     for (v, b) in row.iter_mut().zip(bias) {
@@ -502,17 +501,13 @@ impl Mlp {
             if l == 0 && !input {
                 break;
             }
-            let mut dh = vec![0f32; members * batch * layer.inputs];
             let product = layer.input_product(batch);
-            for m in 0..members {
-                let out = &mut dh[m * batch * layer.inputs..(m + 1) * batch * layer.inputs];
-                if layer.bf16 {
-                    product.bf16(&dz_bf16[rows(m)], member(w_bf16, m, layer.inputs, layer.outputs), out);
-                } else {
-                    let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
-                    product.f32(&dz[rows(m)], member(weights, m, layer.inputs, layer.outputs), out);
-                }
-            }
+            let mut dh = if layer.bf16 {
+                product.many(members, |m| (&dz_bf16[rows(m)], member(w_bf16, m, layer.inputs, layer.outputs)))
+            } else {
+                let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
+                product.many(members, |m| (&dz[rows(m)], member(weights, m, layer.inputs, layer.outputs)))
+            };
             if l == 0 {
                 let shape = [members as i64, batch as i64, layer.inputs as i64];
                 grads.input = Some(Tensor::from_slice(&dh).view(shape));

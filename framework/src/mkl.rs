@@ -57,7 +57,42 @@ impl Gemm {
 
     /// `c = op(a) op(b) + beta c` in float32.
     pub fn f32(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
-        let (lda, ldb, ldc) = self.check(a.len(), b.len(), c.len());
+        self.check(a.len(), b.len(), c.len());
+        // SAFETY: `c` holds the m x n entries written.
+        unsafe { self.f32_raw(a, b, c.as_mut_ptr()) }
+    }
+
+    /// `c = op(a) op(b) + beta c` with bfloat16 `a` and `b` (as raw bits) and float32 `c`.
+    pub fn bf16(&self, a: &[u16], b: &[u16], c: &mut [f32]) {
+        self.check(a.len(), b.len(), c.len());
+        // SAFETY: `c` holds the m x n entries written.
+        unsafe { self.bf16_raw(a, b, c.as_mut_ptr()) }
+    }
+
+    /// `count` products `op(a_i) op(b_i)` (float32, or bfloat16 operands with `bf16`), back to
+    /// back in one new buffer, which is not zeroed first: every element is written (`beta` must
+    /// be 0). `operands(i)` gives the i-th pair.
+    pub fn many<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T])) -> Vec<f32> {
+        assert_eq!(self.beta, 0.0, "a new buffer has nothing to add to");
+        let len = self.m * self.n;
+        let mut c: Vec<f32> = Vec::with_capacity(count * len);
+        for i in 0..count {
+            let (a, b) = operands(i);
+            self.check(a.len(), b.len(), len);
+            // SAFETY: the buffer has capacity for `count * len` floats; product i writes the
+            // `len` of them from offset `i * len` (beta 0: nothing is read there).
+            unsafe { T::product(self, a, b, c.as_mut_ptr().add(i * len)) };
+        }
+        // SAFETY: products 0..count wrote every element.
+        unsafe { c.set_len(count * len) };
+        c
+    }
+
+    /// # Safety
+    /// `c` must point to `m * n` writable floats (readable too unless `beta` is 0); the operand
+    /// lengths must have passed `check`.
+    unsafe fn f32_raw(&self, a: &[f32], b: &[f32], c: *mut f32) {
+        let (lda, ldb, ldc) = self.check(a.len(), b.len(), self.m * self.n);
         if self.m == 0 || self.n == 0 {
             return;
         }
@@ -65,22 +100,42 @@ impl Gemm {
         let flag = |t: bool| if t { b"T".as_ptr() } else { b"N".as_ptr() };
         let (m, n, k) = (self.n as i32, self.m as i32, self.k as i32);
         // SAFETY: the lengths were checked against the shape; MKL reads a and b and writes the
-        // m x n entries of c, which the borrows make exclusive.
-        unsafe { sgemm_(flag(self.transpose_b), flag(self.transpose_a), &m, &n, &k, &1.0, b.as_ptr(), &ldb, a.as_ptr(), &lda, &self.beta, c.as_mut_ptr(), &ldc) }
+        // m x n entries at c (the caller's guarantee).
+        unsafe { sgemm_(flag(self.transpose_b), flag(self.transpose_a), &m, &n, &k, &1.0, b.as_ptr(), &ldb, a.as_ptr(), &lda, &self.beta, c, &ldc) }
     }
 
-    /// `c = op(a) op(b) + beta c` with bfloat16 `a` and `b` (as raw bits) and float32 `c`.
-    pub fn bf16(&self, a: &[u16], b: &[u16], c: &mut [f32]) {
-        let (lda, ldb, ldc) = self.check(a.len(), b.len(), c.len());
+    /// # Safety
+    /// As [`Gemm::f32_raw`].
+    unsafe fn bf16_raw(&self, a: &[u16], b: &[u16], c: *mut f32) {
+        let (lda, ldb, ldc) = self.check(a.len(), b.len(), self.m * self.n);
         if self.m == 0 || self.n == 0 {
             return;
         }
         let flag = |t: bool| if t { CBLAS_TRANS } else { CBLAS_NO_TRANS };
         let (m, n, k) = (self.m as i32, self.n as i32, self.k as i32);
-        // SAFETY: as in `f32`.
-        unsafe {
-            cblas_gemm_bf16bf16f32(CBLAS_ROW_MAJOR, flag(self.transpose_a), flag(self.transpose_b), m, n, k, 1.0, a.as_ptr(), lda, b.as_ptr(), ldb, self.beta, c.as_mut_ptr(), ldc)
-        }
+        // SAFETY: as in `f32_raw`.
+        unsafe { cblas_gemm_bf16bf16f32(CBLAS_ROW_MAJOR, flag(self.transpose_a), flag(self.transpose_b), m, n, k, 1.0, a.as_ptr(), lda, b.as_ptr(), ldb, self.beta, c, ldc) }
+    }
+}
+
+/// An operand type of [`Gemm::many`]: `f32`, or `u16` for bfloat16 bits.
+pub trait Operand: Sized {
+    /// # Safety
+    /// As [`Gemm::f32_raw`].
+    unsafe fn product(gemm: &Gemm, a: &[Self], b: &[Self], c: *mut f32);
+}
+
+impl Operand for f32 {
+    unsafe fn product(gemm: &Gemm, a: &[f32], b: &[f32], c: *mut f32) {
+        // SAFETY: the caller's guarantee.
+        unsafe { gemm.f32_raw(a, b, c) }
+    }
+}
+
+impl Operand for u16 {
+    unsafe fn product(gemm: &Gemm, a: &[u16], b: &[u16], c: *mut f32) {
+        // SAFETY: the caller's guarantee.
+        unsafe { gemm.bf16_raw(a, b, c) }
     }
 }
 
