@@ -582,13 +582,20 @@ mod tests {
         let (y_leaf, f_leaf) = (y.set_requires_grad(true), features.set_requires_grad(true));
         let heads = Tensor::run_backward(&[loss(&y_leaf, &f_leaf)], &[&y_leaf, &f_leaf], false, false);
         let ours = tch::no_grad(|| mlp.backward(&tape, &heads[0], Some(&heads[1]), true, true));
-        for (param, want) in params.iter().zip(&autograd) {
-            let got = ours.params.iter().find(|(p, _)| p.data_ptr() == param.data_ptr()).expect("a gradient for every parameter");
-            close(&got.1, want, tolerance, &format!("parameter {:?}", param.size()));
+        // The pass in libtorch ops (what runs on a GPU), recorded and written-out too.
+        let ops = tch::no_grad(|| {
+            let (_, tape) = mlp.ops_pass(x, true, false);
+            mlp.ops_backward(&tape.expect("a recorded pass"), &heads[0], Some(&heads[1]), true, true)
+        });
+        for (path, ours) in [("CPU", ours), ("libtorch ops", ops)] {
+            for (param, want) in params.iter().zip(&autograd) {
+                let got = ours.params.iter().find(|(p, _)| p.data_ptr() == param.data_ptr()).expect("a gradient for every parameter");
+                close(&got.1, want, tolerance, &format!("{path} pass, parameter {:?}", param.size()));
+            }
+            let input = ours.input.unwrap();
+            let input = if x.size()[0] == 1 && mlp.members() > 1 { input.sum_dim_intlist(0, true, Kind::Float) } else { input };
+            close(&input, autograd.last().unwrap(), tolerance, &format!("{path} pass, input"));
         }
-        let input = ours.input.unwrap();
-        let input = if x.size()[0] == 1 && mlp.members() > 1 { input.sum_dim_intlist(0, true, Kind::Float) } else { input };
-        close(&input, autograd.last().unwrap(), tolerance, "input");
     }
 
     #[test]
