@@ -120,8 +120,11 @@ impl Gemm {
 
 /// An operand type of [`Gemm::many`]: `f32`, or `u16` for bfloat16 bits.
 pub trait Operand: Sized {
+    /// `c = op(a) op(b) + beta c` into raw memory.
+    ///
     /// # Safety
-    /// As [`Gemm::f32_raw`].
+    /// `c` must point to `m * n` writable floats (readable too unless `beta` is 0), and `a`, `b`
+    /// must be long enough for the shape.
     unsafe fn product(gemm: &Gemm, a: &[Self], b: &[Self], c: *mut f32);
 }
 
