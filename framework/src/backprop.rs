@@ -15,9 +15,16 @@
 //!           dz_{l-1} = dh_{l-1} * [h_{l-1} > 0]   (+ the loss's own gradient at the features)
 //! ```
 //!
-//! Layers with [`Precision::Bf16`] take bfloat16 inputs and weights and give bfloat16 outputs
-//! (products accumulate in float32); the output layer stays float32, and so do every parameter,
-//! every gradient handed to the optimizer, the outputs and the features.
+//! Two implementations compute the same passes:
+//! - on the CPU, products called directly in MKL ([`crate::mkl`]) and Rust loops for bias, ReLU
+//!   and masks: what training runs, and what acting and target networks run;
+//! - in libtorch ops (on a GPU; and wherever autograd must track the pass, as in tests and for
+//!   callers that differentiate [`Mlp::forward`] themselves).
+//!
+//! Layers with [`Precision::Bf16`] multiply bfloat16 inputs and weights with float32
+//! accumulation (on the CPU the results stay float32; libtorch's ops round them to bfloat16).
+//! The output layer stays float32, and so do every parameter, every gradient handed to the
+//! optimizer, the outputs and the features.
 
 use std::ops::Range;
 
