@@ -50,6 +50,8 @@ pub struct Gemm {
 impl Gemm {
     fn check(&self, a: usize, b: usize, c: usize) -> (i32, i32, i32) {
         assert!(a >= self.m * self.k && b >= self.k * self.n && c >= self.m * self.n, "gemm operands too short for {self:?}");
+        // libtorch's MKL takes 32-bit sizes (LP64).
+        assert!([self.m, self.n, self.k].iter().all(|&d| i32::try_from(d).is_ok()), "gemm sizes beyond 32 bits: {self:?}");
         let lda = if self.transpose_a { self.m } else { self.k };
         let ldb = if self.transpose_b { self.k } else { self.n };
         (lda as i32, ldb as i32, self.n as i32)
