@@ -42,14 +42,10 @@ pub enum OutputActivation {
     Tanh,
 }
 
-/// One layer's parameters as the passes use them: views of the stored tensors, so optimizer
+/// One layer's parameters as the passes use them: the stored tensors themselves, so optimizer
 /// steps, soft updates and loads (all in place) are seen without rebuilding.
 #[derive(Debug)]
 struct Layer {
-    /// `[members, in, out]`, the product's right operand.
-    weight: Tensor,
-    /// `[members, 1, out]`.
-    bias: Tensor,
     /// The stored weight and bias, whose shapes the gradients take.
     stored: (Tensor, Tensor),
     /// The stored weight is `[out, in]` (a [`Dense`] layer) rather than `[members, in, out]`:
@@ -70,36 +66,24 @@ impl Layer {
     }
 
     fn dense(layer: &Dense) -> Self {
-        let out = layer.bs.size()[0];
-        Self {
-            weight: layer.ws.transpose(0, 1).unsqueeze(0),
-            bias: layer.bs.view([1, 1, out]),
-            stored: (layer.ws.shallow_clone(), layer.bs.shallow_clone()),
-            transposed: true,
-            kind: Self::kind(layer.precision),
-            members: 0..1,
-        }
+        Self { stored: (layer.ws.shallow_clone(), layer.bs.shallow_clone()), transposed: true, kind: Self::kind(layer.precision), members: 0..1 }
     }
 
     fn ensemble(layer: &EnsembleDense, members: &Range<usize>) -> Self {
-        let (start, len) = (members.start as i64, members.len() as i64);
-        Self {
-            weight: layer.ws.narrow(0, start, len),
-            bias: layer.bs.narrow(0, start, len).unsqueeze(1),
-            stored: (layer.ws.shallow_clone(), layer.bs.shallow_clone()),
-            transposed: false,
-            kind: Self::kind(layer.precision),
-            members: members.clone(),
-        }
+        Self { stored: (layer.ws.shallow_clone(), layer.bs.shallow_clone()), transposed: false, kind: Self::kind(layer.precision), members: members.clone() }
     }
 
-    /// The weight and bias in `kind`. A bfloat16 weight is cast from the stored
-    /// (contiguous) tensor and then viewed as `[members, in, out]`: casting the transposed view
-    /// instead is a strided copy, ten times slower.
+    /// `(in, out)`.
+    fn dims(&self) -> (usize, usize) {
+        let size = self.stored.0.size();
+        let (inputs, outputs) = if self.transposed { (size[1], size[0]) } else { (size[1], size[2]) };
+        (inputs as usize, outputs as usize)
+    }
+
+    /// The weight as `[members, in, out]` and the bias as `[members, 1, out]`, in `kind`. The
+    /// stored (contiguous) tensors are cast first and viewed after: casting a transposed view
+    /// instead is a strided copy, ten times slower. In float32 these are views, no copies.
     fn operands(&self, kind: Kind) -> (Tensor, Tensor) {
-        if kind == Kind::Float {
-            return (self.weight.shallow_clone(), self.bias.shallow_clone());
-        }
         let (weight, bias) = (self.stored.0.to_kind(kind), self.stored.1.to_kind(kind));
         if self.transposed {
             let out = bias.size()[0];
@@ -331,6 +315,11 @@ impl CpuLayer<'_> {
         self.inputs * self.outputs
     }
 
+    /// The float32 weights of members `members`, back to back.
+    fn weights(&self, members: &Range<usize>) -> &[f32] {
+        &self.weight[members.start * self.weight_len()..members.end * self.weight_len()]
+    }
+
     /// `h w` of one member: `h` `[batch, in]`, its weight stored `[in, out]` or (transposed)
     /// `[out, in]`.
     fn forward_product(&self, batch: usize) -> Gemm {
@@ -364,10 +353,10 @@ impl Mlp {
         self.layers
             .iter()
             .map(|layer| {
-                let size = layer.weight.size();
+                let (inputs, outputs) = layer.dims();
                 CpuLayer {
-                    inputs: size[1] as usize,
-                    outputs: size[2] as usize,
+                    inputs,
+                    outputs,
                     weight: mkl::f32_slice(&layer.stored.0).expect("checked by on_cpu"),
                     bias: mkl::f32_slice(&layer.stored.1).expect("checked by on_cpu"),
                     transposed: layer.transposed,
@@ -407,7 +396,7 @@ impl Mlp {
         let mut tape = CpuTape { batch, inputs: Vec::new(), inputs_bf16: Vec::new(), weights_bf16: Vec::new(), output: Vec::new() };
         let mut h = mkl::f32_slice(x).expect("a contiguous float32 CPU input").to_vec();
         for (l, layer) in layers.iter().enumerate() {
-            let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
+            let weights = layer.weights(&self.members);
             let (h_bf16, w_bf16) = if layer.bf16 { (mkl::bf16_vec(&h), mkl::bf16_vec(weights)) } else { (Vec::new(), Vec::new()) };
             let product = layer.forward_product(batch);
             let mut z = if layer.bf16 {
@@ -468,7 +457,7 @@ impl Mlp {
 
     #[inline(always)]
     fn cpu_backward_loops(&self, tape: &CpuTape, dy: &Tensor, dfeatures: Option<&Tensor>, weights: bool, input: bool) -> Gradients {
-        let (members, first, batch) = (self.members(), self.members.start, tape.batch);
+        let (members, batch) = (self.members(), tape.batch);
         let layers = self.cpu_layers(false);
         let last = layers.len() - 1;
         let mut dz = mkl::f32_slice(dy).expect("a contiguous float32 gradient").to_vec();
@@ -483,7 +472,7 @@ impl Mlp {
             if weights {
                 let (w, b) = &self.layers[l].stored;
                 let product = layer.weight_product(batch);
-                let dw = mkl::tensor_from_overwritten(&w.size(), |dw| {
+                let dw = mkl::tensor_from(&w.size(), |dw| {
                     for (m, dw) in dw.chunks_exact_mut(layer.weight_len()).enumerate() {
                         let (a, b) = if layer.transposed { (0, 1) } else { (1, 0) };
                         if layer.bf16 {
@@ -496,6 +485,7 @@ impl Mlp {
                     }
                 });
                 let db = mkl::tensor_from(&b.size(), |db| {
+                    db.fill(0.0);
                     for (m, db) in db.chunks_exact_mut(layer.outputs).enumerate() {
                         for row in dz[rows(m)].chunks_exact(layer.outputs) {
                             db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
@@ -512,7 +502,7 @@ impl Mlp {
             let mut dh = if layer.bf16 {
                 product.many(members, |m| (&dz_bf16[rows(m)], member(w_bf16, m, layer.inputs, layer.outputs)))
             } else {
-                let weights = &layer.weight[first * layer.weight_len()..(first + members) * layer.weight_len()];
+                let weights = layer.weights(&self.members);
                 product.many(members, |m| (&dz[rows(m)], member(weights, m, layer.inputs, layer.outputs)))
             };
             if l == 0 {

@@ -206,25 +206,13 @@ pub fn f32_slice(t: &Tensor) -> Option<&[f32]> {
     Some(unsafe { std::slice::from_raw_parts(t.data_ptr() as *const f32, n) })
 }
 
-/// A new float32 CPU tensor of `shape` whose elements `fill` writes (it gets them zeroed).
+/// A new float32 CPU tensor of `shape` whose every element `fill` writes. Its memory is not
+/// zeroed first: the values `fill` sees are arbitrary floats until it writes them.
 pub fn tensor_from(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor {
-    let t = Tensor::zeros(shape, (Kind::Float, Device::Cpu));
-    let n = t.numel();
-    if n > 0 {
-        // SAFETY: a fresh, contiguous float32 CPU tensor of n elements that nothing else refers to.
-        fill(unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) });
-    }
-    t
-}
-
-/// A new float32 CPU tensor of `shape` whose every element `fill` overwrites (a product with
-/// `beta = 0`): unlike [`tensor_from`], its memory is not zeroed first.
-pub fn tensor_from_overwritten(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor {
     let t = Tensor::empty(shape, (Kind::Float, Device::Cpu));
     let n = t.numel();
     if n > 0 {
-        // SAFETY: a fresh, contiguous float32 CPU tensor of n elements that nothing else refers
-        // to (its values are arbitrary floats until `fill` writes them).
+        // SAFETY: a fresh, contiguous float32 CPU tensor of n elements that nothing else refers to.
         fill(unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) });
     }
     t
