@@ -262,6 +262,65 @@ pub fn correlation(kind: CorrFeatures, out1: &CriticOutput, out2: &CriticOutput)
     }
 }
 
+/// `eps` of the cosine similarity: a norm below it counts as `eps` (as in libtorch's
+/// `cosine_similarity`).
+const COSINE_EPS: f64 = 1e-8;
+
+/// `corr` of [`correlation`] for the fused critics' outputs `out` (`[2, batch, ...]`), with its
+/// gradient with respect to them: `(corr, dcorr/dq, dcorr/dfeatures)`, each gradient shaped as
+/// its output, `None` where `corr` does not read it.
+///
+/// Why by hand: autograd through the cosine similarity of `[batch, 300]` features costs more
+/// per update than the critics' own backward pass at bf16. For `LastHidden`, with
+/// `n = max(|f|, eps)` and `u = f / n` per sample,
+///
+/// ```text
+/// cos_i = u1_i . u2_i          corr = mean_i cos_i
+/// dcorr/df1_i = (u2_i - cos_i u1_i) / (n1_i batch)        and symmetrically for f2
+/// ```
+///
+/// For `QValues` (a scalar function of `2 x batch` values) autograd is cheap and does it.
+pub fn correlation_with_gradient(kind: CorrFeatures, out: &CriticOutput) -> (Tensor, Option<Tensor>, Option<Tensor>) {
+    match kind {
+        CorrFeatures::LastHidden => tch::no_grad(|| {
+            let batch = out.features.size()[1] as f64;
+            let norms = out.features.norm_scalaropt_dim(2, [2], true).clamp_min(COSINE_EPS);
+            let unit = &out.features / &norms;
+            let cos = (unit.get(0) * unit.get(1)).sum_dim_intlist(1, true, Kind::Float);
+            // flip: member 1's unit features against member 0's and the other way round.
+            let grad = (unit.flip([0]) - &unit * cos.unsqueeze(0)) / (norms * batch);
+            (cos.mean(Kind::Float), None, Some(grad))
+        }),
+        CorrFeatures::QValues => {
+            let q = out.q.detach().set_requires_grad(true);
+            let leaf = CriticOutput { q: q.shallow_clone(), features: out.features.detach() };
+            let corr = correlation(kind, &leaf.member(0), &leaf.member(1));
+            let grad = Tensor::run_backward(&[&corr], &[&q], false, false).remove(0);
+            (corr.detach(), Some(grad), None)
+        }
+    }
+}
+
+/// The gradient of Eq. (qdloss) with respect to the critics' outputs `out` (`[2, batch, ...]`),
+/// given the target `y` and `corr` with its gradient from [`correlation_with_gradient`]:
+///
+/// ```text
+/// dL/dq_m = 2 (q_m - y) / batch + 2 lambda corr dcorr/dq_m       dL/df = 2 lambda corr dcorr/df
+/// ```
+///
+/// Returns `(dL/dq, dL/dfeatures)`.
+pub fn critic_loss_gradient(out: &CriticOutput, y: &Tensor, corr: &Tensor, grad_corr: (Option<Tensor>, Option<Tensor>), lambda: f64) -> (Tensor, Option<Tensor>) {
+    tch::no_grad(|| {
+        let batch = out.q.size()[1] as f64;
+        let weight = corr * (2.0 * lambda);
+        let mut grad_q = (out.q.detach() - y) * (2.0 / batch);
+        if let Some(grad) = grad_corr.0 {
+            grad_q = grad_q + grad * &weight;
+        }
+        (grad_q, grad_corr.1.map(|grad| grad * &weight))
+    })
+}
+
 /// `beta` for a batch, as a detached scalar tensor (it carries no gradient).
 pub fn beta_coefficient(beta: &Beta, corr: &Tensor, q1: &Tensor, q2: &Tensor) -> Tensor {
     let value = match beta {
@@ -388,7 +447,7 @@ impl Agent for D2q {
         // twin critics gives both, `[2, batch, ...]`.
         let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
         let (out1, out2) = (pass.out.member(0), pass.out.member(1));
-        let corr = correlation(c.corr_features, &out1, &out2);
+        let (corr, grad_q_corr, grad_features_corr) = correlation_with_gradient(c.corr_features, &pass.out);
         let beta = beta_coefficient(&c.beta, &corr, &out1.q, &out2.q);
         let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
         self.running_q2 = Some(match self.running_q2 {
@@ -414,10 +473,12 @@ impl Agent for D2q {
             decorrelated_q(&out1.q, &out2.q, &expected, &beta)
         });
 
-        // Eq. (qdloss): both critics and the decorrelation penalty, one Adam step.
-        let loss = CriticLoss::new(&out1.q, &out2.q, &y, &corr, c.lambda);
+        // Eq. (qdloss): both critics and the decorrelation penalty, one Adam step, differentiated
+        // by hand.
+        let loss = tch::no_grad(|| CriticLoss::new(&out1.q, &out2.q, &y, &corr, c.lambda));
         let critic_loss = loss.total();
-        self.critics.step(pass, &critic_loss);
+        let (grad_q, grad_features) = critic_loss_gradient(&pass.out, &y, &corr, (grad_q_corr, grad_features_corr), c.lambda);
+        self.critics.step_with_gradients(pass, &grad_q, grad_features.as_ref());
 
         let means = tch::no_grad(|| [&out1.q, &out2.q, &q_value, &y].map(|t| t.mean(Kind::Float)));
         let mut metrics = networks::scalars(&[
@@ -614,6 +675,33 @@ mod tests {
         }
         let out_grad = vars["q1.out.weight"].grad();
         assert!(!out_grad.defined() || out_grad.abs().sum(Kind::Float).double_value(&[]) == 0.0, "the penalty does not touch the output layer");
+    }
+
+    /// The written-out gradient of Eq. (qdloss) equals autograd's, for both `corr` kinds, on
+    /// random outputs with some features zero (ReLU) and one sample's features all zero.
+    #[test]
+    fn critic_loss_gradient_matches_autograd() {
+        // Spread-out values without torch's generator (other tests draw from it meanwhile).
+        let values = |n: usize, salt: usize| -> Vec<f32> { (0..n).map(|i| ((i * 37 + salt * 11) % 23) as f32 * 0.25 - 2.5).collect() };
+        let q = Tensor::from_slice(&values(12, 1)).view([2, 6, 1]);
+        let features = Tensor::from_slice(&values(60, 2)).view([2, 6, 5]).relu();
+        let _ = features.get(1).get(2).zero_();
+        let y = Tensor::from_slice(&values(6, 3)).view([6, 1]);
+        for kind in [CorrFeatures::LastHidden, CorrFeatures::QValues] {
+            let out = CriticOutput { q: q.copy().set_requires_grad(true), features: features.copy().set_requires_grad(true) };
+            let corr = correlation(kind, &out.member(0), &out.member(1));
+            let loss = CriticLoss::new(&out.q.get(0), &out.q.get(1), &y, &corr, 2.0).total();
+            let want = Tensor::run_backward(&[&loss], &[&out.q, &out.features], false, false);
+
+            let (corr_by_hand, grad_q_corr, grad_features_corr) = correlation_with_gradient(kind, &out);
+            close(corr_by_hand.double_value(&[]), corr.double_value(&[]));
+            let (grad_q, grad_features) = critic_loss_gradient(&out, &y, &corr_by_hand, (grad_q_corr, grad_features_corr), 2.0);
+            assert!(grad_q.allclose(&want[0], 1e-5, 1e-6, false), "{kind:?}: dL/dq {grad_q} vs {}", want[0]);
+            match grad_features {
+                Some(grad) => assert!(grad.allclose(&want[1], 1e-5, 1e-6, false), "{kind:?}: dL/dfeatures {grad} vs {}", want[1]),
+                None => assert!(!want[1].defined() || want[1].abs().max().double_value(&[]) == 0.0, "{kind:?}: the loss reads no features"),
+            }
+        }
     }
 
     #[test]

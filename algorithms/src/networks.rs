@@ -147,15 +147,32 @@ impl CriticNetworks {
 
     /// One Adam step of every online critic on `loss`, computed from `pass.out`.
     pub fn step(&mut self, pass: CriticPass, loss: &Tensor) {
+        if pass.tape.is_none() {
+            return self.opt.minimize(loss);
+        }
+        // Autograd differentiates only the loss; the critics' own pass is written out.
+        let heads = Tensor::run_backward(&[loss], &[&pass.out.q, &pass.out.features], false, false);
+        let features = heads[1].defined().then_some(&heads[1]);
+        self.step_with_gradients(pass, &heads[0], features);
+    }
+
+    /// One Adam step of every online critic given the loss's gradient with respect to
+    /// `pass.out`: `grad_q` `[members, batch, 1]` and, when the loss reads the features,
+    /// `grad_features`. For losses whose gradient is written out (D2Q's Eq. (qdloss)).
+    pub fn step_with_gradients(&mut self, pass: CriticPass, grad_q: &Tensor, grad_features: Option<&Tensor>) {
         match (pass.tape, self.online.explicit()) {
             (Some(tape), Some(critic)) => {
-                // Autograd differentiates only the loss; the critics' own pass is written out.
-                let heads = Tensor::run_backward(&[loss], &[&pass.out.q, &pass.out.features], false, false);
-                let features = heads[1].defined().then_some(&heads[1]);
-                let grads = critic.backward(0..self.online.members(), &tape, &heads[0], features, true, false);
+                let grads = critic.backward(0..self.online.members(), &tape, grad_q, grad_features, true, false);
                 self.opt.step(&grads.params);
             }
-            _ => self.opt.minimize(loss),
+            _ => {
+                // A critic trained by autograd: a loss whose gradient at the outputs is the given one.
+                let mut surrogate = (&pass.out.q * grad_q.detach()).sum(Kind::Float);
+                if let Some(grad) = grad_features {
+                    surrogate = surrogate + (&pass.out.features * grad.detach()).sum(Kind::Float);
+                }
+                self.opt.minimize(&surrogate);
+            }
         }
     }
 }
