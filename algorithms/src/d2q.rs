@@ -467,10 +467,15 @@ impl Agent for D2q {
             d2q_target(&batch.reward, &batch.terminated, &NextValues { q1: q1_next, q2: q2_next, q: q_next }, c.target_min, c.gamma)
         });
 
-        // Q(s, a) for the log only.
-        let q_value = tch::no_grad(|| {
-            let expected = self.expected_q2(&out2.q, || critics_target.forward_member(1, &batch.obs, &batch.action).q);
-            decorrelated_q(&out1.q, &out2.q, &expected, &beta)
+        // Q(s, a) for the log only. With the "target" estimator it takes a target-critic pass of
+        // its own (about 5% of an update), so it is measured on the updates that step the actor
+        // and averaged over those, as `actor_loss` is.
+        let actor_update = self.updates % c.policy_delay == 0;
+        let q_value = (actor_update || c.expectation != Expectation::Target).then(|| {
+            tch::no_grad(|| {
+                let expected = self.expected_q2(&out2.q, || critics_target.forward_member(1, &batch.obs, &batch.action).q);
+                decorrelated_q(&out1.q, &out2.q, &expected, &beta).mean(Kind::Float)
+            })
         });
 
         // Eq. (qdloss): both critics and the decorrelation penalty, one Adam step, differentiated
@@ -480,8 +485,8 @@ impl Agent for D2q {
         let (grad_q, grad_features) = critic_loss_gradient(&pass.out, &y, &corr, (grad_q_corr, grad_features_corr), c.lambda);
         self.critics.step_with_gradients(pass, &grad_q, grad_features.as_ref());
 
-        let means = tch::no_grad(|| [&out1.q, &out2.q, &q_value, &y].map(|t| t.mean(Kind::Float)));
-        let mut metrics = networks::scalars(&[
+        let means = tch::no_grad(|| [&out1.q, &out2.q, &y].map(|t| t.mean(Kind::Float)));
+        let mut logged = vec![
             ("critic_loss", &critic_loss),
             ("q1_loss", &loss.q1),
             ("q2_loss", &loss.q2),
@@ -490,26 +495,40 @@ impl Agent for D2q {
             ("beta", &beta),
             ("q1_mean", &means[0]),
             ("q2_mean", &means[1]),
-            ("Q_mean", &means[2]),
-            ("target_mean", &means[3]),
-        ]);
+            ("target_mean", &means[2]),
+        ];
+        if let Some(q_value) = &q_value {
+            logged.push(("Q_mean", q_value));
+        }
+        let mut metrics = networks::scalars(&logged);
 
         // Algorithm 1: the actor maximises Q(s, pi(s)); then the targets follow.
-        if self.updates % c.policy_delay == 0 {
+        if actor_update {
             let mut pass = self.actor.forward_for_step(&batch.obs);
-            let objective = match c.actor_objective {
-                ActorObjective::Q1 => pass.critic(&*self.critics.online, 0..1).q.get(0),
+            // L_pi = -mean(objective), differentiated by hand at the critics' outputs: each
+            // sample's value gets `-weight / batch` for the weight it carries in the objective.
+            let size = batch.obs.size()[0];
+            let per_sample = |weight: f64| Tensor::full([1, size, 1], -weight / size as f64, (Kind::Float, batch.obs.device()));
+            let (objective, grad_q) = match c.actor_objective {
+                ActorObjective::Q1 => (pass.critic(&*self.critics.online, 0..1).q.get(0), vec![per_sample(1.0)]),
                 ActorObjective::Q => {
                     let q_pi = pass.critic(&*self.critics.online, 0..2).q;
                     let (q1_pi, q2_pi) = (q_pi.get(0), q_pi.get(1));
                     // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed,
                     // the gradient reaches the actor through the action.
                     let expected = self.expected_q2(&q2_pi, || pass.critic(&*self.critics.target, 1..2).q.get(0));
-                    decorrelated_q(&q1_pi, &q2_pi, &expected, &beta)
+                    // Q = q1 - beta q2 + beta E: weights 1 and -beta for the online critics, and
+                    // beta for q2' when it is E (the other estimators are constants).
+                    let b = beta.double_value(&[]);
+                    let mut grad_q = vec![Tensor::cat(&[per_sample(1.0), per_sample(-b)], 0)];
+                    if c.expectation == Expectation::Target {
+                        grad_q.push(per_sample(b));
+                    }
+                    (tch::no_grad(|| decorrelated_q(&q1_pi, &q2_pi, &expected, &beta)), grad_q)
                 }
             };
-            let actor_loss = -objective.mean(Kind::Float);
-            self.actor.step(pass, &actor_loss);
+            let actor_loss = tch::no_grad(|| -objective.mean(Kind::Float));
+            self.actor.step_with_gradients(pass, &grad_q);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));

@@ -197,7 +197,7 @@ impl ActorNetworks {
     /// from, and then [`step`](Self::step).
     pub fn forward_for_step<'a>(&self, obs: &Tensor) -> ActorPass<'a> {
         let (action, tape) = self.online.forward_recorded(obs);
-        ActorPass { action: action.set_requires_grad(true), obs: obs.shallow_clone(), tape, critics: Vec::new() }
+        ActorPass { action: action.set_requires_grad(true), obs: obs.shallow_clone(), tape, critics: Vec::new(), tracked: Vec::new() }
     }
 
     /// One Adam step of the actor on `loss`, computed from critics evaluated through `pass`.
@@ -207,16 +207,44 @@ impl ActorNetworks {
             wanted.extend([&evaluation.out.q, &evaluation.out.features]);
         }
         let heads = Tensor::run_backward(&[loss], &wanted, false, false);
-        // dL/da: autograd's share (critics without their own backward pass), then each
-        // written-out critic's.
-        let mut grad_action = if heads[0].defined() { heads[0].shallow_clone() } else { pass.action.zeros_like() };
-        for (evaluation, grads) in pass.critics.iter().zip(heads[1..].chunks(2)) {
-            let (grad_q, grad_features) = (&grads[0], grads[1].defined().then_some(&grads[1]));
-            if !grad_q.defined() && grad_features.is_none() {
+        let at_critics: Vec<(Option<Tensor>, Option<Tensor>)> =
+            heads[1..].chunks(2).map(|grads| (grads[0].defined().then(|| grads[0].shallow_clone()), grads[1].defined().then(|| grads[1].shallow_clone()))).collect();
+        // Autograd's share of dL/da: through critics without their own backward pass.
+        let grad_action = heads[0].defined().then(|| heads[0].shallow_clone());
+        self.step_from(pass, grad_action, at_critics);
+    }
+
+    /// One Adam step of the actor given the loss's gradient with respect to the `q` of each
+    /// critic evaluated through `pass` ([`ActorPass::critic`]), in the order of those calls:
+    /// for objectives differentiated by hand (the loss must not read the critics' features).
+    pub fn step_with_gradients(&mut self, pass: ActorPass<'_>, grad_q: &[Tensor]) {
+        assert_eq!(grad_q.len(), pass.tracked.len(), "one gradient per critic evaluated through the pass");
+        let mut grad_action = None;
+        let mut at_critics = Vec::new();
+        for (grad, tracked) in grad_q.iter().zip(&pass.tracked) {
+            match tracked {
+                // Evaluated by autograd: dL/da through it.
+                Some(q) => {
+                    let grad = Tensor::run_backward(&[(q * grad.detach()).sum(Kind::Float)], &[&pass.action], false, false).remove(0);
+                    grad_action = Some(grad_action.map_or_else(|| grad.shallow_clone(), |sum: Tensor| sum + &grad));
+                }
+                None => at_critics.push((Some(grad.shallow_clone()), None)),
+            }
+        }
+        self.step_from(pass, grad_action, at_critics);
+    }
+
+    /// The rest of a step: `grad_action` (autograd's share of dL/da, if any) plus each
+    /// written-out critic's, from `(dL/dq, dL/dfeatures)` at its outputs; then the actor's
+    /// backward pass and Adam.
+    fn step_from(&mut self, pass: ActorPass<'_>, grad_action: Option<Tensor>, at_critics: Vec<(Option<Tensor>, Option<Tensor>)>) {
+        let mut grad_action = grad_action.unwrap_or_else(|| pass.action.zeros_like());
+        for (evaluation, (grad_q, grad_features)) in pass.critics.iter().zip(at_critics) {
+            if grad_q.is_none() && grad_features.is_none() {
                 continue;
             }
-            let grad_q = if grad_q.defined() { grad_q.shallow_clone() } else { evaluation.out.q.zeros_like() };
-            let from_critic = evaluation.critic.backward(evaluation.members.clone(), &evaluation.tape, &grad_q, grad_features, false, true);
+            let grad_q = grad_q.unwrap_or_else(|| evaluation.out.q.zeros_like());
+            let from_critic = evaluation.critic.backward(evaluation.members.clone(), &evaluation.tape, &grad_q, grad_features.as_ref(), false, true);
             grad_action = grad_action + from_critic.input.expect("the action's gradient");
         }
         let grads = self.online.backward(&pass.tape, &grad_action);
@@ -230,7 +258,11 @@ pub struct ActorPass<'a> {
     pub action: Tensor,
     obs: Tensor,
     tape: Tape,
+    /// The written-out critics evaluated, in order.
     critics: Vec<CriticEvaluation<'a>>,
+    /// For each critic evaluated, in order: its `q` when autograd tracks it (a critic without
+    /// its own backward pass), else `None`.
+    tracked: Vec<Option<Tensor>>,
 }
 
 /// A written-out critic evaluated at `(s, pi(s))`, kept for its backward pass.
@@ -246,13 +278,14 @@ impl<'a> ActorPass<'a> {
     /// `[members, batch, f]`, through which the actor's loss reaches the actor. The critics'
     /// parameters get no gradient.
     pub fn critic(&mut self, critics: &'a dyn CriticEnsemble, members: Range<usize>) -> CriticOutput {
-        match critics.explicit() {
+        let out = match critics.explicit() {
             Some(critic) => {
                 let (out, tape) = critic.forward_recorded(members.clone(), &self.obs, &self.action);
                 let out = leaves(out);
                 let kept = CriticOutput { q: out.q.shallow_clone(), features: out.features.shallow_clone() };
                 self.critics.push(CriticEvaluation { critic, members, tape, out: kept });
-                out
+                self.tracked.push(None);
+                return out;
             }
             None if members.len() == critics.members() => critics.forward(&self.obs, &self.action),
             None => {
@@ -260,7 +293,9 @@ impl<'a> ActorPass<'a> {
                 let out = critics.forward_member(members.start, &self.obs, &self.action);
                 CriticOutput { q: out.q.unsqueeze(0), features: out.features.unsqueeze(0) }
             }
-        }
+        };
+        self.tracked.push(Some(out.q.shallow_clone()));
+        out
     }
 }
 
@@ -391,6 +426,7 @@ mod tests {
         let first = networks(None);
         let start: std::collections::HashMap<String, Tensor> = first.0.vs.variables().into_iter().map(|(n, t)| (n, t.detach().copy())).collect();
         let (mut actor_b, mut separate) = networks(Some(&first));
+        let (mut actor_c, mut separate_by_hand) = networks(Some(&first));
         let (mut actor_a, mut fused) = first;
         let obs = Tensor::randn([8, 5], (Kind::Float, Device::Cpu));
         let action = Tensor::randn([8, 2], (Kind::Float, Device::Cpu)).tanh();
@@ -401,16 +437,25 @@ mod tests {
             out.q.get(0).mse_loss(&y, tch::Reduction::Mean) + out.q.get(1).mse_loss(&y, tch::Reduction::Mean) * 0.5
                 + (out.features.get(0) * out.features.get(1)).mean(Kind::Float)
         };
+        // The actor's loss by hand: dL/dq = -0.3/8 for member 1 of the first evaluation (0 for
+        // member 0) and -1/8 for the second.
+        let by_hand = [Tensor::from_slice(&[0.0f32, -0.3 / 8.0]).view([2, 1, 1]).expand([2, 8, 1], false), Tensor::full([1, 8, 1], -1.0 / 8.0, (Kind::Float, Device::Cpu))];
         for _ in 0..3 {
-            for (actor, critics) in [(&mut actor_a, &mut fused), (&mut actor_b, &mut separate)] {
+            // The fused critics' actor steps by hand; the separate ones' by autograd, and by hand
+            // through autograd-tracked critics.
+            for (actor, critics, hand) in [(&mut actor_a, &mut fused, true), (&mut actor_b, &mut separate, false), (&mut actor_c, &mut separate_by_hand, true)] {
                 let pass = critics.forward_for_step(&obs, &action);
                 let loss = critic_loss(&pass.out);
                 critics.step(pass, &loss);
                 let mut pass = actor.forward_for_step(&obs);
                 let q = pass.critic(&*critics.online, 0..2).q;
                 let q1 = pass.critic(&*critics.online, 0..1).q;
-                let loss = -(q.get(1).mean(Kind::Float) * 0.3 + q1.mean(Kind::Float));
-                actor.step(pass, &loss);
+                if hand {
+                    actor.step_with_gradients(pass, &by_hand);
+                } else {
+                    let loss = -(q.get(1).mean(Kind::Float) * 0.3 + q1.mean(Kind::Float));
+                    actor.step(pass, &loss);
+                }
             }
         }
         let theirs = separate.vs.variables();
@@ -423,6 +468,7 @@ mod tests {
         for (name, a) in actor_a.vs.variables() {
             let b = &actor_b.vs.variables()[&name];
             assert!(a.allclose(b, 1e-5, 1e-6, false), "actor {name}");
+            assert!(actor_c.vs.variables()[&name].allclose(b, 1e-5, 1e-6, false), "actor {name}, by hand through autograd-tracked critics");
             assert!(!a.allclose(&start[&name], 1e-7, 1e-7, false), "actor {name} was trained");
         }
     }
