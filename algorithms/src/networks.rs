@@ -303,6 +303,10 @@ impl<'a> ActorPass<'a> {
 /// each (and a device synchronisation each on a GPU). Every tensor has one element.
 pub fn scalars(named: &[(&'static str, &Tensor)]) -> Metrics {
     let device = named.first().map_or(Device::Cpu, |(_, t)| t.device());
+    if device == Device::Cpu {
+        // On the CPU one read per value is cheaper than gathering them first.
+        return named.iter().map(|(name, t)| (*name, t.double_value(&[]))).collect();
+    }
     let values = tch::no_grad(|| {
         let flat: Vec<Tensor> = named.iter().map(|(_, t)| t.detach().to_device(device).to_kind(Kind::Double).reshape([1])).collect();
         Tensor::cat(&flat, 0).to_device(Device::Cpu)
