@@ -4,7 +4,7 @@
 //! network size (400-300). A random or untrained policy scores about -1250 over the 10
 //! evaluation episodes; the thresholds below leave room for libtorch's numerics across machines
 //! but fail for a broken update rule. Measured with seed 0 on this project's machines (final
-//! evaluation): TD3 -159, D2Q -238, DDPG -153; with bfloat16 products TD3 -331, D2Q -162. A single
+//! evaluation): TD3 -159, D2Q -157, DDPG -153; with bfloat16 products TD3 -331, D2Q -158. A single
 //! seed's final evaluation moves by hundreds under float-rounding changes (D2Q has ended at -157,
 //! -238 and -478 across implementations that agree to 1e-5 per step), so this is a smoke test of
 //! learning, not a measure of it.
