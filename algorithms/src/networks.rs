@@ -445,12 +445,21 @@ mod tests {
         // member 0) and -1/8 for the second.
         let by_hand = [Tensor::from_slice(&[0.0f32, -0.3 / 8.0]).view([2, 1, 1]).expand([2, 8, 1], false), Tensor::full([1, 8, 1], -1.0 / 8.0, (Kind::Float, Device::Cpu))];
         for _ in 0..3 {
-            // The fused critics' actor steps by hand; the separate ones' by autograd, and by hand
-            // through autograd-tracked critics.
+            // Fused critics and their actor stepped by hand; separate ones by autograd, and by
+            // hand through autograd-tracked critics.
             for (actor, critics, hand) in [(&mut actor_a, &mut fused, true), (&mut actor_b, &mut separate, false), (&mut actor_c, &mut separate_by_hand, true)] {
                 let pass = critics.forward_for_step(&obs, &action);
-                let loss = critic_loss(&pass.out);
-                critics.step(pass, &loss);
+                if hand {
+                    // critic_loss's gradient at the outputs: 2 (q0 - y) / 8, (q1 - y) / 8, and the
+                    // other member's features over the 8 x 12 features.
+                    let (q, f) = (pass.out.q.detach(), pass.out.features.detach());
+                    let grad_q = Tensor::stack(&[(q.get(0) - &y) * (2.0 / 8.0), (q.get(1) - &y) / 8.0], 0);
+                    let grad_features = f.flip([0]) / 96.0;
+                    critics.step_with_gradients(pass, &grad_q, Some(&grad_features));
+                } else {
+                    let loss = critic_loss(&pass.out);
+                    critics.step(pass, &loss);
+                }
                 let mut pass = actor.forward_for_step(&obs);
                 let q = pass.critic(&*critics.online, 0..2).q;
                 let q1 = pass.critic(&*critics.online, 0..1).q;
@@ -467,6 +476,8 @@ mod tests {
             for member in 0..2 {
                 let want = &theirs[&format!("q{}.{name}", member + 1)];
                 assert!(member_of(&fused, name, member).allclose(want, 1e-5, 1e-6, false), "critic {name}, member {member}");
+                let by_hand = &separate_by_hand.vs.variables()[&format!("q{}.{name}", member + 1)];
+                assert!(by_hand.allclose(want, 1e-5, 1e-6, false), "critic {name}, member {member}, by hand through autograd");
             }
         }
         for (name, a) in actor_a.vs.variables() {
