@@ -22,6 +22,10 @@
 //! `q2'(s, pi(s))` (target) differ. The `expectation` knob offers two other estimators, a batch
 //! mean and a running mean, under which it is active on both sides.
 //!
+//! Both losses are differentiated by hand at the networks' outputs ([`critic_loss_gradient`],
+//! [`correlation_with_gradient`], and the actor objective's weights in `update`), checked
+//! against autograd in the tests; the networks' own backward passes do the rest.
+//!
 //! Every choice the ablations need is a config field ([`D2qConfig`]); with `lambda = 0`,
 //! `beta = "zero"`, `target_min = "q1-q2"` and `actor_objective = "q1"` D2Q is TD3 exactly.
 
@@ -373,9 +377,8 @@ fn dot_and_squares(f1: &[f32], f2: &[f32]) -> [f32; 3] {
 /// Returns `(dL/dq, dL/dfeatures)`.
 pub fn critic_loss_gradient(out: &CriticOutput, y: &Tensor, corr: &Tensor, grad_corr: (Option<Tensor>, Option<Tensor>), lambda: f64) -> (Tensor, Option<Tensor>) {
     tch::no_grad(|| {
-        let batch = out.q.size()[1] as f64;
         let weight = corr * (2.0 * lambda);
-        let mut grad_q = (out.q.detach() - y) * (2.0 / batch);
+        let mut grad_q = networks::mse_gradient(&out.q, y);
         if let Some(grad) = grad_corr.0 {
             grad_q = grad_q + grad * &weight;
         }
@@ -569,8 +572,7 @@ impl Agent for D2q {
             let mut pass = self.actor.forward_for_step(&batch.obs);
             // L_pi = -mean(objective), differentiated by hand at the critics' outputs: each
             // sample's value gets `-weight / batch` for the weight it carries in the objective.
-            let size = batch.obs.size()[0];
-            let per_sample = |weight: f64| Tensor::full([1, size, 1], -weight / size as f64, (Kind::Float, batch.obs.device()));
+            let per_sample = |weight: f64| networks::negative_mean_gradient(weight, batch.obs.size()[0], batch.obs.device());
             let (objective, grad_q) = match c.actor_objective {
                 ActorObjective::Q1 => (pass.critic(&*self.critics.online, 0..1).q.get(0), vec![per_sample(1.0)]),
                 ActorObjective::Q => {

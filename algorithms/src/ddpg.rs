@@ -136,12 +136,15 @@ impl Agent for Ddpg {
         });
         let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
         let q_value = pass.out.q.get(0);
-        let critic_loss = q_value.mse_loss(&target, Reduction::Mean);
-        self.critics.step(pass, &critic_loss);
+        let critic_loss = tch::no_grad(|| q_value.mse_loss(&target, Reduction::Mean));
+        // dL_q/dq = 2 (q - y) / batch and dL_pi/dq = -1 / batch, by hand (cheaper than autograd).
+        let grad_q = networks::mse_gradient(&pass.out.q, &target);
+        self.critics.step_with_gradients(pass, &grad_q, None);
 
         let mut pass = self.actor.forward_for_step(&batch.obs);
-        let actor_loss = -pass.critic(&*self.critics.online, 0..1).q.mean(Kind::Float);
-        self.actor.step(pass, &actor_loss);
+        let q_pi = pass.critic(&*self.critics.online, 0..1).q;
+        let actor_loss = tch::no_grad(|| -q_pi.mean(Kind::Float));
+        self.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
         self.critics.soft_update(c.tau);
         self.actor.soft_update(c.tau);
 

@@ -299,6 +299,19 @@ impl<'a> ActorPass<'a> {
     }
 }
 
+/// `d/dq` of `sum over members of MSE(q_m, y)` for `q` `[members, batch, 1]` and `y`
+/// `[batch, 1]`: `2 (q_m - y) / batch`, every member's at once.
+pub fn mse_gradient(q: &Tensor, y: &Tensor) -> Tensor {
+    let batch = q.size()[1] as f64;
+    tch::no_grad(|| (q.detach() - y) * (2.0 / batch))
+}
+
+/// `d/dq` of `-mean(weight q)` over `batch` samples, shaped `[1, batch, 1]` like one critic's
+/// `q`: `-weight / batch` everywhere (an actor maximising the mean of `weight q`).
+pub fn negative_mean_gradient(weight: f64, batch: i64, device: Device) -> Tensor {
+    Tensor::full([1, batch, 1], -weight / batch as f64, (Kind::Float, device))
+}
+
 /// The single value of each named tensor, read in one copy: a read per value costs a libtorch op
 /// each (and a device synchronisation each on a GPU). Every tensor has one element.
 pub fn scalars(named: &[(&'static str, &Tensor)]) -> Metrics {
@@ -423,6 +436,22 @@ mod tests {
         } else {
             t
         }
+    }
+
+    #[test]
+    fn mse_and_mean_gradients_match_autograd() {
+        let q = Tensor::from_slice(&[0.5f32, -1.0, 2.0, 0.0, 3.0, 1.5]).view([2, 3, 1]).set_requires_grad(true);
+        let y = Tensor::from_slice(&[1.0f32, 0.0, -2.0]).view([3, 1]);
+        let loss = q.get(0).mse_loss(&y, tch::Reduction::Mean) + q.get(1).mse_loss(&y, tch::Reduction::Mean);
+        let want = Tensor::run_backward(&[&loss], &[&q], false, false).remove(0);
+        // By hand: 2 (q - y) / 3 = (-1/3, -2/3, 8/3) and (-2/3, 2, 7/3).
+        assert!(mse_gradient(&q, &y).allclose(&want, 1e-6, 1e-7, false));
+        assert!(want.allclose(&Tensor::from_slice(&[-1.0f32 / 3.0, -2.0 / 3.0, 8.0 / 3.0, -2.0 / 3.0, 2.0, 7.0 / 3.0]).view([2, 3, 1]), 1e-6, 1e-7, false));
+
+        let q1 = q.get(1).unsqueeze(0);
+        let objective = -(q1.mean(Kind::Float) * 0.5);
+        let want = Tensor::run_backward(&[&objective], &[&q], false, false).remove(0).get(1).unsqueeze(0);
+        assert!(negative_mean_gradient(0.5, 3, Device::Cpu).allclose(&want, 1e-6, 1e-7, false), "-0.5 / 3 everywhere");
     }
 
     #[test]

@@ -13,6 +13,9 @@
 //!   theta' <- tau theta + (1 - tau) theta'                                 for actor and both critics
 //! ```
 //!
+//! Both losses are differentiated by hand at the networks' outputs (`dL_q/dq_m = 2 (q_m - y) /
+//! batch`, `dL_pi/dq1 = -1 / batch`); the networks' own backward passes do the rest.
+//!
 //! Actions live in `[-1, 1]`: the noise scales (`exploration_noise`, `policy_noise`,
 //! `noise_clip`) are fractions of the action range, exactly as the reference multiplies them by
 //! `max_action`.
@@ -180,8 +183,10 @@ impl Agent for Td3 {
 
         let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
         let (q1_value, q2_value) = (pass.out.q.get(0), pass.out.q.get(1));
-        let critic_loss = q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean);
-        self.critics.step(pass, &critic_loss);
+        let critic_loss = tch::no_grad(|| q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean));
+        // dL_q/dq_m = 2 (q_m - y) / batch, by hand: cheaper than autograd through two MSEs.
+        let grad_q = networks::mse_gradient(&pass.out.q, &target);
+        self.critics.step_with_gradients(pass, &grad_q, None);
 
         let means = tch::no_grad(|| [&q1_value, &q2_value, &target].map(|t| t.mean(Kind::Float)));
         let mut metrics =
@@ -189,8 +194,10 @@ impl Agent for Td3 {
 
         if self.updates % c.policy_delay == 0 {
             let mut pass = self.actor.forward_for_step(&batch.obs);
-            let actor_loss = -pass.critic(&*self.critics.online, 0..1).q.mean(Kind::Float);
-            self.actor.step(pass, &actor_loss);
+            let q1_pi = pass.critic(&*self.critics.online, 0..1).q;
+            let actor_loss = tch::no_grad(|| -q1_pi.mean(Kind::Float));
+            // dL_pi/dq1 = -1 / batch, by hand.
+            self.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
             self.critics.soft_update(c.tau);
             self.actor.soft_update(c.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));
