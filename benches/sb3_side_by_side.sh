@@ -2,7 +2,8 @@
 # Trains Stable-Baselines3's TD3 and d2q's TD3 and D2Q on Hopper-v5 with identical settings
 # (400-300 networks, batch 100, Adam 1e-3, one update per env step, 1000 random steps first,
 # one torch thread) for the same number of steps, alternating, and prints env-steps/s of each
-# and the ratios. d2q runs twice: with float32 products (the default, as SB3) and with
+# and the ratios (of the means, and round by round against that round's SB3, which is steadier
+# on a machine whose speed drifts). d2q runs twice: with float32 products (the default, as SB3) and with
 # `agent.precision = "bf16"` (bfloat16 products, float32 everything else). Not part of the
 # test suite.
 #
@@ -59,23 +60,30 @@ d2q() {
 }
 
 trainers=(sb3 td3/f32 d2q/f32 td3/bf16 d2q/bf16)
-declare -A total
-for who in "${trainers[@]}"; do total[$who]=0; done
+rates=""  # "round trainer rate" lines
 for round in $(seq 1 "$rounds"); do
   for who in "${trainers[@]}"; do
     if [ "$who" = sb3 ]; then rate=$(sb3); else rate=$(d2q "${who%/*}" "${who#*/}"); fi
     echo "round $round: $who $rate env-steps/s" >&2
-    total[$who]=$(python3 -c "print(${total[$who]} + $rate)")
+    rates+="$round $who $rate"$'\n'
   done
 done
-python3 - "$rounds" "$steps" "${total[sb3]}" "${total[td3/f32]}" "${total[d2q/f32]}" "${total[td3/bf16]}" "${total[d2q/bf16]}" <<'PY'
+python3 - "$rounds" "$steps" "$rates" <<'PY'
 import sys
+from collections import defaultdict
 rounds, steps = int(sys.argv[1]), int(sys.argv[2])
-sb3, td3, d2q, td3_bf16, d2q_bf16 = (float(x) / rounds for x in sys.argv[3:])
+rate = defaultdict(dict)  # trainer -> round -> env-steps/s
+for line in sys.argv[3].split("\n"):
+    if line:
+        r, who, value = line.split()
+        rate[who][r] = float(value)
+names = [("sb3", "Stable-Baselines3 2.9.2 TD3"), ("td3/f32", "d2q td3, float32"), ("d2q/f32", "d2q d2q, float32"),
+         ("td3/bf16", "d2q td3, bf16 products"), ("d2q/bf16", "d2q d2q, bf16 products")]
+mean = lambda values: sum(values) / len(values)
 print(f"Hopper-v5, {steps} steps, mean of {rounds} alternating rounds, one torch thread")
-print("| trainer | env-steps/s | vs SB3 TD3 |\n| --- | --- | --- |")
-rows = [("Stable-Baselines3 2.9.2 TD3", sb3), ("d2q td3, float32", td3), ("d2q d2q, float32", d2q),
-        ("d2q td3, bf16 products", td3_bf16), ("d2q d2q, bf16 products", d2q_bf16)]
-for name, rate in rows:
-    print(f"| {name} | {rate:.0f} | {rate / sb3:.2f}x |")
+print("| trainer | env-steps/s | vs SB3 TD3 | vs SB3 TD3 per round (its own round's SB3) |\n| --- | --- | --- | --- |")
+for who, name in names:
+    per_round = [rate[who][r] / rate["sb3"][r] for r in sorted(rate[who])]
+    print(f"| {name} | {mean(list(rate[who].values())):.0f} | {mean(list(rate[who].values())) / mean(list(rate['sb3'].values())):.2f}x "
+          f"| {', '.join(f'{x:.2f}x' for x in per_round)} |")
 PY
