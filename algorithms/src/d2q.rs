@@ -761,7 +761,7 @@ mod tests {
     }
 
     /// The written-out gradient of Eq. (qdloss) equals autograd's, for both `corr` kinds, on
-    /// random outputs with some features zero (ReLU) and one sample's features all zero.
+    /// spread-out outputs with some features zero (ReLU) and one sample's features all zero.
     #[test]
     fn critic_loss_gradient_matches_autograd() {
         // Spread-out values without torch's generator (other tests draw from it meanwhile).
@@ -777,7 +777,8 @@ mod tests {
             let want = Tensor::run_backward(&[&loss], &[&out.q, &out.features], false, false);
 
             if kind == CorrFeatures::LastHidden {
-                // Both implementations of the cosine's gradient (the CPU one runs above).
+                // Both implementations of the cosine's gradient (`correlation_with_gradient`
+                // below takes the CPU one).
                 let (corr_ops, grad_ops) = mean_cosine_in_ops(&out.features);
                 let (corr_cpu, grad_cpu) = mean_cosine_on_cpu(&values(&out.features.detach()), &out.features.size());
                 close(corr_ops.double_value(&[]), corr.double_value(&[]));
