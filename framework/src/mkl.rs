@@ -10,6 +10,8 @@
 
 #![allow(unsafe_code)]
 
+use std::mem::MaybeUninit;
+
 use tch::{Device, Kind, Tensor};
 
 #[allow(non_snake_case)]
@@ -160,33 +162,81 @@ pub fn to_bf16(x: f32) -> u16 {
 
 /// `src` rounded to bfloat16 into `dst`.
 pub fn convert_to_bf16(src: &[f32], dst: &mut [u16]) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512bw") {
-        // SAFETY: the CPU has the features the function is compiled for.
-        return unsafe { convert_to_bf16_avx512(src, dst) };
-    }
-    convert_to_bf16_portable(src, dst);
+    // SAFETY: u16 and MaybeUninit<u16> have the same layout, and only initialised u16 values are
+    // written through the cast slice.
+    let dst = unsafe { &mut *(dst as *mut [u16] as *mut [MaybeUninit<u16>]) };
+    convert_into(src, dst);
 }
 
-/// The loop of [`convert_to_bf16`], compiled for AVX-512 (16 lanes; the default target has 4).
+/// `src` rounded to bfloat16, in a new buffer (not zeroed first: every element is written).
+pub fn bf16_vec(src: &[f32]) -> Vec<u16> {
+    let mut dst = Vec::with_capacity(src.len());
+    convert_into(src, &mut dst.spare_capacity_mut()[..src.len()]);
+    // SAFETY: `convert_into` wrote all `src.len()` elements.
+    unsafe { dst.set_len(src.len()) };
+    dst
+}
+
+/// Writes `to_bf16` of each element of `src` into `dst`, with the CPU's conversion instruction
+/// where it has one (AVX512-BF16: 16 floats per instruction, about twice as fast as the
+/// vectorised loop), else a loop compiled for AVX-512 where the CPU has it, else a plain loop.
+fn convert_into(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
+    assert_eq!(src.len(), dst.len(), "convert_to_bf16: source and destination lengths differ");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512bf16") && std::arch::is_x86_feature_detected!("avx512vl") {
+            // SAFETY: the CPU has the features the function is compiled for.
+            return unsafe { convert_with_vcvtneps2bf16(src, dst) };
+        }
+        if std::arch::is_x86_feature_detected!("avx512bw") {
+            // SAFETY: as above.
+            return unsafe { convert_avx512(src, dst) };
+        }
+    }
+    convert_portable(src, dst);
+}
+
+/// AVX512-BF16's `vcvtneps2bf16`, 16 floats at a time. It rounds as [`to_bf16`] does (to
+/// nearest, ties to even; NaNs made quiet) except that it flushes subnormal inputs to zero, so
+/// a chunk holding a subnormal goes through [`to_bf16`] instead.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512vl")]
+unsafe fn convert_with_vcvtneps2bf16(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
+    use std::arch::x86_64::*;
+    const EXPONENT: i32 = 0x7f80_0000;
+    const MANTISSA: i32 = 0x007f_ffff;
+    let chunks = src.len() / 16;
+    for c in 0..chunks {
+        let (src, dst) = (&src[c * 16..(c + 1) * 16], &mut dst[c * 16..(c + 1) * 16]);
+        // SAFETY: `src` holds 16 floats (unaligned loads are allowed).
+        let x = unsafe { _mm512_loadu_ps(src.as_ptr()) };
+        let bits = _mm512_castps_si512(x);
+        // Lanes whose exponent is zero (zeros and subnormals), then those of them with a
+        // mantissa: the subnormals.
+        let zero_exponent = !_mm512_test_epi32_mask(bits, _mm512_set1_epi32(EXPONENT));
+        if _mm512_mask_test_epi32_mask(zero_exponent, bits, _mm512_set1_epi32(MANTISSA)) != 0 {
+            convert_portable(src, dst);
+            continue;
+        }
+        let rounded: __m256i = unsafe { std::mem::transmute(_mm512_cvtneps_pbh(x)) };
+        // SAFETY: `dst` has room for 16 u16 (unaligned stores are allowed).
+        unsafe { _mm256_storeu_si256(dst.as_mut_ptr() as *mut __m256i, rounded) };
+    }
+    convert_portable(&src[chunks * 16..], &mut dst[chunks * 16..]);
+}
+
+/// The loop of [`convert_portable`], compiled for AVX-512 (16 lanes; the default target has 4).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
-unsafe fn convert_to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
-    convert_to_bf16_portable(src, dst);
+unsafe fn convert_avx512(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
+    convert_portable(src, dst);
 }
 
 #[inline(always)]
-fn convert_to_bf16_portable(src: &[f32], dst: &mut [u16]) {
+fn convert_portable(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
     for (d, s) in dst.iter_mut().zip(src) {
-        *d = to_bf16(*s);
+        d.write(to_bf16(*s));
     }
-}
-
-/// `src` rounded to bfloat16.
-pub fn bf16_vec(src: &[f32]) -> Vec<u16> {
-    let mut dst = vec![0; src.len()];
-    convert_to_bf16(src, &mut dst);
-    dst
 }
 
 /// The elements of a contiguous float32 CPU tensor, or `None` for any other tensor.
@@ -255,5 +305,41 @@ mod tests {
         let theirs = Vec::<f32>::try_from(&theirs).unwrap();
         let ours: Vec<f32> = Vec::<f32>::try_from(&x).unwrap().iter().map(|&v| f32::from_bits((to_bf16(v) as u32) << 16)).collect();
         assert_eq!(ours, theirs);
+    }
+
+    /// libtorch's bfloat16 cast of `x`, as bits, with every NaN written as Rust's quiet NaN:
+    /// libtorch's vectorised cast writes 0xffff, its scalar one 0x7fc0; both are NaN.
+    fn libtorch_bf16_bits(x: &[f32]) -> Vec<u16> {
+        let cast = Tensor::from_slice(x).to_kind(Kind::BFloat16).view_dtype(Kind::Int16);
+        let is_nan = |b: u16| b & 0x7f80 == 0x7f80 && b & 0x7f != 0;
+        Vec::<i16>::try_from(&cast).unwrap().into_iter().map(|b| if is_nan(b as u16) { 0x7fc0 } else { b as u16 }).collect()
+    }
+
+    #[test]
+    fn every_conversion_path_matches_libtorchs_cast_bit_for_bit() {
+        // Five 16-float chunks and a 7-float tail: spread-out values with rounding ties both
+        // ways, a chunk holding a subnormal (which the conversion instruction would flush), one
+        // holding a NaN and the infinities, and zeros of both signs.
+        let mut x: Vec<f32> = (0..87).map(|i| ((i as f32) * 0.37).sin() * 10f32.powi(i % 7 - 3)).collect();
+        x[3] = 1.00390625; // a tie, rounded down to even
+        x[4] = 1.01171875; // a tie, rounded up to even
+        x[20] = 1e-40;
+        x[21] = -3e-39;
+        x[40] = f32::NAN;
+        x[41] = f32::INFINITY;
+        x[42] = f32::NEG_INFINITY;
+        x[60] = 0.0;
+        x[61] = -0.0;
+        x[85] = 1e-41;
+        let theirs = libtorch_bf16_bits(&x);
+        assert_eq!(bf16_vec(&x), theirs, "bf16_vec");
+        let mut dst = vec![0u16; x.len()];
+        convert_to_bf16(&x, &mut dst);
+        assert_eq!(dst, theirs, "convert_to_bf16");
+        let mut portable = vec![MaybeUninit::uninit(); x.len()];
+        convert_portable(&x, &mut portable);
+        // SAFETY: `convert_portable` wrote every element.
+        let portable: Vec<u16> = portable.into_iter().map(|b| unsafe { b.assume_init() }).collect();
+        assert_eq!(portable, theirs, "the portable loop");
     }
 }
