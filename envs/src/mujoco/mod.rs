@@ -101,6 +101,17 @@ mod tests {
     }
 
     #[test]
+    fn mujoco_warnings_go_to_stderr_and_leave_no_log_file() {
+        // Gymnasium's half_cheetah.xml sets `settotalmass`, which MuJoCo 3.17 warns about at every
+        // load; its default handler would append the warning to MUJOCO_LOG.TXT here.
+        let log = std::path::Path::new("MUJOCO_LOG.TXT");
+        let size = || std::fs::metadata(log).map(|m| m.len()).ok();
+        let before = size();
+        make("HalfCheetah-v5", &toml::Table::new()).unwrap();
+        assert_eq!(size(), before, "loading a model that warns wrote to {}", log.display());
+    }
+
+    #[test]
     fn bad_actions_are_errors_not_crashes() {
         let mut env = make("Hopper-v5", &toml::Table::new()).unwrap();
         assert!(matches!(env.step(&[0.0; 3]), Err(EnvError::NeedsReset { .. })), "step before reset");

@@ -61,6 +61,7 @@ impl MujocoSim {
         if max_episode_steps == 0 {
             return Err(ConfigError::new("max_episode_steps", "must be at least 1"));
         }
+        route_warnings_to_stderr();
         let model = MjModel::from_xml(xml)
             .map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
         let ranges = model.actuator_ctrlrange();
@@ -173,6 +174,44 @@ impl MujocoSim {
     pub fn truncated(&self) -> bool {
         self.elapsed >= self.max_episode_steps
     }
+}
+
+/// Sends libmujoco's warnings to stderr as `warning: MuJoCo: ...`, each distinct message once
+/// per process, instead of its default handler, which prints them to stdout and appends them to a
+/// `MUJOCO_LOG.TXT` it creates in the working directory: a stray file in the user's folder at
+/// every run (Gymnasium's `half_cheetah.xml` alone warns about a deprecated attribute at each
+/// load). Installed once, before the first model is loaded.
+#[allow(unsafe_code)]
+pub fn route_warnings_to_stderr() {
+    static INSTALL: std::sync::Once = std::sync::Once::new();
+    // SAFETY: `mju_user_warning` is a plain global function pointer in libmujoco, read when it
+    // warns; it is set once, before this process loads its first native model.
+    INSTALL.call_once(|| unsafe { *std::ptr::addr_of_mut!(mujoco_rs::mujoco_c::mju_user_warning) = Some(print_warning) });
+}
+
+/// How many distinct MuJoCo warnings are printed before the rest are dropped: an unstable
+/// simulation warns at every step, each time with a new simulated time in the message.
+const MAX_DISTINCT_WARNINGS: usize = 20;
+
+/// libmujoco's warning handler (see [`route_warnings_to_stderr`]). It must not unwind into C, so
+/// nothing in it panics: a poisoned lock is used as it is and a failed write is ignored.
+#[allow(unsafe_code)]
+extern "C" fn print_warning(message: *const std::os::raw::c_char) {
+    use std::io::Write;
+    static SEEN: std::sync::Mutex<Vec<String>> = std::sync::Mutex::new(Vec::new());
+    let text = if message.is_null() {
+        String::from("(no message)")
+    } else {
+        // SAFETY: libmujoco passes a NUL-terminated string that lives for the call.
+        one_line(&unsafe { std::ffi::CStr::from_ptr(message) }.to_string_lossy())
+    };
+    let mut seen = SEEN.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    if seen.len() > MAX_DISTINCT_WARNINGS || seen.contains(&text) {
+        return;
+    }
+    seen.push(text.clone());
+    let line = if seen.len() > MAX_DISTINCT_WARNINGS { String::from("warning: MuJoCo: further warnings are not shown") } else { format!("warning: MuJoCo: {text}") };
+    let _ = writeln!(std::io::stderr(), "{line}");
 }
 
 /// Removes libmujoco's timer callback (`mjcb_time`).
