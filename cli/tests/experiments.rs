@@ -237,8 +237,8 @@ fn the_paper_sweep_file_plans_seven_tasks_three_algorithms_five_seeds() {
     for run in ["d2q_HalfCheetah-v5_seed0", "td3_Walker2d-v5_seed4", "ddpg_InvertedDoublePendulum-v5_seed2", "d2q_Reacher-v5_seed1"] {
         assert!(printed.lines().any(|l| l.starts_with(&format!("{run}  train"))), "{run} in:\n{printed}");
     }
-    // (libmujoco itself may leave its MUJOCO_LOG.TXT of model warnings.)
-    let written: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n != "MUJOCO_LOG.TXT").collect();
+    // Not even libmujoco's MUJOCO_LOG.TXT: its warnings go to stderr.
+    let written: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert!(written.is_empty(), "a dry run writes nothing: {written:?}");
 }
 
