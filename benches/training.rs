@@ -63,10 +63,8 @@ fn updates(c: &mut Criterion) {
 fn training_loop(c: &mut Criterion) {
     d2q_algorithms::link();
     d2q_envs::link();
-    let overrides: Vec<Override> = ["algo=td3", "env=Pendulum-v1", "steps=300", "start_steps=100", "eval_every=300", "eval_episodes=1"]
-        .iter()
-        .map(|o| o.parse().unwrap())
-        .collect();
+    let overrides: Vec<Override> =
+        ["algo=td3", "env=Pendulum-v1", "steps=300", "start_steps=100", "eval_every=300", "eval_episodes=1"].iter().map(|o| o.parse().unwrap()).collect();
     let resolved = config::load(None, &overrides).unwrap();
     let dir = std::env::temp_dir().join(format!("d2q-bench-training-loop-{}", std::process::id()));
     let options = TrainOptions { progress: false, force: true, ..TrainOptions::default() };

@@ -34,10 +34,10 @@ use std::path::Path;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::critic::CriticOutput;
+use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
-use d2q_framework::layers::Precision;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
@@ -375,7 +375,13 @@ fn dot_and_squares(f1: &[f32], f2: &[f32]) -> [f32; 3] {
 /// ```
 ///
 /// Returns `(dL/dq, dL/dfeatures)`.
-pub fn critic_loss_gradient(out: &CriticOutput, y: &Tensor, corr: &Tensor, grad_corr: (Option<Tensor>, Option<Tensor>), lambda: f64) -> (Tensor, Option<Tensor>) {
+pub fn critic_loss_gradient(
+    out: &CriticOutput,
+    y: &Tensor,
+    corr: &Tensor,
+    grad_corr: (Option<Tensor>, Option<Tensor>),
+    lambda: f64,
+) -> (Tensor, Option<Tensor>) {
     tch::no_grad(|| {
         let weight = corr * (2.0 * lambda);
         let mut grad_q = networks::mse_gradient(&out.q, y);

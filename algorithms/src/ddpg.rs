@@ -16,10 +16,10 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{parse_table, to_table};
+use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
-use d2q_framework::layers::Precision;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 

@@ -3,9 +3,9 @@
 
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticPlugin;
+use d2q_framework::layers::Precision;
 use d2q_framework::registry;
 use d2q_framework::replay_buffer::ReplayBufferPlugin;
-use d2q_framework::layers::Precision;
 use d2q_framework::{ConfigError, ReplaySettings};
 
 /// A view of the shared hyperparameters of an algorithm's config.

@@ -96,13 +96,7 @@ pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks
     critic_target_vs.freeze();
 
     let actor = ActorNetworks { opt: adam(&actor_vs), vs: actor_vs, target_vs: actor_target_vs, online: actor, target: actor_target };
-    let critics = CriticNetworks {
-        opt: adam(&critic_vs),
-        vs: critic_vs,
-        target_vs: critic_target_vs,
-        online: online_critics,
-        target: target_critics,
-    };
+    let critics = CriticNetworks { opt: adam(&critic_vs), vs: critic_vs, target_vs: critic_target_vs, online: online_critics, target: target_critics };
     Ok((actor, critics))
 }
 
@@ -207,8 +201,10 @@ impl ActorNetworks {
             wanted.extend([&evaluation.out.q, &evaluation.out.features]);
         }
         let heads = Tensor::run_backward(&[loss], &wanted, false, false);
-        let at_critics: Vec<(Option<Tensor>, Option<Tensor>)> =
-            heads[1..].chunks(2).map(|grads| (grads[0].defined().then(|| grads[0].shallow_clone()), grads[1].defined().then(|| grads[1].shallow_clone()))).collect();
+        let at_critics: Vec<(Option<Tensor>, Option<Tensor>)> = heads[1..]
+            .chunks(2)
+            .map(|grads| (grads[0].defined().then(|| grads[0].shallow_clone()), grads[1].defined().then(|| grads[1].shallow_clone())))
+            .collect();
         // Autograd's share of dL/da: through critics without their own backward pass.
         let grad_action = heads[0].defined().then(|| heads[0].shallow_clone());
         self.step_from(pass, grad_action, at_critics);
@@ -467,16 +463,21 @@ mod tests {
         // A critic loss with uneven member weights and a features term (as D2Q's), then an
         // actor loss through both critics.
         let critic_loss = |out: &CriticOutput| {
-            out.q.get(0).mse_loss(&y, tch::Reduction::Mean) + out.q.get(1).mse_loss(&y, tch::Reduction::Mean) * 0.5
+            out.q.get(0).mse_loss(&y, tch::Reduction::Mean)
+                + out.q.get(1).mse_loss(&y, tch::Reduction::Mean) * 0.5
                 + (out.features.get(0) * out.features.get(1)).mean(Kind::Float)
         };
         // The actor's loss by hand: dL/dq = -0.3/8 for member 1 of the first evaluation (0 for
         // member 0) and -1/8 for the second.
-        let by_hand = [Tensor::from_slice(&[0.0f32, -0.3 / 8.0]).view([2, 1, 1]).expand([2, 8, 1], false), Tensor::full([1, 8, 1], -1.0 / 8.0, (Kind::Float, Device::Cpu))];
+        let by_hand = [
+            Tensor::from_slice(&[0.0f32, -0.3 / 8.0]).view([2, 1, 1]).expand([2, 8, 1], false),
+            Tensor::full([1, 8, 1], -1.0 / 8.0, (Kind::Float, Device::Cpu)),
+        ];
         for _ in 0..3 {
             // Fused critics and their actor stepped by hand; separate ones by autograd, and by
             // hand through autograd-tracked critics.
-            for (actor, critics, hand) in [(&mut actor_a, &mut fused, true), (&mut actor_b, &mut separate, false), (&mut actor_c, &mut separate_by_hand, true)] {
+            for (actor, critics, hand) in [(&mut actor_a, &mut fused, true), (&mut actor_b, &mut separate, false), (&mut actor_c, &mut separate_by_hand, true)]
+            {
                 let pass = critics.forward_for_step(&obs, &action);
                 if hand {
                     // critic_loss's gradient at the outputs: 2 (q0 - y) / 8, (q1 - y) / 8, and the

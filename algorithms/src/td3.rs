@@ -24,10 +24,10 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
+use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
-use d2q_framework::layers::Precision;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -189,8 +189,7 @@ impl Agent for Td3 {
         self.critics.step_with_gradients(pass, &grad_q, None);
 
         let means = tch::no_grad(|| [&q1_value, &q2_value, &target].map(|t| t.mean(Kind::Float)));
-        let mut metrics =
-            networks::scalars(&[("critic_loss", &critic_loss), ("q1_mean", &means[0]), ("q2_mean", &means[1]), ("target_mean", &means[2])]);
+        let mut metrics = networks::scalars(&[("critic_loss", &critic_loss), ("q1_mean", &means[0]), ("q2_mean", &means[1]), ("target_mean", &means[2])]);
 
         if self.updates % c.policy_delay == 0 {
             let mut pass = self.actor.forward_for_step(&batch.obs);
@@ -247,8 +246,8 @@ d2q_framework::inventory::submit! {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
     use crate::networks::gaussian;
+    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
 
     #[test]
     fn clipped_double_q_target_by_hand() {
@@ -349,7 +348,12 @@ mod tests {
         agent.save(dir.path()).unwrap();
         let mut other = tiny(1);
         other.load(dir.path()).unwrap();
-        for (a, b) in [(&agent.actor.vs, &other.actor.vs), (&agent.critics.vs, &other.critics.vs), (&agent.actor.target_vs, &other.actor.target_vs), (&agent.critics.target_vs, &other.critics.target_vs)] {
+        for (a, b) in [
+            (&agent.actor.vs, &other.actor.vs),
+            (&agent.critics.vs, &other.critics.vs),
+            (&agent.actor.target_vs, &other.actor.target_vs),
+            (&agent.critics.target_vs, &other.critics.target_vs),
+        ] {
             assert!(!changed(&snapshot(a), b));
         }
     }

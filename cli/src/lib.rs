@@ -134,13 +134,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
         RunDir::ensure_free(&run_dir, args.force)?;
         eprintln!("training {} on {} for {} steps (seed {}) into {}", run.algo, run.env, run.steps, run.seed, run_dir.display());
     }
-    let options = TrainOptions {
-        progress: !args.quiet,
-        force: args.force,
-        resume: args.resume.is_some(),
-        interrupt: Some(interrupt_flag()?),
-        stop_after: None,
-    };
+    let options =
+        TrainOptions { progress: !args.quiet, force: args.force, resume: args.resume.is_some(), interrupt: Some(interrupt_flag()?), stop_after: None };
     let summary = trainer::train(&resolved, &run_dir, &options)?;
     let last = summary.final_eval();
     let speed = if summary.steps_trained > 0 { format!(" ({:.0} steps/s)", summary.steps_per_sec) } else { String::new() };

@@ -102,8 +102,8 @@ impl Manifest {
             return Ok(None);
         }
         let text = fs::read_to_string(&path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-        let manifest: Self = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: not a d2q sweep manifest ({e}); was it edited by hand?", path.display()))?;
+        let manifest: Self =
+            serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a d2q sweep manifest ({e}); was it edited by hand?", path.display()))?;
         anyhow::ensure!(manifest.format == FORMAT, "{}: manifest format {} is not {FORMAT}, which this d2q reads", path.display(), manifest.format);
         Ok(Some(manifest))
     }

@@ -164,9 +164,8 @@ pub fn learning_curves(set: &RunSet, window: usize) -> Figure {
 /// per env, x = lambda, y = mean ± std over seeds of the max average return, a line per setting
 /// of the other grid keys.
 pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
-    let lambda_of = |point: &[Setting]| {
-        point.iter().find(|s| s.key == "agent.lambda").and_then(|s| s.value.as_float().or(s.value.as_integer().map(|i| i as f64)))
-    };
+    let lambda_of =
+        |point: &[Setting]| point.iter().find(|s| s.key == "agent.lambda").and_then(|s| s.value.as_float().or(s.value.as_integer().map(|i| i as f64)));
     let mut series: Vec<String> = Vec::new();
     let mut panels = Vec::new();
     for env in &set.envs {
@@ -317,12 +316,7 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> R
             .draw()?;
         for line in &panel.lines {
             let colour = COLOURS[line.colour % COLOURS.len()];
-            let band: Vec<(f64, f64)> = line
-                .points
-                .iter()
-                .map(|p| (p.0, p.1 + p.2))
-                .chain(line.points.iter().rev().map(|p| (p.0, p.1 - p.2)))
-                .collect();
+            let band: Vec<(f64, f64)> = line.points.iter().map(|p| (p.0, p.1 + p.2)).chain(line.points.iter().rev().map(|p| (p.0, p.1 - p.2))).collect();
             chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2).filled())))?;
             chart
                 .draw_series(LineSeries::new(line.points.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))?

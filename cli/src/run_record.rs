@@ -39,13 +39,11 @@ impl RunRecord {
     /// a prefix of the evaluation steps the config implies (a file from another run).
     pub fn read(dir: &Path) -> anyhow::Result<Self> {
         let config_path = dir.join("config.toml");
-        let text = fs::read_to_string(&config_path)
-            .map_err(|e| anyhow::anyhow!("{} is not a run directory: cannot read config.toml ({e})", dir.display()))?;
-        let config: RunConfig = toml::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("{}: not a d2q run config: {}", config_path.display(), e.message().trim()))?;
+        let text = fs::read_to_string(&config_path).map_err(|e| anyhow::anyhow!("{} is not a run directory: cannot read config.toml ({e})", dir.display()))?;
+        let config: RunConfig =
+            toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: not a d2q run config: {}", config_path.display(), e.message().trim()))?;
         let eval_path = dir.join("eval.csv");
-        let text = fs::read_to_string(&eval_path)
-            .map_err(|e| anyhow::anyhow!("{} is not a run directory: cannot read eval.csv ({e})", dir.display()))?;
+        let text = fs::read_to_string(&eval_path).map_err(|e| anyhow::anyhow!("{} is not a run directory: cannot read eval.csv ({e})", dir.display()))?;
         let curve = parse_eval_csv(&text).map_err(|e| anyhow::anyhow!("{}: {e}", eval_path.display()))?;
         let expected = expected_eval_steps(&config);
         if let Some((i, &(step, _))) = curve.iter().enumerate().find(|&(i, &(step, _))| expected.get(i) != Some(&step)) {

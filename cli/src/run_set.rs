@@ -78,7 +78,10 @@ const PER_RUN_KEYS: [&str; 3] = ["seed", "threads", "log_every"];
 
 /// Reads and checks every run under `dirs`.
 pub fn load(dirs: &[PathBuf], unfinished: Unfinished) -> anyhow::Result<RunSet> {
-    anyhow::ensure!(!dirs.is_empty(), "no directories given: name run directories, sweep directories, or folders of them (for example runs/ or sweeps/ablation)");
+    anyhow::ensure!(
+        !dirs.is_empty(),
+        "no directories given: name run directories, sweep directories, or folders of them (for example runs/ or sweeps/ablation)"
+    );
     let mut found: Vec<(PathBuf, String, Vec<Setting>)> = Vec::new();
     for dir in dirs {
         collect(dir, true, &mut found)?;

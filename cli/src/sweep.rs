@@ -139,9 +139,7 @@ fn survey(dir: &Path, runs: &[PlannedRun]) -> anyhow::Result<Vec<Found>> {
                 return Ok(Found::Nothing);
             }
             match RunRecord::read(&run_dir) {
-                Ok(record) if record.is_finished() && record.config != planned.config => {
-                    Err(differ(&planned.name, "is finished", planned, &record.config))
-                }
+                Ok(record) if record.is_finished() && record.config != planned.config => Err(differ(&planned.name, "is finished", planned, &record.config)),
                 Ok(record) if record.is_finished() => Ok(Found::Finished),
                 // An interrupted run continues from its newest checkpoint; half-written files
                 // without one are trained again.

@@ -160,7 +160,8 @@ mod tests {
 
     #[test]
     fn splits_the_base_config_grid_and_seeds_with_their_lines() {
-        let text = "steps = 300\n\n[agent]\nhidden = [16, 16]\n\n[sweep]\nseeds = \"0..2\"\n\n[sweep.grid]\nalgo = [\"d2q\", \"td3\"]\nagent.lambda = [0, 1.5]\n";
+        let text =
+            "steps = 300\n\n[agent]\nhidden = [16, 16]\n\n[sweep]\nseeds = \"0..2\"\n\n[sweep.grid]\nalgo = [\"d2q\", \"td3\"]\nagent.lambda = [0, 1.5]\n";
         let file = read_text(text).unwrap();
         let base: Vec<(&str, &str)> = file.base.iter().map(|o| (o.key.as_str(), o.origin.as_str())).collect();
         assert_eq!(base.len(), 2);

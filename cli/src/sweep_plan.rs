@@ -38,11 +38,7 @@ impl GridAxis {
         anyhow::ensure!(!values.is_empty(), "{origin}: a grid axis needs at least one value");
         anyhow::ensure!(key != "seed", "{origin}: seeds are not a grid axis; give them with --seeds 0..5 (or `seeds` in [sweep])");
         for (i, v) in values.iter().enumerate() {
-            anyhow::ensure!(
-                !values[..i].iter().any(|earlier| earlier.value == v.value),
-                "{origin}: the value {} is listed twice",
-                display_value(&v.value)
-            );
+            anyhow::ensure!(!values[..i].iter().any(|earlier| earlier.value == v.value), "{origin}: the value {} is listed twice", display_value(&v.value));
         }
         Ok(Self { key: key.to_owned(), values })
     }
@@ -51,9 +47,7 @@ impl GridAxis {
     /// at commas outside brackets and quotes.
     pub fn parse(arg: &str) -> anyhow::Result<Self> {
         let origin = format!("--grid {arg}");
-        let (key, raw) = arg
-            .split_once('=')
-            .ok_or_else(|| anyhow::anyhow!("{origin}: expected KEY=V1,V2,... (for example --grid agent.lambda=0,1,2,4)"))?;
+        let (key, raw) = arg.split_once('=').ok_or_else(|| anyhow::anyhow!("{origin}: expected KEY=V1,V2,... (for example --grid agent.lambda=0,1,2,4)"))?;
         let key = key.trim();
         let values = split_values(raw)
             .into_iter()
@@ -93,7 +87,9 @@ fn split_values(raw: &str) -> Vec<String> {
 pub fn parse_seeds(text: &str) -> Result<Vec<u64>, String> {
     let mut seeds = Vec::new();
     for part in text.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let number = |s: &str| s.trim().parse::<u64>().map_err(|_| format!("`{s}` is not a seed (a non-negative integer); write a range like 0..5 or a list like 0,1,2"));
+        let number = |s: &str| {
+            s.trim().parse::<u64>().map_err(|_| format!("`{s}` is not a seed (a non-negative integer); write a range like 0..5 or a list like 0,1,2"))
+        };
         match part.split_once("..") {
             Some((start, end)) => {
                 let (start, end) = (number(start)?, number(end)?);

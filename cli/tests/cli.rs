@@ -98,9 +98,28 @@ fn list_names_every_shipped_plugin() {
 fn a_small_run_writes_a_complete_run_directory_and_refuses_to_overwrite_it() {
     let dir = tempfile::tempdir().unwrap();
     let args = [
-        "train", "--algo", "td3", "--env", "Pendulum-v1", "--steps", "300", "--seed", "3", "--run-dir", "run", "--quiet",
-        "--set", "start_steps=100", "--set", "eval_every=200", "--set", "eval_episodes=2", "--set", "log_every=100",
-        "--set", "agent.hidden=[32, 32]",
+        "train",
+        "--algo",
+        "td3",
+        "--env",
+        "Pendulum-v1",
+        "--steps",
+        "300",
+        "--seed",
+        "3",
+        "--run-dir",
+        "run",
+        "--quiet",
+        "--set",
+        "start_steps=100",
+        "--set",
+        "eval_every=200",
+        "--set",
+        "eval_episodes=2",
+        "--set",
+        "log_every=100",
+        "--set",
+        "agent.hidden=[32, 32]",
     ];
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -165,8 +184,24 @@ fn assert_run_error(out: &Output, needles: &[&str]) {
 fn td3_trains_on_a_bridged_gymnasium_pendulum() {
     let dir = tempfile::tempdir().unwrap();
     let args = [
-        "train", "--algo", "td3", "--env", "gym:Pendulum-v1", "--steps", "300", "--run-dir", "run", "--quiet",
-        "--set", "start_steps=100", "--set", "eval_every=200", "--set", "eval_episodes=1", "--set", "agent.hidden=[32, 32]",
+        "train",
+        "--algo",
+        "td3",
+        "--env",
+        "gym:Pendulum-v1",
+        "--steps",
+        "300",
+        "--run-dir",
+        "run",
+        "--quiet",
+        "--set",
+        "start_steps=100",
+        "--set",
+        "eval_every=200",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "agent.hidden=[32, 32]",
     ];
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -191,7 +226,10 @@ fn gym_env_without_gymnasium_says_how_to_get_it() {
     let dir = tempfile::tempdir().unwrap();
     let empty_venv = dir.path().to_str().unwrap();
     let out = d2q_with(&["train", "--env", "gym:Pendulum-v1", "--steps", "10"], dir.path(), &[("D2Q_VENV", empty_venv)]);
-    assert_run_error(&out, &["gymnasium", &format!("the Python venv {empty_venv} (set by D2Q_VENV) cannot import"), "No module named 'gymnasium'", "./setup/setup.sh"]);
+    assert_run_error(
+        &out,
+        &["gymnasium", &format!("the Python venv {empty_venv} (set by D2Q_VENV) cannot import"), "No module named 'gymnasium'", "./setup/setup.sh"],
+    );
     assert!(!dir.path().join("runs").exists(), "nothing written");
 }
 
@@ -226,8 +264,20 @@ fn gym_envs_find_their_python_whatever_path_holds() {
     // With only /usr/bin on PATH, Python's default start-up would take Debian's standard library.
     let dir = tempfile::tempdir().unwrap();
     let args = [
-        "train", "--env", "gym:Pendulum-v1", "--steps", "20", "--quiet", "--run-dir", "run",
-        "--set", "start_steps=20", "--set", "eval_episodes=1", "--set", "agent.hidden=[8]",
+        "train",
+        "--env",
+        "gym:Pendulum-v1",
+        "--steps",
+        "20",
+        "--quiet",
+        "--run-dir",
+        "run",
+        "--set",
+        "start_steps=20",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "agent.hidden=[8]",
     ];
     let out = d2q_with(&args, dir.path(), &[("PATH", "/usr/bin:/bin")]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -237,9 +287,26 @@ fn gym_envs_find_their_python_whatever_path_holds() {
 fn a_native_mujoco_run_logs_the_envs_info_numbers() {
     let dir = tempfile::tempdir().unwrap();
     let args = [
-        "train", "--algo", "d2q", "--env", "Hopper-v5", "--steps", "200", "--run-dir", "run", "--quiet",
-        "--set", "start_steps=100", "--set", "eval_every=200", "--set", "eval_episodes=1", "--set", "log_every=100",
-        "--set", "agent.hidden=[32, 32]",
+        "train",
+        "--algo",
+        "d2q",
+        "--env",
+        "Hopper-v5",
+        "--steps",
+        "200",
+        "--run-dir",
+        "run",
+        "--quiet",
+        "--set",
+        "start_steps=100",
+        "--set",
+        "eval_every=200",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "log_every=100",
+        "--set",
+        "agent.hidden=[32, 32]",
     ];
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -261,8 +328,22 @@ fn a_sweep_file_given_to_train_says_to_use_sweep() {
 fn device_cuda_without_a_gpu_falls_back_to_the_cpu_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let args = [
-        "train", "--steps", "150", "--run-dir", "run", "--quiet", "--set", "device=cuda", "--set", "start_steps=100",
-        "--set", "eval_every=150", "--set", "eval_episodes=1", "--set", "agent.hidden=[16, 16]",
+        "train",
+        "--steps",
+        "150",
+        "--run-dir",
+        "run",
+        "--quiet",
+        "--set",
+        "device=cuda",
+        "--set",
+        "start_steps=100",
+        "--set",
+        "eval_every=150",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "agent.hidden=[16, 16]",
     ];
     let out = d2q(&args, dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);

@@ -2,11 +2,11 @@
 //! are worked out by hand, `d2q plot` writing PNG and SVG, a small `d2q sweep` on Pendulum-v1 run
 //! twice, the paper's sweep file, and bad input (one-line errors, nothing written).
 
+use d2q_framework::config;
+use d2q_framework::trainer::{self, TrainOptions};
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::Output;
-use d2q_framework::config;
-use d2q_framework::trainer::{self, TrainOptions};
 
 mod common;
 use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint};
@@ -149,7 +149,6 @@ fn plot_writes_a_valid_png_and_svg_of_the_learning_curves() {
 
 /// A tiny D2Q config on Pendulum-v1 for sweeps: 300 steps, an evaluation every 100.
 const TINY: &str = "algo = \"d2q\"\nenv = \"Pendulum-v1\"\nsteps = 300\nstart_steps = 100\neval_every = 100\neval_episodes = 1\nlog_every = 100\n\n[agent]\nhidden = [16, 16]\n";
-
 
 #[test]
 fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {

@@ -12,9 +12,28 @@ use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint, write};
 
 /// A Pendulum-v1 TD3 run of about three seconds, checkpointing every 500 steps.
 const RUN: [&str; 22] = [
-    "train", "--algo", "td3", "--env", "Pendulum-v1", "--steps", "3000", "--seed", "1", "--quiet",
-    "--set", "start_steps=200", "--set", "checkpoint_every=500", "--set", "eval_episodes=2", "--set", "eval_every=1000",
-    "--set", "log_every=100", "--set", "agent.hidden=[32, 32]",
+    "train",
+    "--algo",
+    "td3",
+    "--env",
+    "Pendulum-v1",
+    "--steps",
+    "3000",
+    "--seed",
+    "1",
+    "--quiet",
+    "--set",
+    "start_steps=200",
+    "--set",
+    "checkpoint_every=500",
+    "--set",
+    "eval_episodes=2",
+    "--set",
+    "eval_every=1000",
+    "--set",
+    "log_every=100",
+    "--set",
+    "agent.hidden=[32, 32]",
 ];
 
 fn run_args(run_dir: &str) -> Vec<&str> {
@@ -91,7 +110,6 @@ fn a_half_written_last_line_is_dropped_on_resume() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_matches_reference(&run_dir);
 }
-
 
 #[test]
 fn ctrl_c_and_sigterm_checkpoint_say_how_to_resume_and_exit_130() {

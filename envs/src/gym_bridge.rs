@@ -142,7 +142,10 @@ fn start_interpreter() -> Result<(), String> {
         ffi::PyConfig_Clear(config);
         if ffi::PyStatus_Exception(status) != 0 {
             let message = if status.err_msg.is_null() { "unknown error".into() } else { CStr::from_ptr(status.err_msg).to_string_lossy() };
-            return Err(format!("could not start the embedded Python (home {}): {message}", home.map_or_else(|| "unset".into(), |h| h.to_string_lossy().into_owned())));
+            return Err(format!(
+                "could not start the embedded Python (home {}): {message}",
+                home.map_or_else(|| "unset".into(), |h| h.to_string_lossy().into_owned())
+            ));
         }
         ffi::PyEval_SaveThread();
     }
@@ -165,7 +168,9 @@ fn bridge_module() -> Result<&'static Py<PyModule>, String> {
 fn load_bridge_module(py: Python<'_>) -> Result<Py<PyModule>, String> {
     let venv = venv();
     let setup = match &venv {
-        Some((path, _)) => PyModule::from_code(py, VENV_SETUP, c"d2q_venv_setup.py", c"d2q_venv_setup").and_then(|setup| setup.call_method1("use_venv", (path,))).map(drop),
+        Some((path, _)) => {
+            PyModule::from_code(py, VENV_SETUP, c"d2q_venv_setup.py", c"d2q_venv_setup").and_then(|setup| setup.call_method1("use_venv", (path,))).map(drop)
+        }
         None => py.import("site").and_then(|site| site.call_method0("main")).map(drop),
     };
     setup.map_err(|err| format!("could not set up the embedded Python's packages: {err}"))?;
@@ -186,10 +191,7 @@ fn load_bridge_module(py: Python<'_>) -> Result<Py<PyModule>, String> {
 
 /// `Type: message (file:line)` of a Python exception, on one line.
 fn describe(py: Python<'_>, module: &Bound<'_, PyModule>, err: &PyErr) -> String {
-    let at = err
-        .traceback(py)
-        .and_then(|tb| module.call_method1("raised_at", (tb,)).ok())
-        .and_then(|at| at.extract::<Option<String>>().ok().flatten());
+    let at = err.traceback(py).and_then(|tb| module.call_method1("raised_at", (tb,)).ok()).and_then(|at| at.extract::<Option<String>>().ok().flatten());
     match at {
         Some(at) => format!("{err} ({at})"),
         None => err.to_string(),
@@ -250,10 +252,8 @@ impl GymEnv {
             let glue = module.bind(py);
             let kwargs = to_kwargs(py, kwargs).map_err(|err| error(err.to_string()))?;
             // Gymnasium's message alone: where in gymnasium.make it was raised would only be noise.
-            let env = py
-                .import("gymnasium")
-                .and_then(|gymnasium| gymnasium.call_method("make", (gym_id,), Some(&kwargs)))
-                .map_err(|err| error(err.to_string()))?;
+            let env =
+                py.import("gymnasium").and_then(|gymnasium| gymnasium.call_method("make", (gym_id,), Some(&kwargs))).map_err(|err| error(err.to_string()))?;
             // Gymnasium's MuJoCo envs import Python's `mujoco`, which slows native MuJoCo envs.
             crate::mujoco::sim::clear_timer_callback();
             let spaces = box_space(py, glue, &env, "observation", "d2q trains on continuous (Box) observations")

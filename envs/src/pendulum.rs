@@ -114,8 +114,7 @@ impl Env for Pendulum {
         let u = f64::from(action[0] as f32).clamp(-MAX_TORQUE, MAX_TORQUE);
         let g = self.options.g;
         let cost = angle_normalize(theta).powi(2) + 0.1 * theta_dot.powi(2) + 0.001 * u.powi(2);
-        let new_theta_dot = (theta_dot + (3.0 * g / (2.0 * LENGTH) * theta.sin() + 3.0 / (MASS * LENGTH.powi(2)) * u) * DT)
-            .clamp(-MAX_SPEED, MAX_SPEED);
+        let new_theta_dot = (theta_dot + (3.0 * g / (2.0 * LENGTH) * theta.sin() + 3.0 / (MASS * LENGTH.powi(2)) * u) * DT).clamp(-MAX_SPEED, MAX_SPEED);
         let new_theta = theta + new_theta_dot * DT;
         self.state = Some([new_theta, new_theta_dot]);
         self.elapsed += 1;

@@ -23,11 +23,9 @@ pub fn venv_dir() -> Option<PathBuf> {
 /// The venv's `site-packages` folder (`lib/python3.X/site-packages`), if it exists.
 pub fn site_packages() -> Option<PathBuf> {
     let lib = venv_dir()?.join("lib");
-    std::fs::read_dir(&lib)
-        .ok()?
-        .filter_map(Result::ok)
-        .map(|entry| entry.path().join("site-packages"))
-        .find(|path| path.file_name().is_some() && path.parent().and_then(|p| p.file_name()).is_some_and(|n| n.to_string_lossy().starts_with("python")) && path.is_dir())
+    std::fs::read_dir(&lib).ok()?.filter_map(Result::ok).map(|entry| entry.path().join("site-packages")).find(|path| {
+        path.file_name().is_some() && path.parent().and_then(|p| p.file_name()).is_some_and(|n| n.to_string_lossy().starts_with("python")) && path.is_dir()
+    })
 }
 
 /// The folder of Gymnasium's MuJoCo model files (`gymnasium/envs/mujoco/assets`).

@@ -107,7 +107,10 @@ fn matrix_shaped_spaces_are_flattened_and_info_numbers_kept() {
 #[test]
 fn unknown_ids_and_bad_kwargs_show_gymnasiums_message() {
     let err = gym("Pendulum-v9", "").err().unwrap();
-    assert_eq!(err, "gym:Pendulum-v9: VersionNotFound: Environment version `v9` for environment `Pendulum` doesn't exist. It provides versioned environments: [ `v1` ].");
+    assert_eq!(
+        err,
+        "gym:Pendulum-v9: VersionNotFound: Environment version `v9` for environment `Pendulum` doesn't exist. It provides versioned environments: [ `v1` ]."
+    );
     let err = gym("NoSuchEnv-v0", "").err().unwrap();
     assert!(err.starts_with("gym:NoSuchEnv-v0: NameNotFound: Environment `NoSuchEnv` doesn't exist."), "{err}");
     let err = gym("Pendulum-v1", "gravity = 9.81").err().unwrap();

@@ -99,7 +99,11 @@ fn check_parity(name: &str) {
     let reference = answer["segments"].as_array().unwrap();
     for (k, (native, gym)) in segments.iter().zip(reference).enumerate() {
         let gym_obs0 = floats(&gym["obs0"]);
-        assert!(native.obs0.iter().zip(&gym_obs0).all(|(a, b)| agree(*a, *b)), "{name} segment {k}: obs after set_state\n native {:?}\n gym    {gym_obs0:?}", native.obs0);
+        assert!(
+            native.obs0.iter().zip(&gym_obs0).all(|(a, b)| agree(*a, *b)),
+            "{name} segment {k}: obs after set_state\n native {:?}\n gym    {gym_obs0:?}",
+            native.obs0
+        );
         let gym_steps = gym["steps"].as_array().unwrap();
         assert_eq!(native.steps.len(), gym_steps.len(), "{name} segment {k}: episode lengths differ");
         for (t, ((obs, reward, terminated, truncated), g)) in native.steps.iter().zip(gym_steps).enumerate() {
@@ -197,4 +201,3 @@ fn random_policy_statistics_match_gymnasium() {
     }
     eprintln!("{}", report.join("\n"));
 }
-

@@ -366,10 +366,7 @@ impl Checkpoints {
         let mut found = Vec::new();
         for entry in entries {
             let path = entry?.path();
-            let step = path
-                .file_name()
-                .and_then(|n| n.to_str())
-                .and_then(|n| n.strip_prefix("step-")?.strip_suffix(".ckpt")?.parse::<u64>().ok());
+            let step = path.file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_prefix("step-")?.strip_suffix(".ckpt")?.parse::<u64>().ok());
             if let Some(step) = step {
                 found.push((step, path));
             }

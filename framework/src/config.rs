@@ -308,18 +308,14 @@ impl FromStr for Override {
     type Err = String;
 
     fn from_str(s: &str) -> Result<Self, String> {
-        let (key, raw) = s
-            .split_once('=')
-            .ok_or_else(|| format!("`{s}` is not KEY=VALUE (for example agent.batch_size=256)"))?;
+        let (key, raw) = s.split_once('=').ok_or_else(|| format!("`{s}` is not KEY=VALUE (for example agent.batch_size=256)"))?;
         let key = key.trim();
         if key.is_empty() || key.split('.').any(|part| part.is_empty()) {
             return Err(format!("`{s}`: the key must be a dotted path like agent.batch_size"));
         }
         let raw = raw.trim();
-        let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-            .ok()
-            .and_then(|mut t| t.remove("v"))
-            .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+        let value =
+            toml::from_str::<toml::Table>(&format!("v = {raw}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(raw.to_owned()));
         Ok(Self::new(key, value, format!("--set {key}={raw}")))
     }
 }
@@ -331,9 +327,7 @@ fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()
     let mut current = table;
     for (depth, part) in parts.iter().enumerate() {
         let entry = current.entry(part.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-        current = entry
-            .as_table_mut()
-            .ok_or_else(|| format!("`{}` is a value, not a table", parts[..=depth].join(".")))?;
+        current = entry.as_table_mut().ok_or_else(|| format!("`{}` is a value, not a table", parts[..=depth].join(".")))?;
     }
     current.insert(last.to_owned(), value);
     Ok(())

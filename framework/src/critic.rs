@@ -187,11 +187,8 @@ impl MlpEnsemble {
             }
         }
         let out_members = drawn.pop().expect("an output layer");
-        let hidden: Vec<EnsembleDense> = drawn
-            .iter()
-            .enumerate()
-            .map(|(i, members)| EnsembleDense::from_members(&(path / "hidden" / i.to_string()), members, spec.precision))
-            .collect();
+        let hidden: Vec<EnsembleDense> =
+            drawn.iter().enumerate().map(|(i, members)| EnsembleDense::from_members(&(path / "hidden" / i.to_string()), members, spec.precision)).collect();
         let out = EnsembleDense::from_members(&(path / "out"), &out_members, Precision::F32);
         let mlp = |members: Range<usize>| Mlp::ensemble(&hidden, &out, OutputActivation::Linear, members);
         let (all, each) = (mlp(0..members), (0..members).map(|i| mlp(i..i + 1)).collect());
@@ -325,7 +322,8 @@ mod tests {
 
         // A loss that weighs the members differently and uses the features (as D2Q's does).
         let loss = |out: &CriticOutput| {
-            (out.q.select(0, 0) - 1.0).square().mean(Kind::Float) + out.q.select(0, 1).square().mean(Kind::Float) * 3.0
+            (out.q.select(0, 0) - 1.0).square().mean(Kind::Float)
+                + out.q.select(0, 1).square().mean(Kind::Float) * 3.0
                 + (out.features.select(0, 0) * out.features.select(0, 1)).mean(Kind::Float)
         };
         loss(&a).backward();

@@ -50,10 +50,7 @@ impl nn::Module for Dense {
         match self.precision {
             Precision::F32 => x.linear(&self.ws, Some(&self.bs)),
             // The casts are differentiable: gradients reach the float32 weights as float32.
-            Precision::Bf16 => x
-                .to_kind(Kind::BFloat16)
-                .linear(&self.ws.to_kind(Kind::BFloat16), Some(&self.bs.to_kind(Kind::BFloat16)))
-                .to_kind(Kind::Float),
+            Precision::Bf16 => x.to_kind(Kind::BFloat16).linear(&self.ws.to_kind(Kind::BFloat16), Some(&self.bs.to_kind(Kind::BFloat16))).to_kind(Kind::Float),
         }
     }
 }

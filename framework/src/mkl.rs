@@ -18,13 +18,36 @@ use tch::{Device, Kind, Tensor};
 extern "C" {
     /// MKL's (Fortran-interface) float32 product, column-major.
     fn sgemm_(
-        transa: *const u8, transb: *const u8, m: *const i32, n: *const i32, k: *const i32, alpha: *const f32, a: *const f32, lda: *const i32,
-        b: *const f32, ldb: *const i32, beta: *const f32, c: *mut f32, ldc: *const i32,
+        transa: *const u8,
+        transb: *const u8,
+        m: *const i32,
+        n: *const i32,
+        k: *const i32,
+        alpha: *const f32,
+        a: *const f32,
+        lda: *const i32,
+        b: *const f32,
+        ldb: *const i32,
+        beta: *const f32,
+        c: *mut f32,
+        ldc: *const i32,
     );
     /// MKL's bfloat16 product with a float32 result (CBLAS interface).
     fn cblas_gemm_bf16bf16f32(
-        layout: i32, transa: i32, transb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const u16, lda: i32, b: *const u16, ldb: i32, beta: f32,
-        c: *mut f32, ldc: i32,
+        layout: i32,
+        transa: i32,
+        transb: i32,
+        m: i32,
+        n: i32,
+        k: i32,
+        alpha: f32,
+        a: *const u16,
+        lda: i32,
+        b: *const u16,
+        ldb: i32,
+        beta: f32,
+        c: *mut f32,
+        ldc: i32,
     );
 }
 
@@ -118,7 +141,24 @@ impl Gemm {
         let flag = |t: bool| if t { CBLAS_TRANS } else { CBLAS_NO_TRANS };
         let (m, n, k) = (self.m as i32, self.n as i32, self.k as i32);
         // SAFETY: as in `f32_raw`.
-        unsafe { cblas_gemm_bf16bf16f32(CBLAS_ROW_MAJOR, flag(self.transpose_a), flag(self.transpose_b), m, n, k, 1.0, a.as_ptr(), lda, b.as_ptr(), ldb, self.beta, c, ldc) }
+        unsafe {
+            cblas_gemm_bf16bf16f32(
+                CBLAS_ROW_MAJOR,
+                flag(self.transpose_a),
+                flag(self.transpose_b),
+                m,
+                n,
+                k,
+                1.0,
+                a.as_ptr(),
+                lda,
+                b.as_ptr(),
+                ldb,
+                self.beta,
+                c,
+                ldc,
+            )
+        }
     }
 }
 

@@ -168,7 +168,11 @@ impl Adam {
         let (scale, offset) = (k / bias_correction2_sqrt, self.eps * k);
         tch::no_grad(|| {
             for (param, g) in grads {
-                let i = self.params.iter().position(|p| p.data_ptr() == param.data_ptr()).expect("Adam::step: a gradient for a parameter this optimizer does not hold");
+                let i = self
+                    .params
+                    .iter()
+                    .position(|p| p.data_ptr() == param.data_ptr())
+                    .expect("Adam::step: a gradient for a parameter this optimizer does not hold");
                 let (p, m, v) = (&mut self.params[i], &mut self.exp_avg[i], &mut self.exp_avg_sq[i]);
                 // A weight used transposed gets a transposed gradient: one copy makes it fit the
                 // fused pass.

@@ -110,7 +110,9 @@ impl RunDir {
             );
         }
         let temporary = path.join(".config.toml.tmp");
-        fs::write(&temporary, config_toml).and_then(|()| fs::rename(&temporary, path.join("config.toml"))).with_context(|| format!("cannot write {}/config.toml", path.display()))?;
+        fs::write(&temporary, config_toml)
+            .and_then(|()| fs::rename(&temporary, path.join("config.toml")))
+            .with_context(|| format!("cannot write {}/config.toml", path.display()))?;
         let open = |name: &str, len: u64| -> anyhow::Result<File> {
             let file = path.join(name);
             let handle = File::options().append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
@@ -170,11 +172,8 @@ impl RunDir {
         self.metrics.write_all(b"\n")?;
         let kind = row.get("kind").and_then(|k| k.as_str()).unwrap_or("metrics");
         let step = row.get("step").and_then(|s| s.as_u64()).unwrap_or(0);
-        let scalars: Vec<(String, f64)> = row
-            .iter()
-            .filter(|(name, _)| name.as_str() != "step")
-            .filter_map(|(name, value)| Some((format!("{kind}/{name}"), value.as_f64()?)))
-            .collect();
+        let scalars: Vec<(String, f64)> =
+            row.iter().filter(|(name, _)| name.as_str() != "step").filter_map(|(name, value)| Some((format!("{kind}/{name}"), value.as_f64()?))).collect();
         if !scalars.is_empty() {
             self.events.scalars(step, &scalars)?;
         }
@@ -267,11 +266,8 @@ mod tests {
     }
 
     fn event_files(dir: &Path) -> Vec<PathBuf> {
-        let mut files: Vec<PathBuf> = fs::read_dir(dir)
-            .unwrap()
-            .map(|e| e.unwrap().path())
-            .filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with(EVENT_FILE_PREFIX))
-            .collect();
+        let mut files: Vec<PathBuf> =
+            fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with(EVENT_FILE_PREFIX)).collect();
         files.sort();
         files
     }

@@ -44,10 +44,7 @@ impl BoxSpace {
     /// For a symmetric box `[-m, m]` this is `m * a`, which is how the TD3 reference code scales
     /// its `tanh` actor by `max_action`.
     pub fn from_unit(&self, unit: &[f32]) -> Vec<f64> {
-        unit.iter()
-            .zip(self.low.iter().zip(&self.high))
-            .map(|(&u, (&l, &h))| l + (f64::from(u) + 1.0) * 0.5 * (h - l))
-            .collect()
+        unit.iter().zip(self.low.iter().zip(&self.high)).map(|(&u, (&l, &h))| l + (f64::from(u) + 1.0) * 0.5 * (h - l)).collect()
     }
 }
 

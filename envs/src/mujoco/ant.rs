@@ -16,7 +16,7 @@
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 use serde::{Deserialize, Serialize};
 
-use super::sim::{VelocityNoise, model_path, squared_norm, MujocoSim};
+use super::sim::{model_path, squared_norm, MujocoSim, VelocityNoise};
 use super::{parse_options, MujocoTask};
 
 /// A body given by index or by name, as Gymnasium's `main_body: int | str`.

@@ -11,7 +11,7 @@
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 use serde::{Deserialize, Serialize};
 
-use super::sim::{VelocityNoise, model_path, squared_norm, MujocoSim};
+use super::sim::{model_path, squared_norm, MujocoSim, VelocityNoise};
 use super::{parse_options, MujocoTask};
 
 /// Options of HalfCheetah-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.
@@ -34,7 +34,14 @@ pub struct HalfCheetahOptions {
 
 impl Default for HalfCheetahOptions {
     fn default() -> Self {
-        Self { xml_file: "half_cheetah.xml".into(), frame_skip: 5, max_episode_steps: 1000, forward_reward_weight: 1.0, ctrl_cost_weight: 0.1, reset_noise_scale: 0.1 }
+        Self {
+            xml_file: "half_cheetah.xml".into(),
+            frame_skip: 5,
+            max_episode_steps: 1000,
+            forward_reward_weight: 1.0,
+            ctrl_cost_weight: 0.1,
+            reset_noise_scale: 0.1,
+        }
     }
 }
 

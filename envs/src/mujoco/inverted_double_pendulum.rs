@@ -13,7 +13,7 @@
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 use serde::{Deserialize, Serialize};
 
-use super::sim::{VelocityNoise, clip, model_path, MujocoSim};
+use super::sim::{clip, model_path, MujocoSim, VelocityNoise};
 use super::{parse_options, MujocoTask};
 
 /// Options of InvertedDoublePendulum-v5 (`[env_options]`), Gymnasium's keyword arguments and

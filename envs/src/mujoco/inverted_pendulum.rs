@@ -11,7 +11,7 @@
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 use serde::{Deserialize, Serialize};
 
-use super::sim::{VelocityNoise, model_path, MujocoSim};
+use super::sim::{model_path, MujocoSim, VelocityNoise};
 use super::{parse_options, MujocoTask};
 
 /// Options of InvertedPendulum-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.

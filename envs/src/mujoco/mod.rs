@@ -91,7 +91,15 @@ mod tests {
 
     #[test]
     fn every_task_builds_with_gymnasiums_dimensions() {
-        let dims = [("Ant-v5", 105, 8), ("HalfCheetah-v5", 17, 6), ("Hopper-v5", 11, 3), ("InvertedDoublePendulum-v5", 9, 1), ("InvertedPendulum-v5", 4, 1), ("Reacher-v5", 10, 2), ("Walker2d-v5", 17, 6)];
+        let dims = [
+            ("Ant-v5", 105, 8),
+            ("HalfCheetah-v5", 17, 6),
+            ("Hopper-v5", 11, 3),
+            ("InvertedDoublePendulum-v5", 9, 1),
+            ("InvertedPendulum-v5", 4, 1),
+            ("Reacher-v5", 10, 2),
+            ("Walker2d-v5", 17, 6),
+        ];
         for (name, obs_dim, act_dim) in dims {
             let mut env = make(name, &toml::Table::new()).unwrap();
             assert_eq!((env.observation_space().dim(), env.action_space().dim()), (obs_dim, act_dim), "{name}");

@@ -16,7 +16,7 @@ use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
 
 use serde::{Deserialize, Serialize};
 
-use super::sim::{VelocityNoise, clip, model_path, squared_norm, MujocoSim};
+use super::sim::{clip, model_path, squared_norm, MujocoSim, VelocityNoise};
 use super::{parse_options, MujocoTask};
 
 /// Which of the two walkers.

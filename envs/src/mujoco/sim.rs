@@ -62,14 +62,11 @@ impl MujocoSim {
             return Err(ConfigError::new("max_episode_steps", "must be at least 1"));
         }
         route_warnings_to_stderr();
-        let model = MjModel::from_xml(xml)
-            .map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
+        let model =
+            MjModel::from_xml(xml).map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
         let ranges = model.actuator_ctrlrange();
         // Gymnasium's Box is float32: round the bounds as it does.
-        let action_space = BoxSpace::new(
-            ranges.iter().map(|r| f64::from(r[0] as f32)).collect(),
-            ranges.iter().map(|r| f64::from(r[1] as f32)).collect(),
-        );
+        let action_space = BoxSpace::new(ranges.iter().map(|r| f64::from(r[0] as f32)).collect(), ranges.iter().map(|r| f64::from(r[1] as f32)).collect());
         let data = MjData::new(Box::new(model));
         let (init_qpos, init_qvel) = (data.qpos().to_vec(), data.qvel().to_vec());
         Ok(Self { id, data, frame_skip, init_qpos, init_qvel, action_space, max_episode_steps, elapsed: 0, started: false, rng: Pcg64::seed_from_u64(0) })
@@ -210,7 +207,8 @@ extern "C" fn print_warning(message: *const std::os::raw::c_char) {
         return;
     }
     seen.push(text.clone());
-    let line = if seen.len() > MAX_DISTINCT_WARNINGS { String::from("warning: MuJoCo: further warnings are not shown") } else { format!("warning: MuJoCo: {text}") };
+    let line =
+        if seen.len() > MAX_DISTINCT_WARNINGS { String::from("warning: MuJoCo: further warnings are not shown") } else { format!("warning: MuJoCo: {text}") };
     let _ = writeln!(std::io::stderr(), "{line}");
 }
 

@@ -16,9 +16,28 @@ fn d2q_trains_a_few_hundred_steps_with_the_plugin_critic() {
     assert!(listing.contains("  mlp "), "d2q's own plugins are linked too:\n{listing}");
 
     let args = [
-        "train", "--algo", "d2q", "--env", "Pendulum-v1", "--steps", "400", "--run-dir", "run", "--quiet",
-        "--set", "agent.critic=layernorm-mlp", "--set", "agent.hidden=[32, 32]", "--set", "start_steps=100",
-        "--set", "eval_every=200", "--set", "eval_episodes=1", "--set", "log_every=100",
+        "train",
+        "--algo",
+        "d2q",
+        "--env",
+        "Pendulum-v1",
+        "--steps",
+        "400",
+        "--run-dir",
+        "run",
+        "--quiet",
+        "--set",
+        "agent.critic=layernorm-mlp",
+        "--set",
+        "agent.hidden=[32, 32]",
+        "--set",
+        "start_steps=100",
+        "--set",
+        "eval_every=200",
+        "--set",
+        "eval_episodes=1",
+        "--set",
+        "log_every=100",
     ];
     let out = run(bin, &args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
