@@ -348,7 +348,11 @@ fn device_cuda_without_a_gpu_falls_back_to_the_cpu_and_says_so() {
     let out = d2q(&args, dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);
     if out.status.success() && stderr.contains("warning: device = \"cuda\"") {
-        assert!(stderr.contains("training on the CPU") && stderr.contains("D2Q_TORCH=cuda"), "{stderr}");
+        assert!(stderr.contains("training on the CPU"), "{stderr}");
+        // The lean CPU install: libtorch's CUDA library lacks the CUDA libraries, and the warning
+        // says which and how to install them. A CUDA install on a machine without a GPU: none seen.
+        let cpu_only = stderr.contains("libtorch's CUDA library does not load (") && stderr.contains("D2Q_TORCH=cuda");
+        assert!(cpu_only || stderr.contains("libtorch sees no CUDA GPU"), "{stderr}");
     } else {
         // A machine whose libtorch sees a GPU trains there without a warning.
         assert!(out.status.success(), "{stderr}");

@@ -182,15 +182,47 @@ impl DeviceChoice {
     /// The libtorch device to use, and a warning when a GPU was asked for but none is available
     /// (a CPU-only libtorch, as `setup/setup.sh` installs by default, or no GPU).
     pub fn resolve(self) -> (tch::Device, Option<String>) {
-        match self {
-            DeviceChoice::Cpu => (tch::Device::Cpu, None),
-            DeviceChoice::Cuda if tch::Cuda::is_available() => (tch::Device::Cuda(0), None),
-            DeviceChoice::Cuda => (
-                tch::Device::Cpu,
-                Some("device = \"cuda\", but libtorch sees no CUDA GPU (the default set-up installs CPU-only libtorch; D2Q_TORCH=cuda ./setup/setup.sh installs the CUDA one): training on the CPU".into()),
-            ),
+        if self == DeviceChoice::Cpu {
+            return (tch::Device::Cpu, None);
+        }
+        let fallback = |why: String| (tch::Device::Cpu, Some(format!("device = \"cuda\", but {why}: training on the CPU")));
+        if let Err(error) = load_libtorch_cuda() {
+            return fallback(format!(
+                "libtorch's CUDA library does not load ({error}; the default set-up installs CPU-only libtorch, D2Q_TORCH=cuda ./setup/setup.sh installs the CUDA one)"
+            ));
+        }
+        if tch::Cuda::is_available() {
+            (tch::Device::Cuda(0), None)
+        } else {
+            fallback("libtorch sees no CUDA GPU (no NVIDIA driver or device on this machine)".into())
         }
     }
+}
+
+/// Loads `libtorch_cuda.so` (from the binaries' rpath: the venv's torch), which registers
+/// libtorch's CUDA backend as it loads.
+///
+/// Why at run time: nothing in d2q calls into that library, so the linker's `--as-needed`
+/// default drops it from the binaries even when torch-sys asks for it, and libtorch then sees no
+/// GPU. The lean CPU install has the file but not the CUDA libraries it needs, so loading it
+/// there fails, with the loader's message.
+#[allow(unsafe_code)]
+fn load_libtorch_cuda() -> Result<(), String> {
+    static LOADED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    LOADED
+        .get_or_init(|| {
+            // SAFETY: dlopen with a NUL-terminated name; the handle is kept for the process's
+            // life (never closed), as libtorch's own CUDA library expects. dlerror's message is
+            // read at once, on the thread that called dlopen.
+            unsafe {
+                if !libc::dlopen(c"libtorch_cuda.so".as_ptr(), libc::RTLD_NOW | libc::RTLD_GLOBAL).is_null() {
+                    return Ok(());
+                }
+                let error = libc::dlerror();
+                Err(if error.is_null() { "dlopen failed".into() } else { std::ffi::CStr::from_ptr(error).to_string_lossy().into_owned() })
+            }
+        })
+        .clone()
 }
 
 /// A config value that is wrong, with the dotted path of its key (`agent.batch_size`).
