@@ -520,11 +520,15 @@ impl Agent for D2q {
         let (out1, out2) = (pass.out.member(0), pass.out.member(1));
         let (corr, grad_q_corr, grad_features_corr) = correlation_with_gradient(c.corr_features, &pass.out);
         let beta = beta_coefficient(&c.beta, &corr, &out1.q, &out2.q);
-        let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
-        self.running_q2 = Some(match self.running_q2 {
-            Some(m) => (1.0 - c.running_mean_rate) * m + c.running_mean_rate * q2_batch_mean,
-            None => q2_batch_mean,
-        });
+        // The running mean of q2, for `expectation = "running-mean"` only: it reads a value back
+        // to the host, a synchronisation on a GPU.
+        if c.expectation == Expectation::RunningMean {
+            let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
+            self.running_q2 = Some(match self.running_q2 {
+                Some(m) => (1.0 - c.running_mean_rate) * m + c.running_mean_rate * q2_batch_mean,
+                None => q2_batch_mean,
+            });
+        }
 
         // Target, Eq. (tgtvalue), from the target networks with smoothed target actions.
         let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
@@ -890,6 +894,28 @@ mod tests {
             }
         }
         assert_eq!(d2q.act(&[0.1, 0.2, 0.3], ActMode::Explore), td3.act(&[0.1, 0.2, 0.3], ActMode::Explore), "same noise stream");
+    }
+
+    /// `expectation = "running-mean"`: the first batch's mean of `q2(s, a)`, then
+    /// `(1 - rate) m + rate mean`, each with the critics as the update finds them. The other
+    /// estimators keep no running mean.
+    #[test]
+    fn running_mean_of_q2_by_hand() {
+        let mut agent = tiny(D2qConfig { expectation: Expectation::RunningMean, running_mean_rate: 0.25, ..D2qConfig::default() });
+        let q2_mean = |agent: &D2q, batch: &Batch| agent.critics.online.forward(&batch.obs, &batch.action).q.get(1).mean(Kind::Float).double_value(&[]);
+        let (first, second) = (tiny_batch(3, 2), tiny_batch(3, 2));
+        let m1 = q2_mean(&agent, &first);
+        agent.update(&first);
+        assert!((agent.running_q2.unwrap() - m1).abs() < 1e-6, "{:?} vs {m1}", agent.running_q2);
+        let m2 = q2_mean(&agent, &second);
+        assert!((m2 - m1).abs() > 1e-3, "the two batch means differ: {m1} {m2}");
+        agent.update(&second);
+        let want = 0.75 * m1 + 0.25 * m2;
+        assert!((agent.running_q2.unwrap() - want).abs() < 1e-6, "{:?} vs {want}", agent.running_q2);
+
+        let mut target = tiny(D2qConfig::default());
+        target.update(&first);
+        assert_eq!(target.running_q2, None, "expectation = \"target\" keeps no running mean");
     }
 
     #[test]
