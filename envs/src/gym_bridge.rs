@@ -248,6 +248,8 @@ impl GymEnv {
         let name = format!("gym:{gym_id}");
         let error = |message: String| ConfigError::new("", format!("{name}: {message}"));
         let module = bridge_module().map_err(|message| ConfigError::new("", message))?;
+        // Python's `mujoco` shares libmujoco with the native envs, warning handler included.
+        crate::mujoco::sim::route_warnings_to_stderr();
         Python::attach(|py| {
             let glue = module.bind(py);
             let kwargs = to_kwargs(py, kwargs).map_err(|err| error(err.to_string()))?;

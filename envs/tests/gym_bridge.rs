@@ -165,3 +165,14 @@ fn bridged_mujoco_envs_leave_no_timer_callback_for_native_ones() {
     native.reset(Some(0)).unwrap();
     assert!(native.step(&[0.1]).is_ok(), "native stepping works beside the bridged env");
 }
+
+/// MuJoCo's warnings from a bridged env's model (Gymnasium's half_cheetah.xml warns about a
+/// deprecated attribute) go to stderr too, not to a MUJOCO_LOG.TXT in the working directory.
+#[test]
+fn bridged_mujoco_envs_write_no_mujoco_log() {
+    let log = std::path::Path::new("MUJOCO_LOG.TXT");
+    let size = || std::fs::metadata(log).map(|m| m.len()).ok();
+    let before = size();
+    drop(d2q_envs::GymEnv::new("HalfCheetah-v5", &toml::Table::new()).unwrap());
+    assert_eq!(size(), before, "loading a model that warns wrote to {}", log.display());
+}

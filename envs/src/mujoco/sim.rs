@@ -177,7 +177,8 @@ impl MujocoSim {
 /// per process, instead of its default handler, which prints them to stdout and appends them to a
 /// `MUJOCO_LOG.TXT` it creates in the working directory: a stray file in the user's folder at
 /// every run (Gymnasium's `half_cheetah.xml` alone warns about a deprecated attribute at each
-/// load). Installed once, before the first model is loaded.
+/// load). Installed once, before the first model is loaded, native or through a `gym:` env
+/// (Python's `mujoco` uses the same libmujoco and leaves the handler alone).
 #[allow(unsafe_code)]
 pub fn route_warnings_to_stderr() {
     static INSTALL: std::sync::Once = std::sync::Once::new();
