@@ -616,14 +616,18 @@ mod tests {
         check(&mlp, &params, &x, 1e-5);
     }
 
-    /// Twin critics' shapes: 6 inputs, hidden 16 and 10 in `precision`, one float32 output.
-    fn ensemble(vs: &VarStore, precision: Precision) -> (Mlp, Vec<Tensor>) {
+    /// Twin critics' layers: 6 inputs, hidden 16 and 10 in `precision`, one float32 output.
+    fn ensemble_layers(vs: &VarStore, precision: Precision) -> (Vec<EnsembleDense>, EnsembleDense) {
         let layer = |name: &str, i: i64, o: i64, precision| {
             let members: Vec<(Tensor, Tensor)> = (0..2).map(|_| pytorch_init(i, o, Device::Cpu)).collect();
             EnsembleDense::from_members(&(vs.root() / name), &members, precision)
         };
-        let hidden = vec![layer("h0", 6, 16, precision), layer("h1", 16, 10, precision)];
-        let out = layer("o", 10, 1, Precision::F32);
+        (vec![layer("h0", 6, 16, precision), layer("h1", 16, 10, precision)], layer("o", 10, 1, Precision::F32))
+    }
+
+    /// The MLP of both [`ensemble_layers`] members, and its parameters.
+    fn ensemble(vs: &VarStore, precision: Precision) -> (Mlp, Vec<Tensor>) {
+        let (hidden, out) = ensemble_layers(vs, precision);
         let params = hidden.iter().chain([&out]).flat_map(|l| [l.ws.shallow_clone(), l.bs.shallow_clone()]).collect();
         (Mlp::ensemble(&hidden, &out, OutputActivation::Linear, 0..2), params)
     }
@@ -636,6 +640,38 @@ mod tests {
         let (mlp, params) = ensemble(&vs, Precision::F32);
         check(&mlp, &params, &Tensor::randn([1, 30, 6], (Kind::Float, Device::Cpu)), 1e-5);
         check(&mlp, &params, &Tensor::randn([2, 30, 6], (Kind::Float, Device::Cpu)), 1e-5);
+    }
+
+    /// One member of twin critics (TD3's actor objective reads q1 alone, D2Q's also q2'): the CPU
+    /// pass gives that member's rows of the full pass, and its input gradient is autograd's
+    /// through that member's parameters, in both precisions.
+    #[test]
+    fn one_member_of_an_ensemble_passes_and_differentiates_its_own_parameters() {
+        let _turn = crate::torch_generator_turn();
+        tch::manual_seed(6);
+        for (precision, tolerance) in [(Precision::F32, 1e-5), (Precision::Bf16, 3e-2)] {
+            let vs = VarStore::new(Device::Cpu);
+            let (hidden, out) = ensemble_layers(&vs, precision);
+            let x = Tensor::randn([1, 30, 6], (Kind::Float, Device::Cpu));
+            // Recorded passes, so that both run on the CPU (an unrecorded one over trainable
+            // parameters runs in libtorch ops, which round bfloat16 products' results).
+            let both = tch::no_grad(|| Mlp::ensemble(&hidden, &out, OutputActivation::Linear, 0..2).forward(&x, true).0);
+            for member in 0..2 {
+                let mlp = Mlp::ensemble(&hidden, &out, OutputActivation::Linear, member..member + 1);
+                let (ours, tape) = tch::no_grad(|| mlp.forward(&x, true));
+                let what = format!("{precision:?}, member {member}");
+                assert!(ours.y.allclose(&both.y.narrow(0, member as i64, 1), 1e-6, 1e-6, false), "{what}: y");
+                assert!(ours.features.allclose(&both.features.narrow(0, member as i64, 1), 1e-6, 1e-6, false), "{what}: features");
+
+                let x_leaf = x.detach().set_requires_grad(true);
+                let tracked = mlp.forward(&x_leaf, false).0;
+                let want = Tensor::run_backward(&[loss(&tracked.y, &tracked.features)], &[&x_leaf], false, false).remove(0);
+                let (y_leaf, f_leaf) = (ours.y.set_requires_grad(true), ours.features.set_requires_grad(true));
+                let heads = Tensor::run_backward(&[loss(&y_leaf, &f_leaf)], &[&y_leaf, &f_leaf], false, false);
+                let grads = tch::no_grad(|| mlp.backward(&tape.expect("a recorded pass"), &heads[0], Some(&heads[1]), false, true));
+                close(&grads.input.expect("an input gradient"), &want, tolerance, &format!("{what}: input gradient"));
+            }
+        }
     }
 
     #[test]
