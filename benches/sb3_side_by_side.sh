@@ -10,7 +10,7 @@
 #   benches/sb3_side_by_side.sh [STEPS] [ROUNDS]      (defaults: 6000 steps, 2 rounds)
 #
 # SB3 needs an importable torch, which the project's lean libtorch install is not, so it gets a
-# bench-only venv, benches/.venv-sb3 (full torch wheel from PyPI, ~5 GB, made once).
+# bench-only venv, benches/.venv-sb3 (benches/sb3_venv.sh: full torch wheel from PyPI, ~5 GB, made once).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 steps="${1:-6000}"
@@ -18,17 +18,10 @@ rounds="${2:-2}"
 "$root/setup/setup.sh"
 cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p d2q-cli
 
-sb3_venv="$root/benches/.venv-sb3"
-if [ ! -f "$sb3_venv/.ready" ]; then
-  echo "creating the bench-only venv $sb3_venv (torch, stable-baselines3)" >&2
-  python3 -m venv "$sb3_venv"
-  "$sb3_venv/bin/pip" install --disable-pip-version-check -q torch==2.13.0 stable-baselines3==2.9.2 "gymnasium[mujoco]==1.4.0" mujoco==3.17.0 \
-    || { echo "error: pip could not install the SB3 bench venv from PyPI" >&2; exit 1; }
-  touch "$sb3_venv/.ready"
-fi
+sb3_python="$("$root/benches/sb3_venv.sh")"
 
 sb3() {
-  "$sb3_venv/bin/python" - "$steps" <<'PY'
+  "$sb3_python" - "$steps" <<'PY'
 import sys, time
 import numpy as np, torch, gymnasium as gym
 from stable_baselines3 import TD3

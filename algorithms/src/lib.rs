@@ -1,9 +1,11 @@
-//! d2q's algorithm plugins, registered by name: `td3`, `d2q`, `ddpg`.
+//! d2q's algorithm plugins, registered by name: `td3`, `d2q`, `ddpg`, and the slow references
+//! `td3-autograd` and `d2q-autograd` the fast path is checked against.
 //!
 //! Each algorithm is one file that reads top to bottom, CleanRL-style, and cites the equations it
 //! implements. They share the deterministic actor ([`actor::Actor`]) and the framework's critics.
 
 pub mod actor;
+pub mod autograd_reference;
 pub mod d2q;
 pub mod ddpg;
 pub mod hyperparameters;
