@@ -6,7 +6,7 @@ use d2q_framework::{AlgorithmPlugin, CriticPlugin, EnvPlugin, ReplayBufferPlugin
 #[test]
 fn registry_holds_every_expected_plugin() {
     d2q_cli::link_plugins();
-    assert_eq!(names::<AlgorithmPlugin>(), ["d2q", "ddpg", "td3"]);
+    assert_eq!(names::<AlgorithmPlugin>(), ["d2q", "d2q-autograd", "ddpg", "td3", "td3-autograd"]);
     assert!(names::<CriticPlugin>().contains(&"mlp"));
     assert!(names::<ReplayBufferPlugin>().contains(&"uniform"));
     assert!(names::<EnvPlugin>().contains(&"Pendulum-v1"));

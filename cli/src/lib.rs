@@ -184,7 +184,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 pub fn main_with_plugins() -> std::process::ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
-        Err(err) => err.exit(),
+        Err(err) => return usage_error(err),
     };
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -199,6 +199,19 @@ pub fn main_with_plugins() -> std::process::ExitCode {
             }
         },
     }
+}
+
+/// Help and version go out as clap writes them; a bad argument as clap's first line (`error:
+/// invalid value ...`, `error: unexpected argument ...`) and where to read more, with exit code 1
+/// as every other bad input.
+fn usage_error(err: clap::Error) -> std::process::ExitCode {
+    use clap::error::ErrorKind;
+    if matches!(err.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand) {
+        err.exit();
+    }
+    let text = err.render().to_string();
+    eprintln!("{} (d2q help shows the commands, d2q COMMAND --help their flags)", text.lines().next().unwrap_or("error: bad arguments").trim_end());
+    std::process::ExitCode::FAILURE
 }
 
 /// Joins a multi-line message into one line.

@@ -32,6 +32,9 @@ pub struct PlotArgs {
     /// Runs whose evaluation curve is not complete: use what they have (a cell's curve ends with its shortest run), skip them, or refuse them.
     #[arg(long, value_enum, default_value_t = Unfinished::Include)]
     pub unfinished: Unfinished,
+    /// Draw every run's smoothed curve as a thin line under its label's mean, instead of the ± std band: when seeds split (some learn, some stay stuck) the band hides it.
+    #[arg(long)]
+    pub seeds: bool,
 }
 
 /// Pixels of one panel.
@@ -63,6 +66,8 @@ pub struct Line {
     pub colour: usize,
     /// `(x, mean, std)` points.
     pub points: Vec<(f64, f64, f64)>,
+    /// Each run's `(x, y)` curve, drawn thin instead of the std band; empty for the band.
+    pub runs: Vec<Vec<(f64, f64)>>,
 }
 
 /// One panel: a title and its lines.
@@ -101,7 +106,7 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
             _ => PathBuf::from("learning-curves"),
         },
     };
-    let mut figures = vec![(stem.clone(), learning_curves(&set, args.window))];
+    let mut figures = vec![(stem.clone(), learning_curves(&set, args.window, args.seeds))];
     if let Some(ablation) = lambda_ablation(&set, args.window) {
         let name = format!("{}-lambda", stem.file_name().map_or("plot".into(), |n| n.to_string_lossy()));
         figures.push((stem.with_file_name(name), ablation));
@@ -124,22 +129,29 @@ fn with_suffix(stem: &Path, ext: &str) -> PathBuf {
     PathBuf::from(name)
 }
 
-/// Mean ± std over a cell's seeds of its smoothed curves, cut to its shortest run.
-fn cell_curve(cell: &Cell, window: usize) -> Vec<(f64, f64, f64)> {
+/// Mean ± std over a cell's seeds of its smoothed curves, cut to its shortest run, and with
+/// `each_run` every run's smoothed curve.
+fn cell_curve(cell: &Cell, window: usize, each_run: bool) -> (Vec<(f64, f64, f64)>, Vec<Vec<(f64, f64)>>) {
     let steps = cell.steps();
     let smoothed: Vec<Vec<f64>> = cell.runs.iter().map(|r| statistics::trailing_average(&r.record.returns()[..steps.len()], window)).collect();
-    steps
+    let mean = steps
         .iter()
         .enumerate()
         .map(|(i, &step)| {
             let at: Vec<f64> = smoothed.iter().map(|curve| curve[i]).collect();
             (step as f64, statistics::mean(&at), statistics::std(&at))
         })
-        .collect()
+        .collect();
+    let runs = match each_run {
+        true => smoothed.iter().map(|curve| steps.iter().zip(curve).map(|(&step, &y)| (step as f64, y)).collect()).collect(),
+        false => Vec::new(),
+    };
+    (mean, runs)
 }
 
-/// The learning-curve figure: a panel per env, a line per label.
-pub fn learning_curves(set: &RunSet, window: usize) -> Figure {
+/// The learning-curve figure: a panel per env, a line per label; with `each_run`, every run's
+/// curve too.
+pub fn learning_curves(set: &RunSet, window: usize, each_run: bool) -> Figure {
     let panels = set
         .envs
         .iter()
@@ -151,7 +163,8 @@ pub fn learning_curves(set: &RunSet, window: usize) -> Figure {
                 .enumerate()
                 .filter_map(|(colour, label)| {
                     let cell = set.cell(label, env)?;
-                    Some(Line { label: format!("{label} (n={})", cell.runs.len()), colour, points: cell_curve(cell, window) })
+                    let (points, runs) = cell_curve(cell, window, each_run);
+                    Some(Line { label: format!("{label} (n={})", cell.runs.len()), colour, points, runs })
                 })
                 .collect(),
         })
@@ -187,7 +200,7 @@ pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
             let point = (lambda, statistics::mean(&scores), statistics::std(&scores));
             match lines.iter_mut().find(|l| l.label == name) {
                 Some(line) => line.points.push(point),
-                None => lines.push(Line { label: name, colour, points: vec![point] }),
+                None => lines.push(Line { label: name, colour, points: vec![point], runs: Vec::new() }),
             }
         }
         for line in &mut lines {
@@ -293,8 +306,12 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> R
     let areas = root.split_evenly((rows, columns));
     for (panel, area) in figure.panels.iter().zip(&areas) {
         let points = panel.lines.iter().flat_map(|l| &l.points);
-        let (x_low, x_high) = points.clone().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
-        let (y_low, y_high) = points.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.1 - p.2), hi.max(p.1 + p.2)));
+        let (x_low, x_high) = points.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+        // The band's extent, or with every run drawn, the runs' (the band is not drawn then).
+        let spread = |line: &Line, p: &(f64, f64, f64)| if line.runs.is_empty() { p.2 } else { 0.0 };
+        let extent = panel.lines.iter().flat_map(|l| l.points.iter().map(move |p| (p.1 - spread(l, p), p.1 + spread(l, p))));
+        let run_points = panel.lines.iter().flat_map(|l| l.runs.iter().flatten()).map(|p| (p.1, p.1));
+        let (y_low, y_high) = extent.chain(run_points).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.1)));
         let x_range = if figure.x_is_steps { x_low.min(0.0)..x_high.max(1.0) } else { padded(x_low, x_high) };
         let mut chart = ChartBuilder::on(area)
             .caption(&panel.title, (FONT, 20))
@@ -316,8 +333,13 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> R
             .draw()?;
         for line in &panel.lines {
             let colour = COLOURS[line.colour % COLOURS.len()];
-            let band: Vec<(f64, f64)> = line.points.iter().map(|p| (p.0, p.1 + p.2)).chain(line.points.iter().rev().map(|p| (p.0, p.1 - p.2))).collect();
-            chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2).filled())))?;
+            if line.runs.is_empty() {
+                let band: Vec<(f64, f64)> = line.points.iter().map(|p| (p.0, p.1 + p.2)).chain(line.points.iter().rev().map(|p| (p.0, p.1 - p.2))).collect();
+                chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2).filled())))?;
+            }
+            for run in &line.runs {
+                chart.draw_series(LineSeries::new(run.iter().copied(), colour.mix(0.45).stroke_width(1)))?;
+            }
             chart
                 .draw_series(LineSeries::new(line.points.iter().map(|p| (p.0, p.1)), colour.stroke_width(2)))?
                 .label(&line.label)

@@ -70,7 +70,7 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     // D2Q on Reacher: -10 + 0.5 i, last full window -10 + 0.5 * 6.5 = -6.75, final -4.5.
     let csv = fs::read_to_string(dir.path().join("table.csv")).unwrap();
     let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
-    assert_eq!(rows[0].join(","), "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best");
+    assert_eq!(rows[0].join(","), "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best,fail_below,failures");
     let row = |label: &str, env: &str| rows.iter().find(|r| r[0] == label && r[1] == env).unwrap_or_else(|| panic!("{label} {env} in {csv}"));
     let numbers = |r: &Vec<&str>| -> Vec<f64> { r[3..10].iter().map(|v| v.parse().unwrap()).collect() };
     let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
@@ -105,6 +105,20 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     let mut args: Vec<&str> = vec!["report"];
     args.extend(runs.iter().map(String::as_str));
     assert_eq!(stdout(&d2q(&args, dir.path())), markdown);
+    assert!(!markdown.contains("## Failures"), "no failure table without --fail-below");
+
+    // Failures: runs whose best evaluation stays under the env's threshold. D2Q on Hopper: the
+    // best evaluations are 500, 120, 130, 140 and 210, so one is under 125; TD3's 100 and 120
+    // are; D2Q's best on Reacher, -4.5, is not under -5.
+    args.extend(["--fail-below", "125", "--fail-below", "Reacher-v5=-5"]);
+    let markdown = stdout(&d2q(&args, dir.path()));
+    assert!(markdown.contains("| d2q | **1/5 (< 125)** | **0/1 (< -5)** (n=1) |"), "{markdown}");
+    assert!(markdown.contains("| td3 | 2/3 (< 125) (n=3) | – |"), "{markdown}");
+    args.push("--csv");
+    let csv = stdout(&d2q(&args, dir.path()));
+    assert!(csv.lines().any(|l| l.starts_with("td3,Hopper-v5,3,") && l.ends_with(",125,2")), "{csv}");
+    let out = d2q(&["report", &runs[0], "--fail-below", "Hopper-v5=lots"], dir.path());
+    assert_one_line_error(&out, &["--fail-below", "ENV=RETURN"]);
 }
 
 /// Decodes a PNG: (width, height, number of distinct colours, whether `colour` occurs).
@@ -145,6 +159,25 @@ fn plot_writes_a_valid_png_and_svg_of_the_learning_curves() {
     for text in ["Hopper-v5", "Reacher-v5", "d2q (n=5)", "td3 (n=3)", "environment steps", "<polyline", "<polygon"] {
         assert!(svg.contains(text), "`{text}` in the SVG");
     }
+}
+
+/// `--seeds` draws every run as a thin line instead of the ± std band.
+#[test]
+fn plot_with_seeds_draws_every_run_and_no_band() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = synthetic_table(dir.path());
+    // (thin translucent lines, whether a band is drawn)
+    let drawn = |extra: &[&str], name: &str| {
+        let mut args: Vec<&str> = vec!["plot"];
+        args.extend(runs.iter().map(String::as_str));
+        args.extend(["--out", name]);
+        args.extend(extra);
+        stdout(&d2q(&args, dir.path()));
+        let svg = fs::read_to_string(dir.path().join(format!("{name}.svg"))).unwrap();
+        (svg.matches("<polyline fill=\"none\" opacity=\"0.45\"").count(), svg.contains("<polygon"))
+    };
+    assert_eq!(drawn(&[], "mean"), (0, true), "the mean and its band");
+    assert_eq!(drawn(&["--seeds"], "seeds"), (runs.len(), false), "one thin line per run, no band");
 }
 
 /// A tiny D2Q config on Pendulum-v1 for sweeps: 300 steps, an evaluation every 100.
