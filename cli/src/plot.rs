@@ -20,7 +20,7 @@ use crate::statistics;
 /// Arguments of `d2q plot`.
 #[derive(Debug, clap::Args)]
 pub struct PlotArgs {
-    /// Run directories, sweep directories, or folders holding them (runs/, sweeps/).
+    /// Run directories, sweep directories, or folders holding them down to three folders deep (runs/, sweeps/, docs/results/).
     #[arg(required = true, value_name = "DIR")]
     pub dirs: Vec<PathBuf>,
     /// Write FILE.png and FILE.svg (a .png or .svg extension is dropped), and FILE-lambda.png/.svg for a lambda sweep [default: DIR/learning-curves for one sweep directory, else ./learning-curves].
@@ -350,7 +350,8 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> R
         }
         chart
             .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
+            // Learning curves start low, so their upper left is empty; the ablation's is not.
+            .position(if figure.x_is_steps { SeriesLabelPosition::UpperLeft } else { SeriesLabelPosition::LowerRight })
             .label_font((FONT, 13))
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK.mix(0.4))

@@ -22,7 +22,7 @@ use crate::statistics::{self, Interval};
 /// Arguments of `d2q report`.
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// Run directories, sweep directories, or folders holding them (runs/, sweeps/).
+    /// Run directories, sweep directories, or folders holding them down to three folders deep (runs/, sweeps/, docs/results/).
     #[arg(required = true, value_name = "DIR")]
     pub dirs: Vec<PathBuf>,
     /// Write FILE.md and FILE.csv (a .md or .csv extension is dropped) instead of printing Markdown.

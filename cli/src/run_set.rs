@@ -84,7 +84,7 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished) -> anyhow::Result<RunSet> 
     );
     let mut found: Vec<(PathBuf, String, Vec<Setting>)> = Vec::new();
     for dir in dirs {
-        collect(dir, true, &mut found)?;
+        collect(dir, 0, &mut found)?;
     }
     // The same run named twice (a folder and its sweep) counts once.
     let mut seen = Vec::new();
@@ -183,9 +183,14 @@ fn is_protocol_key(key: &str) -> bool {
     matches!(key, "steps" | "eval_every" | "eval_episodes") || key.starts_with("env_options.")
 }
 
+/// How many folders deep below a named folder runs are looked for: `docs/results/` holds studies,
+/// a study a sweep directory and a folder of run directories, that folder the runs.
+const SEARCH_DEPTH: usize = 3;
+
 /// Finds the runs under `dir`: a sweep directory's runs (labelled by grid point), a run
-/// directory, or, at the top level only, the run and sweep directories directly inside a folder.
-fn collect(dir: &Path, top: bool, out: &mut Vec<(PathBuf, String, Vec<Setting>)>) -> anyhow::Result<()> {
+/// directory, or the run and sweep directories inside a folder, down to [`SEARCH_DEPTH`]
+/// folders below a named one (`depth` 0).
+fn collect(dir: &Path, depth: usize, out: &mut Vec<(PathBuf, String, Vec<Setting>)>) -> anyhow::Result<()> {
     if let Some(manifest) = Manifest::read(dir)? {
         for run in &manifest.runs {
             let label = run.label("");
@@ -207,12 +212,12 @@ fn collect(dir: &Path, top: bool, out: &mut Vec<(PathBuf, String, Vec<Setting>)>
         .collect();
     children.sort();
     let before = out.len();
-    if top {
-        for child in children.iter().filter(|c| c.join(crate::manifest::MANIFEST_FILE).is_file() || is_run_dir(c)) {
-            collect(child, false, out)?;
+    if depth < SEARCH_DEPTH {
+        for child in &children {
+            collect(child, depth + 1, out)?;
         }
     }
-    if out.len() == before {
+    if depth == 0 && out.len() == before {
         let empty = std::fs::read_dir(dir).map(|mut d| d.next().is_none()).unwrap_or(false);
         anyhow::bail!("{} {}: {what}", dir.display(), if empty { "is empty" } else { "holds no runs" });
     }

@@ -161,6 +161,21 @@ fn plot_writes_a_valid_png_and_svg_of_the_learning_curves() {
     }
 }
 
+/// A folder of studies, each a folder of run folders (as docs/results/ is), reports as one table.
+#[test]
+fn report_finds_runs_in_nested_folders() {
+    let dir = tempfile::tempdir().unwrap();
+    for (study, algo) in [("a/sb3", "sb3-td3"), ("b/runs", "td3")] {
+        for seed in 0..2u64 {
+            synthetic_run(&dir.path().join(format!("results/{study}/{algo}-{seed}")), algo, "Hopper-v5", seed, &[1.0; 12], "");
+        }
+    }
+    let csv = stdout(&d2q(&["report", "results", "--csv"], dir.path()));
+    for algo in ["sb3-td3", "td3"] {
+        assert!(csv.lines().any(|l| l.starts_with(&format!("{algo},Hopper-v5,2,"))), "{csv}");
+    }
+}
+
 /// `--seeds` draws every run as a thin line instead of the ± std band.
 #[test]
 fn plot_with_seeds_draws_every_run_and_no_band() {
