@@ -36,6 +36,7 @@ use tch::nn::{self, Module, OptimizerConfig, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::d2q::{ActorObjective, Beta, CorrFeatures, D2qConfig, Expectation, TargetMin};
+use crate::hyperparameters::Shared;
 use crate::networks::{self, NOISE_SEED};
 use crate::td3::Td3Config;
 
@@ -93,6 +94,13 @@ struct Common {
     replay: ReplaySettings,
 }
 
+impl Common {
+    fn new(shared: Shared<'_>, policy_noise: f64, noise_clip: f64, policy_delay: u64) -> Self {
+        let (lr, gamma, tau, exploration_noise) = (shared.lr, shared.gamma, shared.tau, shared.exploration_noise);
+        Self { lr, gamma, tau, exploration_noise, policy_noise, noise_clip, policy_delay, replay: shared.replay_settings() }
+    }
+}
+
 /// TD3 or D2Q on autograd and libtorch's Adam (see the module doc).
 pub struct AutogradAgent {
     algorithm: Algorithm,
@@ -116,16 +124,7 @@ impl AutogradAgent {
     /// TD3 (seed torch's generator first, as for [`crate::td3::Td3::new`]).
     pub fn td3(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
         check_td3(&config)?;
-        let common = Common {
-            lr: config.lr,
-            gamma: config.gamma,
-            tau: config.tau,
-            exploration_noise: config.exploration_noise,
-            policy_noise: config.policy_noise,
-            noise_clip: config.noise_clip,
-            policy_delay: config.policy_delay,
-            replay: config.shared().replay_settings(),
-        };
+        let common = Common::new(config.shared(), config.policy_noise, config.noise_clip, config.policy_delay);
         let hidden = config.hidden.clone();
         Self::build(ctx, &hidden, common, Algorithm::Td3)
     }
@@ -133,16 +132,7 @@ impl AutogradAgent {
     /// D2Q (seed torch's generator first, as for [`crate::d2q::D2q::new`]).
     pub fn d2q(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
         check_d2q(&config)?;
-        let common = Common {
-            lr: config.lr,
-            gamma: config.gamma,
-            tau: config.tau,
-            exploration_noise: config.exploration_noise,
-            policy_noise: config.policy_noise,
-            noise_clip: config.noise_clip,
-            policy_delay: config.policy_delay,
-            replay: config.shared().replay_settings(),
-        };
+        let common = Common::new(config.shared(), config.policy_noise, config.noise_clip, config.policy_delay);
         let hidden = config.hidden.clone();
         Self::build(ctx, &hidden, common, Algorithm::D2q(config))
     }
@@ -429,21 +419,16 @@ mod tests {
 
     /// Batch `k` of a fixed sequence: observations of the task's scale, actions spread over
     /// `[-1, 1]` with some at the bounds, rewards around 9 (the task's alive bonus), 10% terminal.
-    fn batch(k: i64) -> Batch {
-        let gen = |seed: i64, shape: [i64; 2]| {
-            tch::manual_seed(1000 * k + seed);
-            Tensor::randn(shape, (Kind::Float, Device::Cpu))
-        };
-        // torch's global generator is shared with the other tests, so each tensor is drawn
-        // right after seeding it and the values are fixed up to that race; the two agents get
-        // the same tensors either way.
-        let action = (gen(1, [BATCH, ACT]) * 2.0).tanh();
+    /// Drawn from a generator of its own (torch's global one is shared with the other tests).
+    fn batch(k: u64) -> Batch {
+        let mut rng = Pcg64::seed_from_u64(k);
+        let mut normal = |rows: i64, cols: i64, std: f64| Tensor::from_slice(&networks::gaussian(&mut rng, (rows * cols) as usize, std)).view([rows, cols]);
         Batch {
-            obs: gen(0, [BATCH, OBS]) * 2.0,
-            action,
-            reward: gen(2, [BATCH, 1]) * 0.5 + 9.0,
-            next_obs: gen(3, [BATCH, OBS]) * 2.0,
-            terminated: gen(4, [BATCH, 1]).gt(1.28).to_kind(Kind::Float),
+            obs: normal(BATCH, OBS, 2.0),
+            action: normal(BATCH, ACT, 2.0).tanh(),
+            reward: normal(BATCH, 1, 0.5) + 9.0,
+            next_obs: normal(BATCH, OBS, 2.0),
+            terminated: normal(BATCH, 1, 1.0).gt(1.28).to_kind(Kind::Float),
         }
     }
 
@@ -472,15 +457,33 @@ mod tests {
         });
     }
 
-    /// The largest difference between any parameter of the two, relative to the parameter's
-    /// largest magnitude, with the name of the worst.
-    fn worst_difference(reference: &AutogradAgent, actor: &ActorNetworks, critics: &CriticNetworks) -> (f64, String) {
-        let mut worst = (0.0, String::new());
+    /// How far a parameter element may be from autograd's, as a fraction of the largest magnitude
+    /// in its tensor.
+    const TOLERANCE: f64 = 2e-4;
+
+    /// The largest difference between any parameter of the two, relative to the largest magnitude
+    /// in the parameter's tensor, with the tensor's name; and the first tensor in which more than
+    /// one element in a thousand is further than [`TOLERANCE`] from autograd's.
+    ///
+    /// Why a count: Adam divides each gradient element by its own running magnitude, so an element
+    /// whose gradient is nearly zero (a difference of nearly equal terms, as `q2 - q2'` in D2Q's
+    /// actor objective) can take a step of a different size from rounding alone, on one batch
+    /// in many. A wrong update changes whole tensors.
+    fn compare(reference: &AutogradAgent, actor: &ActorNetworks, critics: &CriticNetworks) -> ((f64, String), Option<String>) {
+        let (mut worst, mut off) = ((0.0, String::new()), None);
         let mut check = |what: &str, ours: Tensor, theirs: &Tensor| {
             let scale = theirs.abs().max().double_value(&[]).max(1e-3);
-            let diff = (ours - theirs).abs().max().double_value(&[]) / scale;
-            if diff >= worst.0 {
-                worst = (diff, what.to_owned());
+            let diff = (ours - theirs).abs() / scale;
+            let max = diff.max().double_value(&[]);
+            if max >= worst.0 {
+                worst = (max, what.to_owned());
+            }
+            let over = diff.gt(TOLERANCE).sum(Kind::Int64).int64_value(&[]);
+            if over > theirs.numel() as i64 / 1000 && off.is_none() {
+                off = Some(format!(
+                    "{what}: {over} of its {} elements differ from autograd's by more than {TOLERANCE:e} of its scale (at most {max:.2e})",
+                    theirs.numel()
+                ));
             }
         };
         for (label, fast, slow) in [("actor", &actor.vs, &reference.actor_vs), ("actor target", &actor.target_vs, &reference.actor_target_vs)] {
@@ -494,12 +497,12 @@ mod tests {
                 check(&format!("{label} {name}"), member_of(fast, inner, if member == "q1" { 0 } else { 1 }), &var);
             }
         }
-        worst
+        (worst, off)
     }
 
     /// Runs `updates` updates through `fast` and `reference` and checks every parameter after
-    /// each, and the logged losses. Returns the worst relative difference seen.
-    fn lockstep<A: Agent>(fast: &mut A, nets: Networks<A>, reference: &mut AutogradAgent, updates: i64) -> f64 {
+    /// each ([`compare`]), and the logged losses. Returns the worst relative difference seen.
+    fn lockstep<A: Agent>(fast: &mut A, nets: Networks<A>, reference: &mut AutogradAgent, updates: u64) -> f64 {
         let mut worst_seen: f64 = 0.0;
         for k in 1..=updates {
             let b = batch(k);
@@ -509,8 +512,8 @@ mod tests {
                 assert!((mine - value).abs() <= 1e-4 * value.abs().max(1.0), "update {k}: {name} {mine} against autograd's {value}");
             }
             let (actor, critics) = nets(fast);
-            let (worst, name) = worst_difference(reference, actor, critics);
-            assert!(worst < 2e-4, "update {k}: {name} differs from autograd's by {worst:.2e} of its scale");
+            let ((worst, _), off) = compare(reference, actor, critics);
+            assert!(off.is_none(), "update {k}: {}", off.unwrap_or_default());
             worst_seen = worst_seen.max(worst);
         }
         worst_seen
@@ -520,20 +523,20 @@ mod tests {
     type Networks<A> = fn(&A) -> (&ActorNetworks, &CriticNetworks);
 
     /// Copies `fast`'s initial weights into `reference`, then [`lockstep`].
-    fn from_the_same_start<A: Agent>(mut fast: A, nets: Networks<A>, mut reference: AutogradAgent, updates: i64) -> f64 {
+    fn from_the_same_start<A: Agent>(mut fast: A, nets: Networks<A>, mut reference: AutogradAgent, updates: u64) -> f64 {
         let (actor, critics) = nets(&fast);
         copy_weights(&mut reference, actor, critics);
-        assert_eq!(worst_difference(&reference, actor, critics).0, 0.0, "same start");
+        assert_eq!(compare(&reference, actor, critics).0 .0, 0.0, "same start");
         let worst = lockstep(&mut fast, nets, &mut reference, updates);
-        assert_eq!(nets(&fast).0.opt.steps() as i64, updates / 2, "the actor stepped every second update");
+        assert_eq!(nets(&fast).0.opt.steps(), updates / 2, "the actor stepped every second update");
         worst
     }
 
-    fn td3_lockstep(config: Td3Config, updates: i64) -> f64 {
+    fn td3_lockstep(config: Td3Config, updates: u64) -> f64 {
         from_the_same_start(Td3::new(&ctx(), config.clone()).unwrap(), |a| (a.actor(), a.critics()), AutogradAgent::td3(&ctx(), config).unwrap(), updates)
     }
 
-    fn d2q_lockstep(config: D2qConfig, updates: i64) -> f64 {
+    fn d2q_lockstep(config: D2qConfig, updates: u64) -> f64 {
         from_the_same_start(D2q::new(&ctx(), config.clone()).unwrap(), |a| (a.actor(), a.critics()), AutogradAgent::d2q(&ctx(), config).unwrap(), updates)
     }
 
@@ -549,7 +552,8 @@ mod tests {
     /// faster, a shorter horizon.
     #[test]
     fn td3_updates_equal_autograds_with_clipped_noise_and_fast_targets() {
-        td3_lockstep(Td3Config { policy_noise: 0.5, noise_clip: 0.5, tau: 0.05, gamma: 0.9, ..Td3Config::default() }, 12);
+        let worst = td3_lockstep(Td3Config { policy_noise: 0.5, noise_clip: 0.5, tau: 0.05, gamma: 0.9, ..Td3Config::default() }, 12);
+        eprintln!("td3, clipped noise and fast targets: worst relative parameter difference {worst:.2e}");
     }
 
     /// The paper's D2Q (lambda 2, beta = corr, E[q2] from the target critic): critic steps of
@@ -565,7 +569,11 @@ mod tests {
     /// shows at once.
     #[test]
     fn d2q_decorrelation_and_control_variate_gradients_equal_autograds() {
-        d2q_lockstep(D2qConfig { lambda: 50.0, beta: Beta::Fixed(0.9), tau: 0.05, policy_noise: 0.5, ..D2qConfig::default() }, 6);
-        d2q_lockstep(D2qConfig { lambda: 50.0, beta: Beta::Cov, expectation: Expectation::BatchMean, target_min: TargetMin::Q1AndQ2, ..D2qConfig::default() }, 6);
+        let fixed = d2q_lockstep(D2qConfig { lambda: 50.0, beta: Beta::Fixed(0.9), tau: 0.05, policy_noise: 0.5, ..D2qConfig::default() }, 6);
+        let cov = d2q_lockstep(
+            D2qConfig { lambda: 50.0, beta: Beta::Cov, expectation: Expectation::BatchMean, target_min: TargetMin::Q1AndQ2, ..D2qConfig::default() },
+            6,
+        );
+        eprintln!("d2q, lambda 50: worst relative parameter difference {fixed:.2e} (beta 0.9), {cov:.2e} (beta = cov)");
     }
 }
