@@ -24,12 +24,19 @@ fn unknown_names_list_the_known_ones() {
 }
 
 /// Every run config in `configs/` resolves, and the paper-task configs also run the baselines.
-/// (Sweep files, with a `[sweep]` table, are checked by the sweep tests.)
+/// (Sweep files, with a `[sweep]` table, are planned by `every_shipped_sweep_file_plans` in
+/// cli/tests/experiments.rs.)
 #[test]
 fn every_shipped_config_resolves() {
     d2q_cli::link_plugins();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    // configs/ and the folders in it (configs/results/).
     let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+    let folders: Vec<_> = files.iter().filter(|p| p.is_dir()).cloned().collect();
+    files.retain(|p| p.is_file());
+    for folder in folders {
+        files.extend(std::fs::read_dir(folder).unwrap().map(|e| e.unwrap().path()));
+    }
     files.sort();
     assert!(files.len() >= 10, "{files:?}");
     for file in files {

@@ -117,8 +117,7 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
     let set = run_set::load(&args.dirs, args.unfinished)?;
-    let stats: Vec<CellStats> =
-        set.cells.iter().map(|c| cell_stats(c, args.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
+    let stats: Vec<CellStats> = set.cells.iter().map(|c| cell_stats(c, args.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
     let markdown = markdown(&set, &stats, args.window);
     let csv = csv(&stats);
     match &args.out {

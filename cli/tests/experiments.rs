@@ -289,6 +289,23 @@ fn the_paper_sweep_file_plans_seven_tasks_three_algorithms_five_seeds() {
     assert!(written.is_empty(), "a dry run writes nothing: {written:?}");
 }
 
+/// Every sweep file in configs/ and configs/results/ plans its runs (a dry run: nothing trains).
+#[test]
+fn every_shipped_sweep_file_plans() {
+    let dir = tempfile::tempdir().unwrap();
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+    let mut files: Vec<PathBuf> = Vec::new();
+    for folder in [configs.clone(), configs.join("results")] {
+        files.extend(fs::read_dir(folder).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "toml")));
+    }
+    let sweeps: Vec<PathBuf> = files.into_iter().filter(|f| fs::read_to_string(f).unwrap().contains("[sweep]")).collect();
+    assert!(sweeps.len() >= 5, "{sweeps:?}");
+    for file in sweeps {
+        let printed = stdout(&d2q(&["sweep", file.to_str().unwrap(), "--dry-run", "--out", "planned"], dir.path()));
+        assert!(printed.contains(" to train, 0 finished"), "{}: {printed}", file.display());
+    }
+}
+
 // --- bad input ---------------------------------------------------------------------------------
 
 #[test]
