@@ -129,9 +129,12 @@ fn with_suffix(stem: &Path, ext: &str) -> PathBuf {
     PathBuf::from(name)
 }
 
+/// A cell's `(x, mean, std)` points and, when asked for, each run's `(x, y)` curve.
+type CellCurves = (Vec<(f64, f64, f64)>, Vec<Vec<(f64, f64)>>);
+
 /// Mean ± std over a cell's seeds of its smoothed curves, cut to its shortest run, and with
 /// `each_run` every run's smoothed curve.
-fn cell_curve(cell: &Cell, window: usize, each_run: bool) -> (Vec<(f64, f64, f64)>, Vec<Vec<(f64, f64)>>) {
+fn cell_curve(cell: &Cell, window: usize, each_run: bool) -> CellCurves {
     let steps = cell.steps();
     let smoothed: Vec<Vec<f64>> = cell.runs.iter().map(|r| statistics::trailing_average(&r.record.returns()[..steps.len()], window)).collect();
     let mean = steps
