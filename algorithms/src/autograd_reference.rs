@@ -25,7 +25,6 @@
 
 use std::path::Path;
 
-use anyhow::Context;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::layers::{linear, Dense, Precision};
@@ -171,9 +170,10 @@ impl AutogradAgent {
         })
     }
 
-    /// Parameters of `pi`, `pi'`, the critics (`q1.`, `q2.` prefixes) and their targets.
-    pub fn stores(&self) -> [&VarStore; 4] {
-        [&self.actor_vs, &self.actor_target_vs, &self.critic_vs, &self.critic_target_vs]
+    /// Parameters of `pi`, the critics (`q1.`, `q2.` prefixes), `pi'` and the critics' targets,
+    /// in [`networks::Stores`]' order.
+    pub fn stores(&self) -> networks::Stores<'_> {
+        [&self.actor_vs, &self.critic_vs, &self.actor_target_vs, &self.critic_target_vs]
     }
 
     /// `a' = clip(pi'(s') + clip(eps, -c, c), -1, 1)`, with `eps` drawn now.
@@ -315,27 +315,17 @@ impl Agent for AutogradAgent {
     }
 
     fn save(&self, dir: &Path) -> anyhow::Result<()> {
-        for (name, vs) in networks::NETWORK_FILES.iter().zip([&self.actor_vs, &self.critic_vs, &self.actor_target_vs, &self.critic_target_vs]) {
-            vs.save(dir.join(name)).with_context(|| format!("writing {}", dir.join(name).display()))?;
-        }
-        Ok(())
+        networks::save_stores(dir, self.stores())
     }
 
     fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
-        let stores = [&mut self.actor_vs, &mut self.critic_vs, &mut self.actor_target_vs, &mut self.critic_target_vs];
-        for (name, vs) in networks::NETWORK_FILES.iter().zip(stores) {
-            vs.load(dir.join(name)).with_context(|| format!("reading {}", dir.join(name).display()))?;
-        }
-        Ok(())
+        networks::load_stores(dir, [&mut self.actor_vs, &mut self.critic_vs, &mut self.actor_target_vs, &mut self.critic_target_vs])
     }
 
     /// The networks only: libtorch's Adam does not expose its moments, so a checkpoint of a
     /// reference run cannot be resumed (see [`Agent::restore`] below).
     fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
-        for (name, vs) in ["agent/actor", "agent/critic", "agent/actor_target", "agent/critic_target"].iter().zip(self.stores()) {
-            state.put_var_store(*name, vs)?;
-        }
-        Ok(())
+        networks::put_stores(state, self.stores())
     }
 
     fn restore(&mut self, _state: &State) -> anyhow::Result<()> {
@@ -575,5 +565,38 @@ mod tests {
             6,
         );
         eprintln!("d2q, lambda 50: worst relative parameter difference {fixed:.2e} (beta 0.9), {cov:.2e} (beta = cov)");
+    }
+
+    /// Each network goes to its own file and checkpoint section (the fast path's names), so the
+    /// final weights of a reference run load like any other run's.
+    #[test]
+    fn save_and_checkpoint_name_every_network_as_the_fast_path_does() {
+        let mut reference = AutogradAgent::td3(&ctx(), Td3Config { hidden: vec![8], ..Td3Config::default() }).unwrap();
+        for k in 1..=2 {
+            reference.update(&batch(k)); // the targets now differ from the online networks
+        }
+        let dir = tempfile::tempdir().unwrap();
+        reference.save(dir.path()).unwrap();
+        let mut state = State::new();
+        reference.checkpoint(&mut state).unwrap();
+        let mut other = AutogradAgent::td3(&ctx(), Td3Config { hidden: vec![8], ..Td3Config::default() }).unwrap();
+        other.load(dir.path()).unwrap();
+        let mut from_state = AutogradAgent::td3(&ctx(), Td3Config { hidden: vec![8], ..Td3Config::default() }).unwrap();
+        for (name, vs) in networks::STATE_SECTIONS.iter().zip([
+            &mut from_state.actor_vs,
+            &mut from_state.critic_vs,
+            &mut from_state.actor_target_vs,
+            &mut from_state.critic_target_vs,
+        ]) {
+            state.load_var_store(name, vs).unwrap();
+        }
+        for (i, (mine, theirs)) in reference.stores().iter().zip(other.stores()).enumerate() {
+            for (name, t) in mine.variables() {
+                assert!(t.equal(&theirs.variables()[&name]), "file {}: {name}", networks::NETWORK_FILES[i]);
+                assert!(t.equal(&from_state.stores()[i].variables()[&name]), "section {}: {name}", networks::STATE_SECTIONS[i]);
+            }
+        }
+        assert!(!reference.actor_vs.variables()["out.bias"].equal(&reference.actor_target_vs.variables()["out.bias"]), "targets moved apart");
+        assert!(reference.restore(&state).unwrap_err().to_string().contains("cannot resume"));
     }
 }

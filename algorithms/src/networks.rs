@@ -348,32 +348,50 @@ pub fn gaussian_tensor(rng: &mut Pcg64, batch: i64, act_dim: usize, std: f64, de
 /// File names under which [`save`] writes actor, critics and their targets.
 pub const NETWORK_FILES: [&str; 4] = ["actor.safetensors", "critic.safetensors", "actor_target.safetensors", "critic_target.safetensors"];
 
-/// Writes every network as safetensors into `dir`.
-pub fn save(dir: &Path, actor: &ActorNetworks, critics: &CriticNetworks) -> anyhow::Result<()> {
-    for (name, vs) in NETWORK_FILES.iter().zip([&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs]) {
+/// `pi`, `q`, `pi'`, `q'`: the order of [`NETWORK_FILES`] and [`STATE_SECTIONS`].
+pub type Stores<'a> = [&'a VarStore; 4];
+
+/// `stores` as safetensors files in `dir`, named by [`NETWORK_FILES`].
+pub fn save_stores(dir: &Path, stores: Stores<'_>) -> anyhow::Result<()> {
+    for (name, vs) in NETWORK_FILES.iter().zip(stores) {
         vs.save(dir.join(name)).with_context(|| format!("writing {}", dir.join(name).display()))?;
     }
     Ok(())
 }
 
-/// Reads every network written by [`save`] from `dir`.
-pub fn load(dir: &Path, actor: &mut ActorNetworks, critics: &mut CriticNetworks) -> anyhow::Result<()> {
-    let stores = [&mut actor.vs, &mut critics.vs, &mut actor.target_vs, &mut critics.target_vs];
+/// Reads what [`save_stores`] wrote into `stores` (same order).
+pub fn load_stores(dir: &Path, stores: [&mut VarStore; 4]) -> anyhow::Result<()> {
     for (name, vs) in NETWORK_FILES.iter().zip(stores) {
         vs.load(dir.join(name)).with_context(|| format!("reading {}", dir.join(name).display()))?;
     }
     Ok(())
 }
 
+/// `stores` as checkpoint sections named by [`STATE_SECTIONS`].
+pub fn put_stores(state: &mut State, stores: Stores<'_>) -> anyhow::Result<()> {
+    for (name, vs) in STATE_SECTIONS.iter().zip(stores) {
+        state.put_var_store(*name, vs)?;
+    }
+    Ok(())
+}
+
+/// Writes every network as safetensors into `dir`.
+pub fn save(dir: &Path, actor: &ActorNetworks, critics: &CriticNetworks) -> anyhow::Result<()> {
+    save_stores(dir, [&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs])
+}
+
+/// Reads every network written by [`save`] from `dir`.
+pub fn load(dir: &Path, actor: &mut ActorNetworks, critics: &mut CriticNetworks) -> anyhow::Result<()> {
+    load_stores(dir, [&mut actor.vs, &mut critics.vs, &mut actor.target_vs, &mut critics.target_vs])
+}
+
 /// Checkpoint sections of actor, critics and their targets, in [`NETWORK_FILES`]' order.
-const STATE_SECTIONS: [&str; 4] = ["agent/actor", "agent/critic", "agent/actor_target", "agent/critic_target"];
+pub const STATE_SECTIONS: [&str; 4] = ["agent/actor", "agent/critic", "agent/actor_target", "agent/critic_target"];
 
 /// Stores every network, both optimizers' moments and step counts, and the noise generator
 /// `rng`: what all three algorithms share of [`d2q_framework::Agent::checkpoint`].
 pub fn checkpoint(state: &mut State, actor: &ActorNetworks, critics: &CriticNetworks, rng: &Pcg64) -> anyhow::Result<()> {
-    for (name, vs) in STATE_SECTIONS.iter().zip([&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs]) {
-        state.put_var_store(*name, vs)?;
-    }
+    put_stores(state, [&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs])?;
     actor.opt.save_state(state, "agent/actor_adam")?;
     critics.opt.save_state(state, "agent/critic_adam")?;
     state.put_json("agent/noise_rng", rng);
