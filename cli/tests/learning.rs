@@ -6,17 +6,30 @@
 //! evaluation (the deterministic policy, every `eval_every` steps): a single final evaluation
 //! swings by hundreds on Pendulum under float-rounding changes, the best one much less. The
 //! thresholds sit between what an untrained or broken agent scores and what the measured runs
-//! reached (recorded at each test, measured on this project's machines at the commit that
-//! added them); `D2Q_LEARNING_VERBOSE=1` prints every curve.
+//! reached (recorded at each test, measured on this project's machines with
+//! [`SAME_KERNELS_ON_EVERY_CPU`]); `D2Q_LEARNING_VERBOSE=1` prints every curve.
 
 use std::path::Path;
 use std::process::Command;
+
+/// The code paths MKL, libtorch and oneDNN take, pinned to AVX2 whatever the CPU offers.
+///
+/// Why: each library picks its kernels by CPU (AVX-512 here), and kernels of other widths
+/// round sums in another order. A run is a chaotic function of its rounding, so a seed that
+/// learns by 20,000 steps on one CPU may stay pinned at an action bound on another (measured:
+/// TD3 seed 0 on InvertedPendulum-v5 learned by 13,000 steps with AVX-512 kernels and never
+/// with these). Pinned, the seeds below should take the same path on every x86-64 CPU with AVX2
+/// (MKL's conditional numerical reproducibility promises it; d2q's own loops compute the same
+/// with or without AVX-512), so that their thresholds hold on CI's machines as on the ones they
+/// were measured on.
+const SAME_KERNELS_ON_EVERY_CPU: [(&str, &str); 3] = [("MKL_CBWR", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2"), ("ONEDNN_MAX_CPU_ISA", "AVX2")];
 
 /// `(step, return_mean)` of every evaluation of `d2q train ARGS` run in a fresh directory.
 fn train(args: &[&str]) -> Vec<(u64, f64)> {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = Command::new(env!("CARGO_BIN_EXE_d2q"))
+        .envs(SAME_KERNELS_ON_EVERY_CPU)
         .args(["train", "--quiet", "--set", "checkpoint_every=0", "--run-dir"])
         .arg(&run)
         .args(args)
@@ -75,9 +88,9 @@ fn assert_every_seed_learns(what: &str, curves: &[Curve], untrained: f64, learne
 
 // Pendulum-v1: 8000 steps, the first 1000 random, the paper's 400-300 networks, an evaluation
 // of 10 episodes every 1000 steps. The untrained policy scores about -1350; a swing-up that holds
-// the pendulum up, -120 to -250. Measured with seed 0, best evaluation (at step): TD3 -159 (8000),
-// D2Q -157 (8000), DDPG -152 (7000); with bfloat16 products TD3 -167 (7000), D2Q -158 (8000). The
-// swing-up is learned from about step 6000 on: each run was above -330 from step 7000.
+// the pendulum up, -120 to -250. Measured with seed 0, best evaluation (first above -300): TD3
+// -160 (6000), D2Q -158 (6000), DDPG -152 (6000); with bfloat16 products TD3 -160 (7000), D2Q
+// -160 (7000).
 const PENDULUM: [&str; 4] = ["start_steps=1000", "eval_every=1000", "eval_episodes=10", "threads=1"];
 
 fn pendulum(algo: &str, precision: &str) -> Vec<Curve> {
@@ -113,45 +126,46 @@ fn d2q_learns_pendulum_with_bf16_products() {
     assert_every_seed_learns("d2q bf16 on Pendulum-v1", &pendulum("d2q", "bf16"), -900.0, -300.0);
 }
 
-// InvertedPendulum-v5 (native MuJoCo): 15,000 steps, the first 1000 random, the paper's networks,
-// 5 episodes every 1000 steps. The untrained policy scores about 10; the maximum is 1000 (the pole
-// held for the whole episode). Right after the random steps the policy tends to pin itself at an
-// action bound (return 2) and needs some 10,000 steps to leave it. Measured over seeds 0-2, the
-// step of the first evaluation at 1000: TD3 13,000, 15,000 (992), none (130 at 15,000); D2Q
-// 14,000, 13,000, none (215); DDPG none (stuck at 2), 11,000, 11,000. The seeds below are those
-// that learned with at least a thousand steps to spare; 64-64 networks learned nothing by 15,000.
-const INVERTED_PENDULUM: [&str; 4] = ["start_steps=1000", "eval_every=1000", "eval_episodes=5", "threads=1"];
+// InvertedPendulum-v5 (native MuJoCo): 35,000 steps, the first 1000 random, 64-64 networks, 5
+// episodes every 2500 steps. The untrained policy scores 4 to 10; the maximum is 1000 (the pole
+// held for the whole episode). Measured over seeds 0-5, the first evaluation above 500: TD3
+// 20,000, 25,000, 20,000, 20,000, 20,000, 12,500; D2Q 22,500, 25,000, 27,500, 20,000, 27,500,
+// 22,500; DDPG 20,000, 15,000, 15,000, 15,000, 17,500, 27,500; every run reached 1000. The
+// paper's 400-300 networks pin the policy at an action bound after the random steps and mostly
+// stay there for 15,000 steps (seeds 0-3 at 15,000: TD3 1 of 4 learned, D2Q 1 of 4, DDPG 1 of 4;
+// SB3's TD3 does the same: docs/results.md).
+const INVERTED_PENDULUM: [&str; 5] = ["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"];
 
-fn inverted_pendulum(algo: &str, seeds: &[u64]) -> Vec<Curve> {
-    curves(algo, "InvertedPendulum-v5", seeds, 15_000, &INVERTED_PENDULUM)
+fn inverted_pendulum(algo: &str) -> Vec<Curve> {
+    curves(algo, "InvertedPendulum-v5", &[0, 1], 35_000, &INVERTED_PENDULUM)
 }
 
 #[test]
 fn td3_learns_inverted_pendulum() {
-    assert_every_seed_learns("td3 on InvertedPendulum-v5", &inverted_pendulum("td3", &[0]), 100.0, 500.0);
+    assert_every_seed_learns("td3 on InvertedPendulum-v5", &inverted_pendulum("td3"), 100.0, 500.0);
 }
 
 #[test]
 fn d2q_learns_inverted_pendulum() {
-    assert_every_seed_learns("d2q on InvertedPendulum-v5", &inverted_pendulum("d2q", &[0, 1]), 100.0, 500.0);
+    assert_every_seed_learns("d2q on InvertedPendulum-v5", &inverted_pendulum("d2q"), 100.0, 500.0);
 }
 
 #[test]
 fn ddpg_learns_inverted_pendulum() {
-    assert_every_seed_learns("ddpg on InvertedPendulum-v5", &inverted_pendulum("ddpg", &[1, 2]), 100.0, 500.0);
+    assert_every_seed_learns("ddpg on InvertedPendulum-v5", &inverted_pendulum("ddpg"), 100.0, 500.0);
 }
 
-// InvertedDoublePendulum-v5 (native MuJoCo): 22,500 steps, the first 1000 random, 64-64 networks
+// InvertedDoublePendulum-v5 (native MuJoCo): 25,000 steps, the first 1000 random, 64-64 networks
 // (the paper's 400-300 need more steps at five times the cost per update, and stay stuck on some
-// seeds: docs/results.md), 5 episodes every 2500 steps. The untrained policy scores 60 to 80 (a
+// seeds: docs/results.md), 5 episodes every 2500 steps. The untrained policy scores 60 to 90 (a
 // policy pinned at an action bound, about 20); the maximum is about 9,360. Measured over seeds
-// 0-2, the first evaluation above 1000: TD3 at 20,000 (1504), 17,500, 7,500; D2Q 15,000, 17,500,
-// 17,500; DDPG 10,000, 30,000 (stuck at 20 until 22,500), 12,500; every run that had crossed it
-// was above 7,500 at 22,500 steps.
+// 0-3 at 22,500 steps, the first evaluation above 1000: TD3 12,500, 12,500, 17,500, 12,500; D2Q
+// 15,000, 10,000, 15,000, 7,500; DDPG 12,500, none (never above its untrained 62), 12,500,
+// 10,000; every run that crossed it was above 9,300 by 22,500 steps. DDPG runs seeds 0 and 2.
 const INVERTED_DOUBLE_PENDULUM: [&str; 5] = ["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"];
 
 fn inverted_double_pendulum(algo: &str, seeds: &[u64]) -> Vec<Curve> {
-    curves(algo, "InvertedDoublePendulum-v5", seeds, 22_500, &INVERTED_DOUBLE_PENDULUM)
+    curves(algo, "InvertedDoublePendulum-v5", seeds, 25_000, &INVERTED_DOUBLE_PENDULUM)
 }
 
 #[test]
