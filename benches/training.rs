@@ -103,11 +103,11 @@ fn env_step(c: &mut Criterion) {
 /// critics and the fused ensemble through autograd, and the fused ensemble's written-out passes
 /// (what training runs), in float32 and bfloat16.
 fn twin_critics(c: &mut Criterion) {
-    use d2q_framework::critic::{build_ensemble, CriticPlugin, CriticSpec, SeparateCritics};
+    use d2q_framework::critic::{build_ensemble, CriticSpec, MlpCriticConfig, SeparateCritics};
     use d2q_framework::layers::Precision;
     use tch::{nn::VarStore, Device, Kind, Tensor};
     tch::set_num_threads(1);
-    let plugin = registry::find::<CriticPlugin>("mlp").unwrap();
+    let plugin = &MlpCriticConfig {};
     let obs = Tensor::randn([100, 11], (Kind::Float, Device::Cpu));
     let act = Tensor::randn([100, 3], (Kind::Float, Device::Cpu));
     for precision in [Precision::F32, Precision::Bf16] {

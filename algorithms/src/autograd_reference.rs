@@ -341,14 +341,14 @@ impl Agent for AutogradAgent {
 /// What the references implement of TD3's config: everything but other critics and bf16.
 fn check_td3(config: &Td3Config) -> Result<(), ConfigError> {
     config.validate()?;
-    ensure(config.critic == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
+    ensure(config.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
     ensure(config.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")
 }
 
 /// What the references implement of D2Q's config.
 fn check_d2q(config: &D2qConfig) -> Result<(), ConfigError> {
     config.validate()?;
-    ensure(config.critic == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
+    ensure(config.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
     ensure(config.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")?;
     ensure(config.expectation != Expectation::RunningMean, "expectation", "the autograd reference implements \"target\" and \"batch-mean\" only")?;
     ensure(config.corr_features == CorrFeatures::LastHidden, "corr_features", "the autograd reference implements \"last-hidden\" only")

@@ -34,6 +34,7 @@ use std::path::Path;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::critic::CriticOutput;
+use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
@@ -148,8 +149,9 @@ pub struct D2qConfig {
     /// Hidden widths of the actor and of each critic. Default `[400, 300]`: the paper says it
     /// uses "the same networks as TD3", which are 400-300 (its text also writes [400, 300, 300]).
     pub hidden: Vec<i64>,
-    /// Critic plugin name. Default `"mlp"`.
-    pub critic: String,
+    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
+    /// Default `"mlp"`.
+    pub critic: CriticChoice,
     /// Adam learning rate of actor and critics. Default 1e-3 (paper).
     pub lr: f64,
     /// Transitions per update. Default 100 (paper).
@@ -196,7 +198,7 @@ impl Default for D2qConfig {
     fn default() -> Self {
         Self {
             hidden: vec![400, 300],
-            critic: "mlp".into(),
+            critic: CriticChoice::default(),
             lr: 1e-3,
             batch_size: 100,
             buffer_size: 1_000_000,
@@ -472,7 +474,7 @@ impl D2q {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
         config.validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr, precision: config.precision };
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &*config.critic.0, critics: 2, lr: config.lr, precision: config.precision };
         let (actor, critics) = networks::build(ctx, spec)?;
         Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, running_q2: None, config, actor, critics })
     }

@@ -16,6 +16,7 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{parse_table, to_table};
+use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
@@ -32,8 +33,9 @@ use crate::networks::{self, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SE
 pub struct DdpgConfig {
     /// Hidden widths of the actor and of the critic. Default `[400, 300]` (TD3 paper's DDPG).
     pub hidden: Vec<i64>,
-    /// Critic plugin name. Default `"mlp"`.
-    pub critic: String,
+    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
+    /// Default `"mlp"`.
+    pub critic: CriticChoice,
     /// Adam learning rate of actor and critic. Default 1e-3 (paper).
     pub lr: f64,
     /// Transitions per update. Default 100 (paper).
@@ -59,7 +61,7 @@ impl Default for DdpgConfig {
     fn default() -> Self {
         Self {
             hidden: vec![400, 300],
-            critic: "mlp".into(),
+            critic: CriticChoice::default(),
             lr: 1e-3,
             batch_size: 100,
             buffer_size: 1_000_000,
@@ -108,7 +110,7 @@ impl Ddpg {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: DdpgConfig) -> Result<Self, ConfigError> {
         config.shared().validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 1, lr: config.lr, precision: config.precision };
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &*config.critic.0, critics: 1, lr: config.lr, precision: config.precision };
         let (actor, critics) = networks::build(ctx, spec)?;
         Ok(Self { rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), config, actor, critics })
     }

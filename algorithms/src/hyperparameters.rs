@@ -2,7 +2,7 @@
 //! Stable-Baselines3 every algorithm uses the same names).
 
 use d2q_framework::config::ensure;
-use d2q_framework::critic::CriticPlugin;
+use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::registry;
 use d2q_framework::replay_buffer::ReplayBufferPlugin;
@@ -13,8 +13,8 @@ use d2q_framework::{ConfigError, ReplaySettings};
 pub struct Shared<'a> {
     /// Hidden widths of actor and critics.
     pub hidden: &'a [i64],
-    /// Critic plugin name.
-    pub critic: &'a str,
+    /// Critic plugin and its options.
+    pub critic: &'a CriticChoice,
     /// Adam learning rate.
     pub lr: f64,
     /// Transitions per update.
@@ -34,7 +34,8 @@ pub struct Shared<'a> {
 }
 
 impl Shared<'_> {
-    /// Checks ranges and plugin names; error paths are the key names (`tau`, `critic`, ...).
+    /// Checks ranges and plugin names (the critic's options were checked as they were parsed);
+    /// error paths are the key names (`tau`, `replay_buffer`, ...).
     pub fn validate(&self) -> Result<(), ConfigError> {
         ensure(!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), "hidden", "must be a non-empty list of positive widths, like [400, 300]")?;
         ensure(self.lr > 0.0 && self.lr.is_finite(), "lr", format!("must be a positive number, got {}", self.lr))?;
@@ -43,7 +44,6 @@ impl Shared<'_> {
         ensure((0.0..1.0).contains(&self.gamma), "gamma", format!("must be in [0, 1), got {}", self.gamma))?;
         ensure(self.tau > 0.0 && self.tau <= 1.0, "tau", format!("must be in (0, 1], got {}", self.tau))?;
         non_negative("exploration_noise", self.exploration_noise)?;
-        registry::find::<CriticPlugin>(self.critic).map_err(|e| ConfigError::new("critic", e.to_string()))?;
         registry::find::<ReplayBufferPlugin>(self.replay_buffer).map_err(|e| ConfigError::new("replay_buffer", e.to_string()))?;
         Ok(())
     }

@@ -11,10 +11,9 @@ use d2q_framework::checkpoint::State;
 use std::ops::Range;
 
 use d2q_framework::backprop::Tape;
-use d2q_framework::critic::{build_ensemble, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, ExplicitCritic};
+use d2q_framework::critic::{build_ensemble, CriticConfig, CriticEnsemble, CriticOutput, CriticSpec, ExplicitCritic};
 use d2q_framework::layers::Precision;
 use d2q_framework::optimizer::Adam;
-use d2q_framework::registry;
 use d2q_framework::target_network::{hard_update, soft_update};
 use d2q_framework::{ActMode, AgentContext, ConfigError, Metrics};
 use rand_distr::{Distribution, StandardNormal};
@@ -60,8 +59,8 @@ pub struct CriticNetworks {
 pub struct NetworkSpec<'a> {
     /// Hidden widths of the actor and of each critic.
     pub hidden: &'a [i64],
-    /// Critic plugin name.
-    pub critic: &'a str,
+    /// Critic plugin and its options.
+    pub critic: &'a dyn CriticConfig,
     /// Number of critics (1 for DDPG, 2 for TD3 and D2Q).
     pub critics: usize,
     /// Adam learning rate of both optimizers.
@@ -73,10 +72,9 @@ pub struct NetworkSpec<'a> {
 /// Builds actor and critics from torch's global generator (seed it first with
 /// `tch::manual_seed`) and copies them into their targets.
 pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks, CriticNetworks), ConfigError> {
-    let plugin = registry::find::<CriticPlugin>(spec.critic).map_err(|e| ConfigError::new("critic", e.to_string()))?;
     let (obs_dim, act_dim) = (ctx.obs_dim as i64, ctx.act_dim as i64);
     let critic_spec = CriticSpec { obs_dim, act_dim, hidden: spec.hidden.to_vec(), precision: spec.precision };
-    let critics = |vs: &VarStore| build_ensemble(plugin, &vs.root(), &critic_spec, spec.critics);
+    let critics = |vs: &VarStore| build_ensemble(spec.critic, &vs.root(), &critic_spec, spec.critics);
     let adam = |vs: &VarStore| Adam::new(vs, spec.lr);
 
     // Online networks first, actor then critics as in the reference, so the initial weights
@@ -413,7 +411,7 @@ pub fn restore(state: &State, actor: &mut ActorNetworks, critics: &mut CriticNet
 #[cfg(test)]
 mod tests {
     use super::*;
-    use d2q_framework::critic::SeparateCritics;
+    use d2q_framework::critic::{MlpCriticConfig, SeparateCritics};
     use tch::Kind;
 
     /// Actor and twin critics; the critics fused (written-out backward pass) or built
@@ -421,13 +419,13 @@ mod tests {
     /// draw from torch's global generator meanwhile, so seeding alone does not make them equal).
     fn networks(like: Option<&(ActorNetworks, CriticNetworks)>) -> (ActorNetworks, CriticNetworks) {
         let ctx = AgentContext { obs_dim: 5, act_dim: 2, seed: 0, device: Device::Cpu };
-        let (mut actor, fused) = build(&ctx, NetworkSpec { hidden: &[16, 12], critic: "mlp", critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
+        let (mut actor, fused) = build(&ctx, NetworkSpec { hidden: &[16, 12], critic: &MlpCriticConfig {}, critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
         let Some((like_actor, like_critics)) = like else {
             return (actor, fused);
         };
         actor.vs.copy(&like_actor.vs).unwrap();
         let spec = CriticSpec { obs_dim: 5, act_dim: 2, hidden: vec![16, 12], precision: Precision::F32 };
-        let plugin = registry::find::<CriticPlugin>("mlp").unwrap();
+        let plugin = &MlpCriticConfig {};
         let (vs, target_vs) = (VarStore::new(Device::Cpu), VarStore::new(Device::Cpu));
         let online: Box<dyn CriticEnsemble> = Box::new(SeparateCritics::new(plugin, &vs.root(), &spec, 2));
         let target: Box<dyn CriticEnsemble> = Box::new(SeparateCritics::new(plugin, &target_vs.root(), &spec, 2));

@@ -24,6 +24,7 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
+use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
@@ -40,8 +41,9 @@ use crate::networks::{self, gaussian_tensor, ActorNetworks, CriticNetworks, Netw
 pub struct Td3Config {
     /// Hidden layer widths of the actor and of each critic. Default `[400, 300]` (TD3 paper).
     pub hidden: Vec<i64>,
-    /// Critic plugin name. Default `"mlp"`.
-    pub critic: String,
+    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
+    /// Default `"mlp"`.
+    pub critic: CriticChoice,
     /// Adam learning rate of actor and critics. Default 1e-3 (paper).
     pub lr: f64,
     /// Transitions per update. Default 100 (paper).
@@ -73,7 +75,7 @@ impl Default for Td3Config {
     fn default() -> Self {
         Self {
             hidden: vec![400, 300],
-            critic: "mlp".into(),
+            critic: CriticChoice::default(),
             lr: 1e-3,
             batch_size: 100,
             buffer_size: 1_000_000,
@@ -141,7 +143,7 @@ impl Td3 {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
         config.validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &config.critic, critics: 2, lr: config.lr, precision: config.precision };
+        let spec = NetworkSpec { hidden: &config.hidden, critic: &*config.critic.0, critics: 2, lr: config.lr, precision: config.precision };
         let (actor, critics) = networks::build(ctx, spec)?;
         Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, config, actor, critics })
     }
@@ -366,7 +368,8 @@ mod tests {
         assert_eq!(bad(Td3Config { batch_size: 0, ..Td3Config::default() }), "batch_size");
         assert_eq!(bad(Td3Config { buffer_size: 10, batch_size: 100, ..Td3Config::default() }), "buffer_size");
         assert_eq!(bad(Td3Config { hidden: vec![], ..Td3Config::default() }), "hidden");
-        assert_eq!(bad(Td3Config { critic: "nope".into(), ..Td3Config::default() }), "critic");
+        let unknown_critic = parse_table::<Td3Config>(&toml::from_str("critic = \"nope\"").unwrap()).unwrap_err();
+        assert_eq!((unknown_critic.path.as_str(), unknown_critic.message.as_str()), ("critic", "unknown critic `nope`; known: mlp"));
         assert_eq!(bad(Td3Config { policy_delay: 0, ..Td3Config::default() }), "policy_delay");
     }
 }

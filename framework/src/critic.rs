@@ -1,11 +1,23 @@
-//! Critics: Q-networks over (observation, action) that also expose their last hidden layer.
+//! Critics: Q-networks over (observation, action) that also expose their last hidden layer,
+//! and the critic plugins that build them from `agent.critic`.
+//!
+//! A critic plugin is one options struct that implements [`CriticConfig`] under
+//! `#[typetag::serde(name = "...")]`, so that serde finds it by the `type` of `agent.critic`
+//! (`critic = { type = "layernorm-mlp", eps = 1e-5 }`; a plain `critic = "mlp"` takes every
+//! option's default), plus a [`CriticPlugin`] registration for `d2q list` and for messages that
+//! name the wrong option.
 
+use std::fmt;
 use std::ops::Range;
 
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{nn, Tensor};
 
 use crate::backprop::{Gradients, Mlp, OutputActivation, Tape};
+use crate::config::{parse_table, ConfigError};
 use crate::layers::{linear, linear_stack, pytorch_init, Dense, EnsembleDense, Precision};
+use crate::registry::{self, Plugin};
 
 /// What a critic computes for a batch of (observation, action) pairs.
 pub struct CriticOutput {
@@ -69,9 +81,9 @@ pub struct SeparateCritics {
 }
 
 impl SeparateCritics {
-    /// `members` critics of `plugin` under `path / "q1"`, `path / "q2"`, ...
-    pub fn new(plugin: &CriticPlugin, path: &nn::Path, spec: &CriticSpec, members: usize) -> Self {
-        Self { members: (1..=members).map(|i| (plugin.build)(&(path / format!("q{i}")), spec)).collect() }
+    /// `members` critics of `config` under `path / "q1"`, `path / "q2"`, ...
+    pub fn new(config: &dyn CriticConfig, path: &nn::Path, spec: &CriticSpec, members: usize) -> Self {
+        Self { members: (1..=members).map(|i| config.build(&(path / format!("q{i}")), spec)).collect() }
     }
 }
 
@@ -92,13 +104,10 @@ impl CriticEnsemble for SeparateCritics {
     }
 }
 
-/// Builds `members` critics of `plugin`: its fused ensemble when it has one, else
+/// Builds `members` critics of `config`: its fused ensemble when it has one, else
 /// [`SeparateCritics`].
-pub fn build_ensemble(plugin: &CriticPlugin, path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble> {
-    match plugin.build_ensemble {
-        Some(build) => build(path, spec, members),
-        None => Box::new(SeparateCritics::new(plugin, path, spec, members)),
-    }
+pub fn build_ensemble(config: &dyn CriticConfig, path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble> {
+    config.build_ensemble(path, spec, members).unwrap_or_else(|| Box::new(SeparateCritics::new(config, path, spec, members)))
 }
 
 /// The shape of the critic an algorithm asks for.
@@ -114,25 +123,137 @@ pub struct CriticSpec {
     pub precision: Precision,
 }
 
-/// Registration of a critic architecture under a name; submit one with `inventory::submit!`.
-#[derive(Debug)]
-pub struct CriticPlugin {
-    /// The name a config uses (`agent.critic = "mlp"`).
-    pub name: &'static str,
+/// A critic plugin: its options, and how it builds critics. What `agent.critic` holds.
+///
+/// Implement it for a struct of the plugin's options (`#[derive(Clone, Debug, Default,
+/// Serialize, Deserialize)]`, `#[serde(deny_unknown_fields, default)]`, a doc comment with the
+/// default on every field) under `#[typetag::serde(name = "your-name")]`, and submit
+/// `CriticPlugin::of::<YourOptions>()` with `inventory::submit!`.
+#[typetag::serde(tag = "type")]
+pub trait CriticConfig: dyn_clone::DynClone + fmt::Debug + Send + Sync {
     /// One line shown by `d2q list`.
-    pub description: &'static str,
-    /// Builds the critic's layers under `path`.
-    pub build: fn(path: &nn::Path, spec: &CriticSpec) -> Box<dyn Critic>,
-    /// Builds `members` critics as one fused network under `path`, or `None` to evaluate
+    fn description(&self) -> &'static str;
+    /// Checks what serde cannot (ranges, relations); error paths are option names (`eps`).
+    fn validate(&self) -> Result<(), ConfigError> {
+        Ok(())
+    }
+    /// One critic, its layers under `path`.
+    fn build(&self, path: &nn::Path, spec: &CriticSpec) -> Box<dyn Critic>;
+    /// `members` critics as one fused network under `path`, or `None` (the default) to evaluate
     /// separately built critics one after the other ([`SeparateCritics`]). A fused ensemble
     /// must compute what the separate critics compute, from the same initial weights.
-    pub build_ensemble: Option<BuildEnsemble>,
+    fn build_ensemble(&self, _path: &nn::Path, _spec: &CriticSpec, _members: usize) -> Option<Box<dyn CriticEnsemble>> {
+        None
+    }
 }
 
-/// Builds `members` critics as one network under a path (see [`CriticPlugin::build_ensemble`]).
-pub type BuildEnsemble = fn(path: &nn::Path, spec: &CriticSpec, members: usize) -> Box<dyn CriticEnsemble>;
+dyn_clone::clone_trait_object!(CriticConfig);
+
+/// Registration of a critic plugin, for `d2q list` and for errors that name the wrong option;
+/// submit `CriticPlugin::of::<YourOptions>()` with `inventory::submit!`.
+#[derive(Debug)]
+pub struct CriticPlugin {
+    /// The plugin's options, every one at its default.
+    pub defaults: fn() -> Box<dyn CriticConfig>,
+    /// Parses the plugin's options (a table without `type`); error paths are option names.
+    pub parse: registry::ParseOptions<dyn CriticConfig>,
+}
+
+impl CriticPlugin {
+    /// The registration of the plugin whose options are `T`.
+    pub const fn of<T: CriticConfig + Default + DeserializeOwned + 'static>() -> Self {
+        Self { defaults: defaults_of::<T>, parse: parse_options::<T> }
+    }
+
+    /// The options with their defaults, as `d2q list` shows them (`eps = 1e-5`); empty for a
+    /// plugin without options.
+    pub fn default_options(&self) -> toml::Table {
+        let mut table = options_table(&*(self.defaults)());
+        table.remove("type");
+        table
+    }
+}
+
+fn defaults_of<T: CriticConfig + Default + 'static>() -> Box<dyn CriticConfig> {
+    Box::new(T::default())
+}
+
+fn parse_options<T: CriticConfig + DeserializeOwned + 'static>(options: &toml::Table) -> Result<Box<dyn CriticConfig>, ConfigError> {
+    Ok(Box::new(parse_table::<T>(options)?))
+}
 
 inventory::collect!(CriticPlugin);
+
+impl Plugin for CriticPlugin {
+    const KIND: &'static str = "critic";
+    fn name(&self) -> &'static str {
+        (self.defaults)().typetag_name()
+    }
+    fn description(&self) -> &'static str {
+        (self.defaults)().description()
+    }
+    fn all() -> Vec<&'static Self> {
+        let mut all: Vec<&'static Self> = inventory::iter::<CriticPlugin>.into_iter().collect();
+        all.sort_by_key(|p| p.name());
+        all
+    }
+    fn options(&self) -> Option<toml::Table> {
+        Some(self.default_options())
+    }
+}
+
+/// A critic's options as a table, `type` included.
+fn options_table(config: &dyn CriticConfig) -> toml::Table {
+    toml::Table::try_from(config).expect("critic options serialise to a TOML table")
+}
+
+/// The value of `agent.critic`: a critic plugin with its options.
+///
+/// In a config, a string names a plugin with every option at its default (`critic = "mlp"`);
+/// a table gives its `type` and any options (`critic = { type = "layernorm-mlp", eps = 1e-5 }`).
+/// It is written back the same way: a plugin without options as its name.
+#[derive(Clone, Debug)]
+pub struct CriticChoice(pub Box<dyn CriticConfig>);
+
+impl CriticChoice {
+    /// The plugin's registered name (`"mlp"`).
+    pub fn name(&self) -> &'static str {
+        self.0.typetag_name()
+    }
+}
+
+impl Default for CriticChoice {
+    /// The TD3 paper's critic, `"mlp"`.
+    fn default() -> Self {
+        Self(Box::new(MlpCriticConfig {}))
+    }
+}
+
+impl PartialEq for CriticChoice {
+    fn eq(&self, other: &Self) -> bool {
+        options_table(&*self.0) == options_table(&*other.0)
+    }
+}
+
+impl Serialize for CriticChoice {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        let table = options_table(&*self.0);
+        if table.len() == 1 {
+            serializer.serialize_str(self.name())
+        } else {
+            table.serialize(serializer)
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for CriticChoice {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        let value = toml::Value::deserialize(deserializer)?;
+        let config = registry::parse_plugin::<CriticPlugin, dyn CriticConfig>(value, |p| p.parse).map_err(serde::de::Error::custom)?;
+        config.validate().map_err(|e| serde::de::Error::custom(registry::option_error(&e)))?;
+        Ok(Self(config))
+    }
+}
 
 /// The TD3 paper's critic: `concat(s, a)` through ReLU hidden layers to one linear output.
 #[derive(Debug)]
@@ -249,19 +370,118 @@ impl ExplicitCritic for MlpEnsemble {
     }
 }
 
-inventory::submit! {
-    CriticPlugin {
-        name: "mlp",
-        description: "MLP over concat(obs, action) with ReLU hidden layers (the TD3 paper's critic); twin critics fused",
-        build: |path, spec| Box::new(MlpCritic::new(path, spec)),
-        build_ensemble: Some(|path, spec, members| Box::new(MlpEnsemble::new(path, spec, members))),
+/// The `mlp` critic plugin: [`MlpCritic`], twin critics fused as [`MlpEnsemble`]. It has no
+/// options of its own: its widths and precision are the agent's (`agent.hidden`,
+/// `agent.precision`), shared with the actor.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MlpCriticConfig {}
+
+#[typetag::serde(name = "mlp")]
+impl CriticConfig for MlpCriticConfig {
+    fn description(&self) -> &'static str {
+        "MLP over concat(obs, action) with ReLU hidden layers (the TD3 paper's critic); twin critics fused"
+    }
+
+    fn build(&self, path: &nn::Path, spec: &CriticSpec) -> Box<dyn Critic> {
+        Box::new(MlpCritic::new(path, spec))
+    }
+
+    fn build_ensemble(&self, path: &nn::Path, spec: &CriticSpec, members: usize) -> Option<Box<dyn CriticEnsemble>> {
+        Some(Box::new(MlpEnsemble::new(path, spec, members)))
     }
 }
+
+inventory::submit! { CriticPlugin::of::<MlpCriticConfig>() }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use tch::{nn::VarStore, Device, Kind};
+
+    /// A critic with an option, registered as a user's plugin is.
+    #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+    #[serde(deny_unknown_fields, default)]
+    struct WideCritic {
+        widen: i64,
+    }
+
+    impl Default for WideCritic {
+        fn default() -> Self {
+            Self { widen: 2 }
+        }
+    }
+
+    #[typetag::serde(name = "test-wide")]
+    impl CriticConfig for WideCritic {
+        fn description(&self) -> &'static str {
+            "test critic"
+        }
+        fn validate(&self) -> Result<(), ConfigError> {
+            crate::config::ensure(self.widen >= 1, "widen", "must be at least 1")
+        }
+        fn build(&self, path: &nn::Path, spec: &CriticSpec) -> Box<dyn Critic> {
+            Box::new(MlpCritic::new(path, &CriticSpec { hidden: spec.hidden.iter().map(|h| h * self.widen).collect(), ..spec.clone() }))
+        }
+    }
+
+    inventory::submit! { CriticPlugin::of::<WideCritic>() }
+
+    #[derive(Debug, Deserialize, Serialize)]
+    struct Agent {
+        critic: CriticChoice,
+    }
+
+    fn parse(text: &str) -> Result<CriticChoice, ConfigError> {
+        parse_table::<Agent>(&toml::from_str(text).unwrap()).map(|a| a.critic)
+    }
+
+    #[test]
+    fn a_critic_is_a_name_or_a_table_of_its_type_and_options_and_is_written_back_the_same_way() {
+        let mlp = parse("critic = \"mlp\"").unwrap();
+        assert_eq!((mlp.name(), &mlp), ("mlp", &CriticChoice::default()));
+        assert_eq!(parse("critic = { type = \"mlp\" }").unwrap(), mlp, "the table form of a plugin without options");
+        assert_eq!(toml::to_string(&Agent { critic: mlp }).unwrap().trim(), "critic = \"mlp\"", "written back as its name");
+
+        let defaults = parse("critic = \"test-wide\"").unwrap();
+        let options = parse("[critic]\nwiden = 3\ntype = \"test-wide\"").unwrap();
+        assert_eq!(options.name(), "test-wide");
+        assert_ne!(options, defaults);
+        let written = toml::to_string(&Agent { critic: options.clone() }).unwrap();
+        assert_eq!(written, "[critic]\ntype = \"test-wide\"\nwiden = 3\n", "written with its options");
+        assert_eq!(parse(&written).unwrap(), options, "and read back");
+        let spec = CriticSpec { obs_dim: 2, act_dim: 1, hidden: vec![4], precision: Precision::F32 };
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let _turn = crate::torch_generator_turn();
+        let out = options.0.build(&vs.root(), &spec).forward(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)), &Tensor::zeros([1, 1], (Kind::Float, Device::Cpu)));
+        assert_eq!(out.features.size(), vec![1, 12], "the option reached the critic");
+    }
+
+    #[test]
+    fn a_bad_critic_is_one_line_that_says_what_is_wrong() {
+        let message = |text: &str| {
+            let err = parse(text).unwrap_err();
+            assert_eq!(err.path, "critic", "{text}");
+            err.message
+        };
+        let known = crate::registry::names::<CriticPlugin>().join(", ");
+        assert!(known.contains("mlp") && known.contains("test-wide"), "{known}");
+        assert_eq!(message("critic = \"transformer\""), format!("unknown critic `transformer`; known: {known}"));
+        assert_eq!(message("critic = { widen = 3 }"), format!("a critic table needs a `type`, one of: {known}"));
+        assert_eq!(message("critic = 3"), "expected a critic name or a table of its `type` and options, got integer");
+        assert_eq!(message("critic = { type = \"test-wide\", wide = 3 }"), "unknown option `wide`, expected `widen`");
+        assert_eq!(message("critic = { type = \"test-wide\", widen = \"x\" }"), "option `widen`: invalid type: string \"x\", expected an integer");
+        assert_eq!(message("critic = { type = \"test-wide\", widen = 0 }"), "option `widen` must be at least 1");
+        assert_eq!(message("critic = { type = \"mlp\", widen = 3 }"), "unknown option `widen`, this plugin has no options");
+    }
+
+    #[test]
+    fn the_listing_shows_each_critics_options_with_their_defaults() {
+        let listing = crate::registry::listing();
+        let at = listing.find("  test-wide").expect("listed");
+        let next: Vec<&str> = listing[at..].lines().take(2).collect();
+        assert!(next[0].ends_with("test critic") && next[1].trim() == "options: widen = 2", "{next:?}");
+    }
 
     #[test]
     fn mlp_critic_shapes_and_features_are_the_last_relu_layer() {
@@ -283,10 +503,9 @@ mod tests {
     /// Two separate MLP critics and the fused ensemble, built from the same seed, on one batch.
     fn separate_and_fused(precision: Precision) -> (VarStore, SeparateCritics, VarStore, MlpEnsemble, Tensor, Tensor) {
         let spec = CriticSpec { obs_dim: 11, act_dim: 3, hidden: vec![40, 30], precision };
-        let plugin = crate::registry::find::<CriticPlugin>("mlp").unwrap();
         tch::manual_seed(7);
         let separate_vs = VarStore::new(Device::Cpu);
-        let separate = SeparateCritics::new(plugin, &separate_vs.root(), &spec, 2);
+        let separate = SeparateCritics::new(&MlpCriticConfig {}, &separate_vs.root(), &spec, 2);
         tch::manual_seed(7);
         let fused_vs = VarStore::new(Device::Cpu);
         let fused = MlpEnsemble::new(&fused_vs.root(), &spec, 2);

@@ -24,7 +24,7 @@ pub mod trainer;
 
 pub use agent::{ActMode, Agent, AgentContext, AlgorithmPlugin, Metrics, ReplaySettings};
 pub use config::{ConfigError, Override, RunConfig};
-pub use critic::{Critic, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, MlpCritic};
+pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, MlpCritic, MlpCriticConfig};
 pub use env::{Env, EnvError, EnvPlugin, Step};
 pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferPlugin, Transition, UniformReplayBuffer};
 pub use space::BoxSpace;

@@ -3,7 +3,11 @@
 //! A crate's registrations only reach a binary if the binary links that crate: the linker drops
 //! crates nothing references. Binaries therefore call each plugin crate's `link()` function.
 
+use serde::de::DeserializeOwned;
+use serde::Deserialize;
+
 use crate::agent::AlgorithmPlugin;
+use crate::config::ConfigError;
 use crate::critic::CriticPlugin;
 use crate::env::EnvPlugin;
 use crate::replay_buffer::ReplayBufferPlugin;
@@ -18,10 +22,14 @@ pub trait Plugin: 'static + Sized {
     fn description(&self) -> &'static str;
     /// Every registration of this kind, sorted by name.
     fn all() -> Vec<&'static Self>;
+    /// The plugin's options with their defaults, for `d2q list`; `None` when it has none.
+    fn options(&self) -> Option<toml::Table> {
+        None
+    }
 }
 
 macro_rules! plugin_kind {
-    ($ty:ty, $kind:literal) => {
+    ($ty:ty, $kind:literal $(, $options:expr)?) => {
         impl Plugin for $ty {
             const KIND: &'static str = $kind;
             fn name(&self) -> &'static str {
@@ -35,12 +43,15 @@ macro_rules! plugin_kind {
                 all.sort_by_key(|p| p.name);
                 all
             }
+            $(fn options(&self) -> Option<toml::Table> {
+                $options(self)
+            })?
         }
     };
 }
 
-plugin_kind!(AlgorithmPlugin, "algorithm");
-plugin_kind!(CriticPlugin, "critic");
+// An algorithm's options are its `[agent]` table resolved from nothing: every default.
+plugin_kind!(AlgorithmPlugin, "algorithm", |p: &AlgorithmPlugin| (p.resolve)(&toml::Table::new()).ok());
 plugin_kind!(ReplayBufferPlugin, "replay buffer");
 plugin_kind!(EnvPlugin, "env");
 
@@ -87,12 +98,79 @@ fn family_hint(prefix: &'static str) -> &'static str {
     }
 }
 
+/// A plugin's parse of its options (a table without `type`) into its config trait object `T`;
+/// error paths are option names.
+pub type ParseOptions<T> = fn(&toml::Table) -> Result<Box<T>, ConfigError>;
+
+/// Parses the config value of a plugin with options (`agent.critic`): a string names the
+/// plugin with its defaults (`"mlp"`), a table gives its `type` and options. typetag
+/// deserialises it by `type` into `Box<T>`; when that fails, the plugin's own parse of its
+/// options (`options_parser`) says which option is wrong, as typetag's message does not.
+///
+/// # Errors
+/// A one-line message: a value of the wrong kind, a table without `type`, an unknown type (with
+/// the registered ones), or a bad option (with its name).
+pub fn parse_plugin<P: Plugin, T: ?Sized>(value: toml::Value, options_parser: fn(&P) -> ParseOptions<T>) -> Result<Box<T>, String>
+where
+    Box<T>: DeserializeOwned,
+{
+    let table = match value {
+        toml::Value::String(name) => toml::Table::from_iter([("type".to_owned(), toml::Value::String(name))]),
+        toml::Value::Table(table) => table,
+        other => return Err(format!("expected a {} name or a table of its `type` and options, got {}", P::KIND, other.type_str())),
+    };
+    let Some(name) = table.get("type").and_then(toml::Value::as_str) else {
+        return Err(format!("a {} table needs a `type`, one of: {}", P::KIND, names::<P>().join(", ")));
+    };
+    let plugin = find::<P>(name).map_err(|e| e.to_string())?;
+    <Box<T>>::deserialize(toml::Value::Table(table.clone())).map_err(|typetag_error| {
+        let mut options = table;
+        options.remove("type");
+        match options_parser(plugin)(&options) {
+            Err(error) => option_error(&error),
+            Ok(_) => typetag_error.to_string(),
+        }
+    })
+}
+
+/// An error about a plugin's option, for a message placed at the plugin's key: "option `eps`
+/// must be positive".
+pub fn option_error(error: &ConfigError) -> String {
+    if error.message.starts_with("unknown field") {
+        return error.message.replacen("unknown field", "unknown option", 1).replace("there are no fields", "this plugin has no options");
+    }
+    match error.path.as_str() {
+        "" => error.message.clone(),
+        path if error.message.starts_with("must") => format!("option `{path}` {}", error.message),
+        path => format!("option `{path}`: {}", error.message),
+    }
+}
+
 /// Names of every registration of a kind, sorted.
 pub fn names<P: Plugin>() -> Vec<&'static str> {
     P::all().iter().map(|p| p.name()).collect()
 }
 
-/// The text `d2q list` prints: every plugin of every kind with its description.
+/// `options: a = 1, b = 2, ...` in lines of at most 100 characters, each indented by `indent`
+/// spaces, broken between options.
+fn options_lines(options: &toml::Table, indent: usize) -> String {
+    let (mut out, mut line) = (String::new(), String::from("options:"));
+    let count = options.len();
+    for (i, (key, value)) in options.iter().enumerate() {
+        let item = format!("{key} = {value}{}", if i + 1 < count { "," } else { "" });
+        if indent + line.len() + 1 + item.len() > 100 {
+            out.push_str(&format!("{:indent$}{line}\n", ""));
+            line = String::from("        ");
+        } else {
+            line.push(' ');
+        }
+        line.push_str(&item);
+    }
+    out.push_str(&format!("{:indent$}{line}\n", ""));
+    out
+}
+
+/// The text `d2q list` prints: every plugin of every kind with its description and options.
 pub fn listing() -> String {
     fn section<P: Plugin>(out: &mut String, title: &str) {
         out.push_str(title);
@@ -101,6 +179,9 @@ pub fn listing() -> String {
         let width = all.iter().map(|p| p.name().len()).max().unwrap_or(0);
         for p in all {
             out.push_str(&format!("  {:width$}  {}\n", p.name(), p.description()));
+            if let Some(options) = p.options().filter(|o| !o.is_empty()) {
+                out.push_str(&options_lines(&options, width + 4));
+            }
         }
     }
     let mut out = String::new();

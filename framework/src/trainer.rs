@@ -300,7 +300,12 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
 fn read_checkpoint(checkpoints: &Checkpoints, run: &RunConfig, run_dir: &Path) -> anyhow::Result<(State, Progress)> {
     let (_, path, state) = checkpoints.latest_good().with_context(|| format!("--resume {}", run_dir.display()))?;
     let saved = std::str::from_utf8(state.get(CONFIG_SECTION)?).ok().and_then(|text| toml::from_str::<RunConfig>(text).ok());
-    let saved = saved.with_context(|| format!("checkpoint {} holds no readable config", path.display()))?;
+    let mut saved = saved.with_context(|| format!("checkpoint {} holds no readable config", path.display()))?;
+    // Compare like with like: the saved `[agent]` as today's plugin resolves it (a critic an
+    // older d2q wrote as a name, `"layernorm-mlp"`, is the table of its defaults now).
+    if let Ok(resolved) = registry::find::<crate::AlgorithmPlugin>(&saved.algo).map_err(|_| ()).and_then(|p| (p.resolve)(&saved.agent).map_err(|_| ())) {
+        saved.agent = resolved;
+    }
     run.check_resumable_from(&saved).map_err(|e| anyhow::anyhow!("--resume {}: {e}", run_dir.display()))?;
     let progress: Progress = state.json(PROGRESS_SECTION)?;
     let step = progress.step;
