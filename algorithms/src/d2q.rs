@@ -513,7 +513,7 @@ impl Agent for D2q {
     fn update(&mut self, batch: &Batch) -> Metrics {
         let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
-        let c = self.config.clone();
+        let c = &self.config;
         let critics_target = &self.critics.target;
 
         // Current estimates, their correlation and beta (Section 3.2). One pass of the fused
