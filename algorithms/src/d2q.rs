@@ -35,6 +35,7 @@ use d2q_framework::checkpoint::State;
 use d2q_framework::config::{ensure, parse_table, to_table};
 use d2q_framework::critic::CriticOutput;
 use d2q_framework::critic::CriticChoice;
+use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
@@ -158,8 +159,8 @@ pub struct D2qConfig {
     pub batch_size: usize,
     /// Replay capacity. Default 1,000,000 (paper).
     pub buffer_size: usize,
-    /// Replay buffer plugin name. Default `"uniform"`.
-    pub replay_buffer: String,
+    /// Replay buffer plugin: a name or a table of its `type` and options. Default `"uniform"`.
+    pub replay_buffer: ReplayBufferChoice,
     /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
     /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
     /// AMX, see the README).
@@ -202,7 +203,7 @@ impl Default for D2qConfig {
             lr: 1e-3,
             batch_size: 100,
             buffer_size: 1_000_000,
-            replay_buffer: "uniform".into(),
+            replay_buffer: ReplayBufferChoice::default(),
             precision: Precision::F32,
             gamma: 0.99,
             tau: 0.005,

@@ -4,8 +4,7 @@
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
-use d2q_framework::registry;
-use d2q_framework::replay_buffer::ReplayBufferPlugin;
+use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ConfigError, ReplaySettings};
 
 /// A view of the shared hyperparameters of an algorithm's config.
@@ -21,8 +20,8 @@ pub struct Shared<'a> {
     pub batch_size: usize,
     /// Replay capacity.
     pub buffer_size: usize,
-    /// Replay buffer plugin name.
-    pub replay_buffer: &'a str,
+    /// Replay buffer plugin and its options.
+    pub replay_buffer: &'a ReplayBufferChoice,
     /// Discount.
     pub gamma: f64,
     /// Target averaging rate.
@@ -34,8 +33,8 @@ pub struct Shared<'a> {
 }
 
 impl Shared<'_> {
-    /// Checks ranges and plugin names (the critic's options were checked as they were parsed);
-    /// error paths are the key names (`tau`, `replay_buffer`, ...).
+    /// Checks ranges (the plugins' names and options were checked as they were parsed); error
+    /// paths are the key names (`tau`, `gamma`, ...).
     pub fn validate(&self) -> Result<(), ConfigError> {
         ensure(!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), "hidden", "must be a non-empty list of positive widths, like [400, 300]")?;
         ensure(self.lr > 0.0 && self.lr.is_finite(), "lr", format!("must be a positive number, got {}", self.lr))?;
@@ -44,13 +43,12 @@ impl Shared<'_> {
         ensure((0.0..1.0).contains(&self.gamma), "gamma", format!("must be in [0, 1), got {}", self.gamma))?;
         ensure(self.tau > 0.0 && self.tau <= 1.0, "tau", format!("must be in (0, 1], got {}", self.tau))?;
         non_negative("exploration_noise", self.exploration_noise)?;
-        registry::find::<ReplayBufferPlugin>(self.replay_buffer).map_err(|e| ConfigError::new("replay_buffer", e.to_string()))?;
         Ok(())
     }
 
     /// The replay buffer these settings ask for.
     pub fn replay_settings(&self) -> ReplaySettings {
-        ReplaySettings { buffer: self.replay_buffer.to_owned(), capacity: self.buffer_size, batch_size: self.batch_size }
+        ReplaySettings { buffer: self.replay_buffer.clone(), capacity: self.buffer_size, batch_size: self.batch_size }
     }
 }
 

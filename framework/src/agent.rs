@@ -4,7 +4,7 @@ use std::path::Path;
 
 use crate::checkpoint::State;
 use crate::config::ConfigError;
-use crate::replay_buffer::Batch;
+use crate::replay_buffer::{Batch, ReplayBufferChoice};
 
 /// Named scalar diagnostics of one update (`critic_loss`, `q1_mean`, ...), in a stable order.
 pub type Metrics = Vec<(&'static str, f64)>;
@@ -19,10 +19,10 @@ pub enum ActMode {
 }
 
 /// What the trainer needs to know to feed an agent: the buffer it wants and the batch size.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct ReplaySettings {
-    /// Name of a registered replay buffer plugin.
-    pub buffer: String,
+    /// The replay buffer plugin, with its options.
+    pub buffer: ReplayBufferChoice,
     /// Capacity of the buffer in transitions.
     pub capacity: usize,
     /// Transitions per update.

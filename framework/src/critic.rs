@@ -5,19 +5,19 @@
 //! `#[typetag::serde(name = "...")]`, so that serde finds it by the `type` of `agent.critic`
 //! (`critic = { type = "layernorm-mlp", eps = 1e-5 }`; a plain `critic = "mlp"` takes every
 //! option's default), plus a [`CriticPlugin`] registration for `d2q list` and for messages that
-//! name the wrong option.
+//! name the wrong option ([`crate::plugin_config`]).
 
 use std::fmt;
 use std::ops::Range;
 
 use serde::de::DeserializeOwned;
-use serde::{Deserialize, Deserializer, Serialize, Serializer};
+use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
 
 use crate::backprop::{Gradients, Mlp, OutputActivation, Tape};
-use crate::config::{parse_table, ConfigError};
+use crate::config::ConfigError;
 use crate::layers::{linear, linear_stack, pytorch_init, Dense, EnsembleDense, Precision};
-use crate::registry::{self, Plugin};
+use crate::plugin_config::{parse_options, Choice, PluginConfig, Registration};
 
 /// What a critic computes for a batch of (observation, action) pairs.
 pub struct CriticOutput {
@@ -149,109 +149,39 @@ pub trait CriticConfig: dyn_clone::DynClone + fmt::Debug + Send + Sync {
 
 dyn_clone::clone_trait_object!(CriticConfig);
 
+impl PluginConfig for dyn CriticConfig {
+    const KIND: &'static str = "critic";
+    fn name(&self) -> &'static str {
+        self.typetag_name()
+    }
+    fn description(&self) -> &'static str {
+        CriticConfig::description(self)
+    }
+    fn validate(&self) -> Result<(), ConfigError> {
+        CriticConfig::validate(self)
+    }
+}
+
 /// Registration of a critic plugin, for `d2q list` and for errors that name the wrong option;
 /// submit `CriticPlugin::of::<YourOptions>()` with `inventory::submit!`.
-#[derive(Debug)]
-pub struct CriticPlugin {
-    /// The plugin's options, every one at its default.
-    pub defaults: fn() -> Box<dyn CriticConfig>,
-    /// Parses the plugin's options (a table without `type`); error paths are option names.
-    pub parse: registry::ParseOptions<dyn CriticConfig>,
-}
+pub type CriticPlugin = Registration<dyn CriticConfig>;
 
 impl CriticPlugin {
-    /// The registration of the plugin whose options are `T`.
-    pub const fn of<T: CriticConfig + Default + DeserializeOwned + 'static>() -> Self {
-        Self { defaults: defaults_of::<T>, parse: parse_options::<T> }
+    /// The registration of the critic plugin whose options are `C`.
+    pub const fn of<C: CriticConfig + Default + DeserializeOwned + 'static>() -> Self {
+        Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
     }
-
-    /// The options with their defaults, as `d2q list` shows them (`eps = 1e-5`); empty for a
-    /// plugin without options.
-    pub fn default_options(&self) -> toml::Table {
-        let mut table = options_table(&*(self.defaults)());
-        table.remove("type");
-        table
-    }
-}
-
-fn defaults_of<T: CriticConfig + Default + 'static>() -> Box<dyn CriticConfig> {
-    Box::new(T::default())
-}
-
-fn parse_options<T: CriticConfig + DeserializeOwned + 'static>(options: &toml::Table) -> Result<Box<dyn CriticConfig>, ConfigError> {
-    Ok(Box::new(parse_table::<T>(options)?))
 }
 
 inventory::collect!(CriticPlugin);
 
-impl Plugin for CriticPlugin {
-    const KIND: &'static str = "critic";
-    fn name(&self) -> &'static str {
-        (self.defaults)().typetag_name()
-    }
-    fn description(&self) -> &'static str {
-        (self.defaults)().description()
-    }
-    fn all() -> Vec<&'static Self> {
-        let mut all: Vec<&'static Self> = inventory::iter::<CriticPlugin>.into_iter().collect();
-        all.sort_by_key(|p| p.name());
-        all
-    }
-    fn options(&self) -> Option<toml::Table> {
-        Some(self.default_options())
-    }
-}
-
-/// A critic's options as a table, `type` included.
-fn options_table(config: &dyn CriticConfig) -> toml::Table {
-    toml::Table::try_from(config).expect("critic options serialise to a TOML table")
-}
-
-/// The value of `agent.critic`: a critic plugin with its options.
-///
-/// In a config, a string names a plugin with every option at its default (`critic = "mlp"`);
-/// a table gives its `type` and any options (`critic = { type = "layernorm-mlp", eps = 1e-5 }`).
-/// It is written back the same way: a plugin without options as its name.
-#[derive(Clone, Debug)]
-pub struct CriticChoice(pub Box<dyn CriticConfig>);
-
-impl CriticChoice {
-    /// The plugin's registered name (`"mlp"`).
-    pub fn name(&self) -> &'static str {
-        self.0.typetag_name()
-    }
-}
+/// The value of `agent.critic`: a critic plugin with its options (see [`Choice`]).
+pub type CriticChoice = Choice<dyn CriticConfig>;
 
 impl Default for CriticChoice {
     /// The TD3 paper's critic, `"mlp"`.
     fn default() -> Self {
         Self(Box::new(MlpCriticConfig {}))
-    }
-}
-
-impl PartialEq for CriticChoice {
-    fn eq(&self, other: &Self) -> bool {
-        options_table(&*self.0) == options_table(&*other.0)
-    }
-}
-
-impl Serialize for CriticChoice {
-    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        let table = options_table(&*self.0);
-        if table.len() == 1 {
-            serializer.serialize_str(self.name())
-        } else {
-            table.serialize(serializer)
-        }
-    }
-}
-
-impl<'de> Deserialize<'de> for CriticChoice {
-    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        let value = toml::Value::deserialize(deserializer)?;
-        let config = registry::parse_plugin::<CriticPlugin, dyn CriticConfig>(value, |p| p.parse).map_err(serde::de::Error::custom)?;
-        config.validate().map_err(|e| serde::de::Error::custom(registry::option_error(&e)))?;
-        Ok(Self(config))
     }
 }
 
@@ -433,7 +363,7 @@ mod tests {
     }
 
     fn parse(text: &str) -> Result<CriticChoice, ConfigError> {
-        parse_table::<Agent>(&toml::from_str(text).unwrap()).map(|a| a.critic)
+        crate::config::parse_table::<Agent>(&toml::from_str(text).unwrap()).map(|a| a.critic)
     }
 
     #[test]

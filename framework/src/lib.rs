@@ -15,6 +15,7 @@ pub mod env;
 pub mod layers;
 pub mod mkl;
 pub mod optimizer;
+pub mod plugin_config;
 pub mod registry;
 pub mod replay_buffer;
 pub mod run_dir;
@@ -26,7 +27,7 @@ pub use agent::{ActMode, Agent, AgentContext, AlgorithmPlugin, Metrics, ReplaySe
 pub use config::{ConfigError, Override, RunConfig};
 pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, MlpCritic, MlpCriticConfig};
 pub use env::{Env, EnvError, EnvPlugin, Step};
-pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferPlugin, Transition, UniformReplayBuffer};
+pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferChoice, ReplayBufferConfig, ReplayBufferPlugin, Transition, UniformReplayBuffer, UniformReplayBufferConfig};
 pub use space::BoxSpace;
 
 /// Makes this crate's tests that seed or draw from torch's global generator take turns (cargo

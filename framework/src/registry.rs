@@ -3,11 +3,8 @@
 //! A crate's registrations only reach a binary if the binary links that crate: the linker drops
 //! crates nothing references. Binaries therefore call each plugin crate's `link()` function.
 
-use serde::de::DeserializeOwned;
-use serde::Deserialize;
 
 use crate::agent::AlgorithmPlugin;
-use crate::config::ConfigError;
 use crate::critic::CriticPlugin;
 use crate::env::EnvPlugin;
 use crate::replay_buffer::ReplayBufferPlugin;
@@ -52,7 +49,6 @@ macro_rules! plugin_kind {
 
 // An algorithm's options are its `[agent]` table resolved from nothing: every default.
 plugin_kind!(AlgorithmPlugin, "algorithm", |p: &AlgorithmPlugin| (p.resolve)(&toml::Table::new()).ok());
-plugin_kind!(ReplayBufferPlugin, "replay buffer");
 plugin_kind!(EnvPlugin, "env");
 
 /// A name that no plugin of the kind registered.
@@ -95,54 +91,6 @@ fn family_hint(prefix: &'static str) -> &'static str {
     match prefix {
         "gym:" => "gym:<id> (any Gymnasium env, bridged through Python)",
         other => other,
-    }
-}
-
-/// A plugin's parse of its options (a table without `type`) into its config trait object `T`;
-/// error paths are option names.
-pub type ParseOptions<T> = fn(&toml::Table) -> Result<Box<T>, ConfigError>;
-
-/// Parses the config value of a plugin with options (`agent.critic`): a string names the
-/// plugin with its defaults (`"mlp"`), a table gives its `type` and options. typetag
-/// deserialises it by `type` into `Box<T>`; when that fails, the plugin's own parse of its
-/// options (`options_parser`) says which option is wrong, as typetag's message does not.
-///
-/// # Errors
-/// A one-line message: a value of the wrong kind, a table without `type`, an unknown type (with
-/// the registered ones), or a bad option (with its name).
-pub fn parse_plugin<P: Plugin, T: ?Sized>(value: toml::Value, options_parser: fn(&P) -> ParseOptions<T>) -> Result<Box<T>, String>
-where
-    Box<T>: DeserializeOwned,
-{
-    let table = match value {
-        toml::Value::String(name) => toml::Table::from_iter([("type".to_owned(), toml::Value::String(name))]),
-        toml::Value::Table(table) => table,
-        other => return Err(format!("expected a {} name or a table of its `type` and options, got {}", P::KIND, other.type_str())),
-    };
-    let Some(name) = table.get("type").and_then(toml::Value::as_str) else {
-        return Err(format!("a {} table needs a `type`, one of: {}", P::KIND, names::<P>().join(", ")));
-    };
-    let plugin = find::<P>(name).map_err(|e| e.to_string())?;
-    <Box<T>>::deserialize(toml::Value::Table(table.clone())).map_err(|typetag_error| {
-        let mut options = table;
-        options.remove("type");
-        match options_parser(plugin)(&options) {
-            Err(error) => option_error(&error),
-            Ok(_) => typetag_error.to_string(),
-        }
-    })
-}
-
-/// An error about a plugin's option, for a message placed at the plugin's key: "option `eps`
-/// must be positive".
-pub fn option_error(error: &ConfigError) -> String {
-    if error.message.starts_with("unknown field") {
-        return error.message.replacen("unknown field", "unknown option", 1).replace("there are no fields", "this plugin has no options");
-    }
-    match error.path.as_str() {
-        "" => error.message.clone(),
-        path if error.message.starts_with("must") => format!("option `{path}` {}", error.message),
-        path => format!("option `{path}`: {}", error.message),
     }
 }
 

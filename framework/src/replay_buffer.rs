@@ -1,11 +1,16 @@
 //! Experience replay: the store of past transitions that off-policy agents learn from.
 
+use std::fmt;
+
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
+use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use tch::Tensor;
 
 use crate::checkpoint::{f32_bytes, read_f32s_into, State};
+use crate::config::ConfigError;
+use crate::plugin_config::{parse_options, Choice, PluginConfig, Registration};
 
 /// One transition `(s, a, r, s', terminated)` as the trainer pushes it.
 ///
@@ -82,18 +87,57 @@ pub trait ReplayBuffer {
     fn restore(&mut self, state: &State) -> anyhow::Result<bool>;
 }
 
-/// Registration of a replay buffer under a name; submit one with `inventory::submit!`.
-#[derive(Debug)]
-pub struct ReplayBufferPlugin {
-    /// The name a config uses (`agent.replay_buffer = "uniform"`).
-    pub name: &'static str,
+/// A replay buffer plugin: its options, and how it builds a buffer. What
+/// `agent.replay_buffer` holds (see [`crate::plugin_config`]).
+#[typetag::serde(tag = "type")]
+pub trait ReplayBufferConfig: dyn_clone::DynClone + fmt::Debug + Send + Sync {
     /// One line shown by `d2q list`.
-    pub description: &'static str,
-    /// Builds a buffer for `capacity` transitions of the given dimensions; `seed` seeds sampling.
-    pub build: fn(capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Box<dyn ReplayBuffer>,
+    fn description(&self) -> &'static str;
+    /// Checks what serde cannot (ranges, relations); error paths are option names.
+    fn validate(&self) -> Result<(), ConfigError> {
+        Ok(())
+    }
+    /// A buffer for `capacity` transitions of the given dimensions; `seed` seeds sampling.
+    fn build(&self, capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Box<dyn ReplayBuffer>;
+}
+
+dyn_clone::clone_trait_object!(ReplayBufferConfig);
+
+impl PluginConfig for dyn ReplayBufferConfig {
+    const KIND: &'static str = "replay buffer";
+    fn name(&self) -> &'static str {
+        self.typetag_name()
+    }
+    fn description(&self) -> &'static str {
+        ReplayBufferConfig::description(self)
+    }
+    fn validate(&self) -> Result<(), ConfigError> {
+        ReplayBufferConfig::validate(self)
+    }
+}
+
+/// Registration of a replay buffer plugin; submit `ReplayBufferPlugin::of::<YourOptions>()`
+/// with `inventory::submit!`.
+pub type ReplayBufferPlugin = Registration<dyn ReplayBufferConfig>;
+
+impl ReplayBufferPlugin {
+    /// The registration of the replay buffer plugin whose options are `C`.
+    pub const fn of<C: ReplayBufferConfig + Default + DeserializeOwned + 'static>() -> Self {
+        Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
+    }
 }
 
 inventory::collect!(ReplayBufferPlugin);
+
+/// The value of `agent.replay_buffer`: a replay buffer plugin with its options.
+pub type ReplayBufferChoice = Choice<dyn ReplayBufferConfig>;
+
+impl Default for ReplayBufferChoice {
+    /// The TD3 reference's buffer, `"uniform"`.
+    fn default() -> Self {
+        Self(Box::new(UniformReplayBufferConfig {}))
+    }
+}
 
 /// A ring buffer of fixed capacity sampled uniformly with replacement, as in the TD3 reference
 /// code (`np.random.randint(0, size, batch_size)`).
@@ -247,17 +291,47 @@ impl UniformReplayBuffer {
     }
 }
 
-inventory::submit! {
-    ReplayBufferPlugin {
-        name: "uniform",
-        description: "fixed-capacity ring buffer, uniform sampling with replacement (TD3 reference)",
-        build: |capacity, obs_dim, act_dim, seed| Box::new(UniformReplayBuffer::new(capacity, obs_dim, act_dim, seed)),
+/// The `uniform` replay buffer plugin: [`UniformReplayBuffer`]. It has no options of its own:
+/// its capacity is the agent's `buffer_size`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UniformReplayBufferConfig {}
+
+#[typetag::serde(name = "uniform")]
+impl ReplayBufferConfig for UniformReplayBufferConfig {
+    fn description(&self) -> &'static str {
+        "fixed-capacity ring buffer, uniform sampling with replacement (TD3 reference)"
+    }
+
+    fn build(&self, capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Box<dyn ReplayBuffer> {
+        Box::new(UniformReplayBuffer::new(capacity, obs_dim, act_dim, seed))
     }
 }
+
+inventory::submit! { ReplayBufferPlugin::of::<UniformReplayBufferConfig>() }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_replay_buffer_is_a_name_or_a_table_and_bad_ones_are_named() {
+        #[derive(Debug, Deserialize, Serialize)]
+        struct Agent {
+            replay_buffer: ReplayBufferChoice,
+        }
+        let parse = |text: &str| crate::config::parse_table::<Agent>(&toml::from_str(text).unwrap()).map(|a| a.replay_buffer);
+        let uniform = parse("replay_buffer = \"uniform\"").unwrap();
+        assert_eq!((uniform.name(), &uniform), ("uniform", &ReplayBufferChoice::default()));
+        assert_eq!(parse("replay_buffer = { type = \"uniform\" }").unwrap(), uniform);
+        assert_eq!(toml::to_string(&Agent { replay_buffer: uniform.clone() }).unwrap().trim(), "replay_buffer = \"uniform\"");
+        let buffer = uniform.0.build(7, 3, 2, 0);
+        assert_eq!((buffer.capacity(), buffer.len()), (7, 0));
+        let err = parse("replay_buffer = \"prioritized\"").unwrap_err();
+        assert_eq!((err.path.as_str(), err.message.as_str()), ("replay_buffer", "unknown replay buffer `prioritized`; known: uniform"));
+        let err = parse("replay_buffer = { type = \"uniform\", alpha = 0.6 }").unwrap_err();
+        assert_eq!(err.message, "unknown option `alpha`, this plugin has no options");
+    }
 
     fn push_numbered(buffer: &mut UniformReplayBuffer, k: f32) {
         buffer.push(Transition { obs: &[k, -k], action: &[k / 10.0], reward: k, next_obs: &[k + 1.0, 0.0], terminated: k == 2.0 });

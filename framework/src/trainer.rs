@@ -38,7 +38,7 @@ use crate::checkpoint::{f32_bytes, f32s, Checkpoints, State};
 use crate::config::{ConfigError, ResolvedConfig, RunConfig};
 use crate::env::Env;
 use crate::registry;
-use crate::replay_buffer::{ReplayBuffer, ReplayBufferPlugin, Transition};
+use crate::replay_buffer::{ReplayBuffer, Transition};
 use crate::run_dir::{EvalResult, LogLengths, RunDir};
 use crate::space::BoxSpace;
 
@@ -252,8 +252,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
     let agent = (config.algorithm.build)(&ctx, &run.agent).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
     let replay = agent.replay_settings();
-    let buffer_plugin = registry::find::<ReplayBufferPlugin>(&replay.buffer)?;
-    let buffer = (buffer_plugin.build)(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
+    let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
 
     let mut trainer = Trainer {
         run,
