@@ -9,7 +9,7 @@ use d2q_envs::GymEnv;
 use d2q_framework::config::{self, Override};
 use d2q_framework::registry;
 use d2q_framework::trainer::{self, TrainOptions};
-use d2q_framework::{ActMode, AgentContext, AlgorithmPlugin, Env, ReplayBuffer, Transition, UniformReplayBuffer};
+use d2q_framework::{ActMode, AgentContext, Env, ReplayBuffer, Transition, UniformReplayBuffer};
 
 /// A buffer of `n` random transitions.
 fn filled_buffer(n: usize, obs_dim: usize, act_dim: usize) -> UniformReplayBuffer {
@@ -35,15 +35,14 @@ fn updates(c: &mut Criterion) {
     d2q_algorithms::link();
     tch::set_num_threads(1);
     for algo in ["td3", "d2q", "ddpg"] {
-        let plugin = registry::find::<AlgorithmPlugin>(algo).unwrap();
         for precision in ["f32", "bf16"] {
             let mut agent_table = toml::Table::new();
             agent_table.insert("precision".into(), precision.into());
-            let config = (plugin.resolve)(&agent_table).unwrap();
+            let config = d2q_framework::agent::parse_agent(algo, &agent_table).unwrap();
             // (task, obs_dim, act_dim): Pendulum-v1, Hopper-v5, HalfCheetah-v5.
             for (task, obs_dim, act_dim) in [("pendulum", 3, 1), ("hopper", 11, 3), ("halfcheetah", 17, 6)] {
                 tch::manual_seed(0);
-                let mut agent = (plugin.build)(&AgentContext { obs_dim, act_dim, seed: 0, device: tch::Device::Cpu }, &config).unwrap();
+                let mut agent = config.build(&AgentContext { obs_dim, act_dim, seed: 0, device: tch::Device::Cpu }).unwrap();
                 let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
                 c.bench_function(&format!("update/{algo}/{precision}/{task}"), |b| {
                     b.iter(|| {

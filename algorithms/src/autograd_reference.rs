@@ -27,11 +27,12 @@
 use std::path::Path;
 
 use d2q_framework::checkpoint::State;
-use d2q_framework::config::{ensure, parse_table, to_table};
+use d2q_framework::config::ensure;
 use d2q_framework::layers::{linear, Dense, Precision};
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
+use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
@@ -354,43 +355,49 @@ fn check_d2q(config: &D2qConfig) -> Result<(), ConfigError> {
     ensure(config.corr_features == CorrFeatures::LastHidden, "corr_features", "the autograd reference implements \"last-hidden\" only")
 }
 
-fn resolve_td3(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
-    let config: Td3Config = parse_table(agent)?;
-    check_td3(&config)?;
-    Ok(to_table(&config))
-}
+/// `td3-autograd`: TD3's `[agent]` keys, trained by [`AutogradAgent`].
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Td3AutogradConfig(pub Td3Config);
 
-fn build_td3(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
-    Ok(Box::new(AutogradAgent::td3(ctx, parse_table(agent)?)?))
-}
+#[typetag::serde(name = "td3-autograd")]
+impl AlgorithmConfig for Td3AutogradConfig {
+    fn description(&self) -> &'static str {
+        "TD3 on plain autograd and libtorch's Adam: the slow reference `td3` is checked against (same [agent] keys)"
+    }
 
-fn resolve_d2q(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
-    let config: D2qConfig = parse_table(agent)?;
-    check_d2q(&config)?;
-    Ok(to_table(&config))
-}
+    fn validate(&self) -> Result<(), ConfigError> {
+        check_td3(&self.0)
+    }
 
-fn build_d2q(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
-    Ok(Box::new(AutogradAgent::d2q(ctx, parse_table(agent)?)?))
-}
-
-d2q_framework::inventory::submit! {
-    AlgorithmPlugin {
-        name: "td3-autograd",
-        description: "TD3 on plain autograd and libtorch's Adam: the slow reference `td3` is checked against (same [agent] keys)",
-        resolve: resolve_td3,
-        build: build_td3,
+    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
+        Ok(Box::new(AutogradAgent::td3(ctx, self.0.clone())?))
     }
 }
 
-d2q_framework::inventory::submit! {
-    AlgorithmPlugin {
-        name: "d2q-autograd",
-        description: "D2Q on plain autograd and libtorch's Adam: the slow reference `d2q` is checked against (same [agent] keys)",
-        resolve: resolve_d2q,
-        build: build_d2q,
+d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3AutogradConfig>() }
+
+/// `d2q-autograd`: D2Q's `[agent]` keys, trained by [`AutogradAgent`].
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct D2qAutogradConfig(pub D2qConfig);
+
+#[typetag::serde(name = "d2q-autograd")]
+impl AlgorithmConfig for D2qAutogradConfig {
+    fn description(&self) -> &'static str {
+        "D2Q on plain autograd and libtorch's Adam: the slow reference `d2q` is checked against (same [agent] keys)"
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        check_d2q(&self.0)
+    }
+
+    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
+        Ok(Box::new(AutogradAgent::d2q(ctx, self.0.clone())?))
     }
 }
+
+d2q_framework::inventory::submit! { AlgorithmPlugin::of::<D2qAutogradConfig>() }
 
 #[cfg(test)]
 mod tests {

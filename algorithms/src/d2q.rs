@@ -32,12 +32,12 @@
 use std::path::Path;
 
 use d2q_framework::checkpoint::State;
-use d2q_framework::config::{ensure, parse_table, to_table};
+use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticOutput;
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::layers::Precision;
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -640,23 +640,27 @@ impl Agent for D2q {
     }
 }
 
-fn resolve(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
-    let config: D2qConfig = parse_table(agent)?;
-    config.validate()?;
-    Ok(to_table(&config))
+#[typetag::serde(name = "d2q")]
+impl AlgorithmConfig for D2qConfig {
+    fn description(&self) -> &'static str {
+        "D2Q (Decorrelated Double Q-learning): control-variate Q and decorrelated twin critics"
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        D2qConfig::validate(self)
+    }
+
+    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
+        Ok(Box::new(D2q::new(ctx, self.clone())?))
+    }
 }
 
-fn build(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
-    Ok(Box::new(D2q::new(ctx, parse_table(agent)?)?))
-}
-
-d2q_framework::inventory::submit! {
-    AlgorithmPlugin { name: "d2q", description: "D2Q (Decorrelated Double Q-learning): control-variate Q and decorrelated twin critics", resolve, build }
-}
+d2q_framework::inventory::submit! { AlgorithmPlugin::of::<D2qConfig>() }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use d2q_framework::config::{parse_table, to_table};
     use crate::networks::gaussian;
     use crate::td3::{Td3, Td3Config};
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};

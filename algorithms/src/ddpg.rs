@@ -15,11 +15,10 @@
 use std::path::Path;
 
 use d2q_framework::checkpoint::State;
-use d2q_framework::config::{parse_table, to_table};
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::layers::Precision;
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
@@ -182,23 +181,27 @@ impl Agent for Ddpg {
     }
 }
 
-fn resolve(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
-    let config: DdpgConfig = parse_table(agent)?;
-    config.shared().validate()?;
-    Ok(to_table(&config))
+#[typetag::serde(name = "ddpg")]
+impl AlgorithmConfig for DdpgConfig {
+    fn description(&self) -> &'static str {
+        "DDPG (Lillicrap et al. 2015) as the TD3 paper's \"our DDPG\": one critic, actor updated every step"
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        self.shared().validate()
+    }
+
+    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
+        Ok(Box::new(Ddpg::new(ctx, self.clone())?))
+    }
 }
 
-fn build(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
-    Ok(Box::new(Ddpg::new(ctx, parse_table(agent)?)?))
-}
-
-d2q_framework::inventory::submit! {
-    AlgorithmPlugin { name: "ddpg", description: "DDPG (Lillicrap et al. 2015) as the TD3 paper's \"our DDPG\": one critic, actor updated every step", resolve, build }
-}
+d2q_framework::inventory::submit! { AlgorithmPlugin::of::<DdpgConfig>() }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use d2q_framework::config::parse_table;
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};
 
     #[test]

@@ -23,11 +23,11 @@
 use std::path::Path;
 
 use d2q_framework::checkpoint::State;
-use d2q_framework::config::{ensure, parse_table, to_table};
+use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::layers::Precision;
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
@@ -232,23 +232,27 @@ impl Agent for Td3 {
     }
 }
 
-fn resolve(agent: &toml::Table) -> Result<toml::Table, ConfigError> {
-    let config: Td3Config = parse_table(agent)?;
-    config.validate()?;
-    Ok(to_table(&config))
+#[typetag::serde(name = "td3")]
+impl AlgorithmConfig for Td3Config {
+    fn description(&self) -> &'static str {
+        "TD3 (Fujimoto et al. 2018): twin critics, clipped double Q, delayed policy updates"
+    }
+
+    fn validate(&self) -> Result<(), ConfigError> {
+        Td3Config::validate(self)
+    }
+
+    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
+        Ok(Box::new(Td3::new(ctx, self.clone())?))
+    }
 }
 
-fn build(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError> {
-    Ok(Box::new(Td3::new(ctx, parse_table(agent)?)?))
-}
-
-d2q_framework::inventory::submit! {
-    AlgorithmPlugin { name: "td3", description: "TD3 (Fujimoto et al. 2018): twin critics, clipped double Q, delayed policy updates", resolve, build }
-}
+d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3Config>() }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use d2q_framework::config::parse_table;
     use crate::networks::gaussian;
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};
 

@@ -2,8 +2,11 @@
 
 use std::path::Path;
 
+use serde::de::DeserializeOwned;
+
 use crate::checkpoint::State;
 use crate::config::ConfigError;
+use crate::plugin_config::{options_without_type, parse_options, parse_plugin, PluginConfig, Registration};
 use crate::replay_buffer::{Batch, ReplayBufferChoice};
 
 /// Named scalar diagnostics of one update (`critic_loss`, `q1_mean`, ...), in a stable order.
@@ -32,7 +35,7 @@ pub struct ReplaySettings {
 /// An off-policy agent.
 ///
 /// Actions are in `[-1, 1]^act_dim`; the trainer maps them onto the env's action box. Every
-/// algorithm offers the same surface: build (through its [`AlgorithmPlugin`]), act, update,
+/// algorithm offers the same surface: build (through its [`AlgorithmConfig`]), act, update,
 /// save, load, and checkpoint/restore for exact resumption.
 pub trait Agent {
     /// The action for one observation, in `[-1, 1]^act_dim`.
@@ -69,18 +72,66 @@ pub struct AgentContext {
     pub device: tch::Device,
 }
 
-/// Registration of an algorithm under a name; submit one with `inventory::submit!`.
-#[derive(Debug)]
-pub struct AlgorithmPlugin {
-    /// The name a config uses (`algo = "td3"`).
-    pub name: &'static str,
+/// An algorithm and its hyperparameters: what `algo` and `[agent]` hold together.
+///
+/// Implement it for the algorithm's config struct (`#[serde(deny_unknown_fields, default)]`,
+/// a doc comment with the default on every field) under `#[typetag::serde(name = "td3")]`, and
+/// submit `AlgorithmPlugin::of::<YourConfig>()` with `inventory::submit!`. A config's `algo`
+/// is the `type` of its `[agent]` table (see [`crate::plugin_config`]).
+#[typetag::serde(tag = "type")]
+pub trait AlgorithmConfig: dyn_clone::DynClone + std::fmt::Debug + Send + Sync {
     /// One line shown by `d2q list`.
-    pub description: &'static str,
-    /// Parses and validates the `[agent]` table, filling in defaults; returns the complete table.
-    /// Error paths are relative to `agent` (for example `agent.batch_size`).
-    pub resolve: fn(agent: &toml::Table) -> Result<toml::Table, ConfigError>,
-    /// Builds the agent from a table returned by `resolve`.
-    pub build: fn(ctx: &AgentContext, agent: &toml::Table) -> Result<Box<dyn Agent>, ConfigError>,
+    fn description(&self) -> &'static str;
+    /// Checks what serde cannot (ranges, relations); error paths are key names (`batch_size`).
+    fn validate(&self) -> Result<(), ConfigError>;
+    /// The agent, its networks initialised from torch's global generator.
+    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError>;
+}
+
+dyn_clone::clone_trait_object!(AlgorithmConfig);
+
+impl PluginConfig for dyn AlgorithmConfig {
+    const KIND: &'static str = "algorithm";
+    fn name(&self) -> &'static str {
+        self.typetag_name()
+    }
+    fn description(&self) -> &'static str {
+        AlgorithmConfig::description(self)
+    }
+    fn validate(&self) -> Result<(), ConfigError> {
+        AlgorithmConfig::validate(self)
+    }
+}
+
+/// Registration of an algorithm; submit `AlgorithmPlugin::of::<YourConfig>()` with
+/// `inventory::submit!`.
+pub type AlgorithmPlugin = Registration<dyn AlgorithmConfig>;
+
+impl AlgorithmPlugin {
+    /// The registration of the algorithm whose config is `C`.
+    pub const fn of<C: AlgorithmConfig + Default + DeserializeOwned + 'static>() -> Self {
+        Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
+    }
 }
 
 inventory::collect!(AlgorithmPlugin);
+
+/// The `[agent]` table parsed, once, by the algorithm `algo`: typed and validated.
+///
+/// # Errors
+/// An unknown `algo` (path `algo`, with the registered ones), or a bad key (its path under
+/// `agent`: `agent.batch_size`, `agent.critic`).
+pub fn parse_agent(algo: &str, agent: &toml::Table) -> Result<Box<dyn AlgorithmConfig>, ConfigError> {
+    let mut table = agent.clone();
+    if table.contains_key("type") {
+        return Err(ConfigError::new("agent.type", format!("the algorithm is named by `algo` (here \"{algo}\"), not by a `type` in [agent]; remove it")));
+    }
+    table.insert("type".into(), toml::Value::String(algo.to_owned()));
+    parse_plugin::<dyn AlgorithmConfig>(table).map_err(|e| if e.path == "type" { ConfigError::new("algo", e.message) } else { e.under("agent") })
+}
+
+/// The resolved `[agent]` table of `config`: every key, defaults included (what a run's
+/// `config.toml` records).
+pub fn agent_table(config: &dyn AlgorithmConfig) -> toml::Table {
+    options_without_type(config)
+}

@@ -1,7 +1,7 @@
 //! The run configuration: a TOML file, command-line overrides, and errors that point at the line.
 //!
 //! Run-level keys sit at the top of the file; the algorithm's hyperparameters live under
-//! `[agent]` and are parsed by the algorithm plugin itself ([`crate::AlgorithmPlugin::resolve`]);
+//! `[agent]` and are parsed once into the algorithm's own config ([`crate::agent::parse_agent`]);
 //! env constructor options live under `[env_options]`.
 //!
 //! ```toml
@@ -20,7 +20,7 @@ use std::str::FromStr;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::AlgorithmPlugin;
+use crate::agent::{agent_table, parse_agent, AlgorithmConfig};
 use crate::registry;
 
 /// Run-level settings: what to train, on what, for how long, and how to evaluate.
@@ -365,14 +365,14 @@ fn set_path(table: &mut toml::Table, key: &str, value: toml::Value) -> Result<()
     Ok(())
 }
 
-/// A fully resolved configuration: run-level keys with defaults filled in and `[agent]`
-/// completed by the algorithm plugin.
+/// A fully resolved configuration: run-level keys with defaults filled in, and `[agent]`
+/// parsed once by the algorithm `algo` names.
 #[derive(Clone, Debug)]
 pub struct ResolvedConfig {
-    /// Every key, defaults included.
+    /// Every key, defaults included (`agent` is [`ResolvedConfig::agent`] as a table).
     pub run: RunConfig,
-    /// The algorithm the config names.
-    pub algorithm: &'static AlgorithmPlugin,
+    /// The algorithm and its hyperparameters, typed and validated.
+    pub agent: Box<dyn AlgorithmConfig>,
 }
 
 /// Where a config came from, to point errors at the right line.
@@ -452,9 +452,9 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     let env = registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
     // Build the env once so that a bad `[env_options]` key or model file fails here, with its line.
     (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under_env_options()))?;
-    let algorithm = registry::find::<AlgorithmPlugin>(&run.algo).map_err(|e| source.locate(ConfigError::new("algo", e.to_string())))?;
-    run.agent = (algorithm.resolve)(&run.agent).map_err(|e| source.locate(e.under("agent")))?;
-    Ok(ResolvedConfig { run, algorithm })
+    let agent = parse_agent(&run.algo, &run.agent).map_err(|e| source.locate(e))?;
+    run.agent = agent_table(&*agent);
+    Ok(ResolvedConfig { run, agent })
 }
 
 fn read_config_file(path: &Path) -> anyhow::Result<String> {

@@ -23,7 +23,7 @@ pub mod space;
 pub mod target_network;
 pub mod trainer;
 
-pub use agent::{ActMode, Agent, AgentContext, AlgorithmPlugin, Metrics, ReplaySettings};
+pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Metrics, ReplaySettings};
 pub use config::{ConfigError, Override, RunConfig};
 pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, MlpCritic, MlpCriticConfig};
 pub use env::{Env, EnvError, EnvPlugin, Step};

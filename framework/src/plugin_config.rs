@@ -47,21 +47,19 @@ impl<T: ?Sized> fmt::Debug for Registration<T> {
 
 impl<T: ?Sized + PluginConfig> Registration<T>
 where
-    Box<T>: Serialize,
+    T: Serialize,
 {
     /// The options with their defaults, as `d2q list` shows them (`eps = 1e-5`); empty for a
     /// plugin without options.
     pub fn default_options(&self) -> toml::Table {
-        let mut table = options_table(&(self.defaults)());
-        table.remove("type");
-        table
+        options_without_type(&*(self.defaults)())
     }
 }
 
 impl<T: ?Sized + PluginConfig + 'static> Plugin for Registration<T>
 where
     Registration<T>: inventory::Collect,
-    Box<T>: Serialize,
+    T: Serialize,
 {
     const KIND: &'static str = T::KIND;
     fn name(&self) -> &'static str {
@@ -87,10 +85,7 @@ pub fn parse_options<C: DeserializeOwned, T: ?Sized>(options: &toml::Table, boxe
 }
 
 /// A plugin's options as a table, `type` included.
-fn options_table<T: ?Sized>(config: &Box<T>) -> toml::Table
-where
-    Box<T>: Serialize,
-{
+fn options_table<T: ?Sized + Serialize>(config: &T) -> toml::Table {
     toml::Table::try_from(config).expect("plugin options serialise to a TOML table")
 }
 
@@ -128,19 +123,19 @@ where
 
 impl<T: ?Sized> PartialEq for Choice<T>
 where
-    Box<T>: Serialize,
+    T: Serialize,
 {
     fn eq(&self, other: &Self) -> bool {
-        options_table(&self.0) == options_table(&other.0)
+        options_table(&*self.0) == options_table(&*other.0)
     }
 }
 
 impl<T: ?Sized + PluginConfig> Serialize for Choice<T>
 where
-    Box<T>: Serialize,
+    T: Serialize,
 {
     fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
-        let table = options_table(&self.0);
+        let table = options_table(&*self.0);
         if table.len() == 1 {
             serializer.serialize_str(self.name())
         } else {
@@ -151,7 +146,8 @@ where
 
 impl<'de, T: ?Sized + PluginConfig + 'static> Deserialize<'de> for Choice<T>
 where
-    Box<T>: DeserializeOwned + Serialize,
+    Box<T>: DeserializeOwned,
+    T: Serialize,
     Registration<T>: inventory::Collect,
 {
     fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
@@ -161,7 +157,7 @@ where
             toml::Value::Table(table) => table,
             other => return Err(serde::de::Error::custom(format!("expected a {} name or a table of its `type` and options, got {}", T::KIND, other.type_str()))),
         };
-        parse_plugin::<T>(table).map(Self).map_err(serde::de::Error::custom)
+        parse_plugin::<T>(table).map(Self).map_err(|e| serde::de::Error::custom(option_error(&e)))
     }
 }
 
@@ -170,27 +166,34 @@ where
 /// which option is wrong.
 ///
 /// # Errors
-/// A one-line message: a table without `type`, an unknown type (with the registered ones), or a
-/// bad option (with its name).
-pub fn parse_plugin<T: ?Sized + PluginConfig + 'static>(table: toml::Table) -> Result<Box<T>, String>
+/// About `type` (missing: path ""; unknown, with the registered ones: path `type`), or about
+/// an option (its path: `eps`, `critic.eps`).
+pub fn parse_plugin<T: ?Sized + PluginConfig + Serialize + 'static>(table: toml::Table) -> Result<Box<T>, ConfigError>
 where
-    Box<T>: DeserializeOwned + Serialize,
+    Box<T>: DeserializeOwned,
     Registration<T>: inventory::Collect,
 {
     let Some(name) = table.get("type").and_then(toml::Value::as_str) else {
-        return Err(format!("a {} table needs a `type`, one of: {}", T::KIND, registry::names::<Registration<T>>().join(", ")));
+        return Err(ConfigError::new("", format!("a {} table needs a `type`, one of: {}", T::KIND, registry::names::<Registration<T>>().join(", "))));
     };
-    let plugin = registry::find::<Registration<T>>(name).map_err(|e| e.to_string())?;
+    let plugin = registry::find::<Registration<T>>(name).map_err(|e| ConfigError::new("type", e.to_string()))?;
     let config = <Box<T>>::deserialize(toml::Value::Table(table.clone())).map_err(|typetag_error| {
         let mut options = table;
         options.remove("type");
         match (plugin.parse)(&options) {
-            Err(error) => option_error(&error),
-            Ok(_) => typetag_error.to_string(),
+            Err(error) => error,
+            Ok(_) => ConfigError::new("", typetag_error.to_string()),
         }
     })?;
-    config.validate().map_err(|e| option_error(&e))?;
+    config.validate()?;
     Ok(config)
+}
+
+/// A plugin's options as a table without `type`: what a resolved config records.
+pub fn options_without_type<T: ?Sized + Serialize>(config: &T) -> toml::Table {
+    let mut table = options_table(config);
+    table.remove("type");
+    table
 }
 
 /// An error about a plugin's option, for a message placed at the plugin's key: "option `eps`
@@ -200,7 +203,7 @@ pub fn option_error(error: &ConfigError) -> String {
         return error.message.replacen("unknown field", "unknown option", 1).replace("there are no fields", "this plugin has no options");
     }
     match error.path.as_str() {
-        "" => error.message.clone(),
+        "" | "type" => error.message.clone(),
         path if error.message.starts_with("must") => format!("option `{path}` {}", error.message),
         path => format!("option `{path}`: {}", error.message),
     }

@@ -25,31 +25,20 @@ pub trait Plugin: 'static + Sized {
     }
 }
 
-macro_rules! plugin_kind {
-    ($ty:ty, $kind:literal $(, $options:expr)?) => {
-        impl Plugin for $ty {
-            const KIND: &'static str = $kind;
-            fn name(&self) -> &'static str {
-                self.name
-            }
-            fn description(&self) -> &'static str {
-                self.description
-            }
-            fn all() -> Vec<&'static Self> {
-                let mut all: Vec<&'static Self> = inventory::iter::<$ty>.into_iter().collect();
-                all.sort_by_key(|p| p.name);
-                all
-            }
-            $(fn options(&self) -> Option<toml::Table> {
-                $options(self)
-            })?
-        }
-    };
+impl Plugin for EnvPlugin {
+    const KIND: &'static str = "env";
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn description(&self) -> &'static str {
+        self.description
+    }
+    fn all() -> Vec<&'static Self> {
+        let mut all: Vec<&'static Self> = inventory::iter::<EnvPlugin>.into_iter().collect();
+        all.sort_by_key(|p| p.name);
+        all
+    }
 }
-
-// An algorithm's options are its `[agent]` table resolved from nothing: every default.
-plugin_kind!(AlgorithmPlugin, "algorithm", |p: &AlgorithmPlugin| (p.resolve)(&toml::Table::new()).ok());
-plugin_kind!(EnvPlugin, "env");
 
 /// A name that no plugin of the kind registered.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]

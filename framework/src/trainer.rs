@@ -250,7 +250,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     }
     tch::manual_seed(run.seed as i64);
     let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
-    let agent = (config.algorithm.build)(&ctx, &run.agent).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
+    let agent = config.agent.build(&ctx).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
     let replay = agent.replay_settings();
     let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
 
@@ -302,8 +302,8 @@ fn read_checkpoint(checkpoints: &Checkpoints, run: &RunConfig, run_dir: &Path) -
     let mut saved = saved.with_context(|| format!("checkpoint {} holds no readable config", path.display()))?;
     // Compare like with like: the saved `[agent]` as today's plugin resolves it (a critic an
     // older d2q wrote as a name, `"layernorm-mlp"`, is the table of its defaults now).
-    if let Ok(resolved) = registry::find::<crate::AlgorithmPlugin>(&saved.algo).map_err(|_| ()).and_then(|p| (p.resolve)(&saved.agent).map_err(|_| ())) {
-        saved.agent = resolved;
+    if let Ok(agent) = crate::agent::parse_agent(&saved.algo, &saved.agent) {
+        saved.agent = crate::agent::agent_table(&*agent);
     }
     run.check_resumable_from(&saved).map_err(|e| anyhow::anyhow!("--resume {}: {e}", run_dir.display()))?;
     let progress: Progress = state.json(PROGRESS_SECTION)?;
