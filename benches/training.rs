@@ -102,7 +102,8 @@ fn env_step(c: &mut Criterion) {
 /// critics and the fused ensemble through autograd, and the fused ensemble's written-out passes
 /// (what training runs), in float32 and bfloat16.
 fn twin_critics(c: &mut Criterion) {
-    use d2q_framework::critic::{build_ensemble, CriticSpec, MlpCriticConfig, SeparateCritics};
+    use d2q_framework::critic::{build_ensemble, CriticSpec, SeparateCritics};
+    use d2q_framework::MlpCriticConfig;
     use d2q_framework::layers::Precision;
     use tch::{nn::VarStore, Device, Kind, Tensor};
     tch::set_num_threads(1);

@@ -10,7 +10,7 @@ fn registry_holds_every_expected_plugin() {
     assert!(names::<CriticPlugin>().contains(&"mlp"));
     assert!(names::<ReplayBufferPlugin>().contains(&"uniform"));
     assert!(names::<EnvPlugin>().contains(&"Pendulum-v1"));
-    let listing = registry::listing();
+    let listing = d2q_framework::api::listing::listing();
     for name in ["td3", "d2q", "ddpg", "mlp", "uniform", "Pendulum-v1"] {
         assert!(listing.lines().any(|l| l.trim_start().starts_with(name)), "`d2q list` shows {name}:\n{listing}");
     }

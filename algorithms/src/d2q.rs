@@ -664,7 +664,8 @@ mod tests {
     use crate::networks::gaussian;
     use crate::td3::{Td3, Td3Config};
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};
-    use d2q_framework::critic::{Critic, CriticSpec, MlpCritic};
+    use d2q_framework::critic::{Critic, CriticSpec};
+    use d2q_framework::MlpCritic;
     use tch::nn::VarStore;
     use tch::Device;
 

@@ -411,7 +411,8 @@ pub fn restore(state: &State, actor: &mut ActorNetworks, critics: &mut CriticNet
 #[cfg(test)]
 mod tests {
     use super::*;
-    use d2q_framework::critic::{MlpCriticConfig, SeparateCritics};
+    use d2q_framework::critic::SeparateCritics;
+    use d2q_framework::MlpCriticConfig;
     use tch::Kind;
 
     /// Actor and twin critics; the critics fused (written-out backward pass) or built

@@ -22,7 +22,6 @@ use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
 use d2q_framework::config::{self, Override};
-use d2q_framework::registry;
 use d2q_framework::run_dir::RunDir;
 use d2q_framework::trainer::{self, Interrupted, TrainOptions};
 
@@ -171,7 +170,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Train(args) => train(&args),
         Command::List => {
-            print!("{}", registry::listing());
+            print!("{}", d2q_framework::api::listing::listing());
             Ok(())
         }
         Command::Sweep(args) => sweep::sweep(&args),

@@ -1,33 +1,67 @@
 //! d2q's framework: the traits every plugin implements ([`Env`], [`Critic`], [`Agent`],
 //! [`ReplayBuffer`]), the registry that finds plugins by name, the run configuration, and the
-//! off-policy training loop.
+//! off-policy training loop, in four groups by job: [`api`] (what a plugin implements), [`run`]
+//! (running one), [`nn`] (the network engine) and [`plugins`] (the ones shipped here). No
+//! module imports one that imports it back: `plugins` and `run` build on `api`; `api`'s critic
+//! traits name `nn`'s pass types (`Tape`, `Gradients`, `Precision`), and `nn`'s Adam saves into
+//! `api`'s checkpoint `State`, which imports nothing.
 //!
 //! Dependencies point one way: algorithm and environment crates depend on this one, never the
 //! reverse. Environments speak plain `f64` slices ([`Env`]); only critics, agents and replay
 //! buffers see `tch` tensors.
 
-pub mod agent;
-pub mod backprop;
-pub mod checkpoint;
-pub mod config;
-pub mod critic;
-pub mod env;
-pub mod layers;
-pub mod mkl;
-pub mod optimizer;
-pub mod plugin_config;
-pub mod registry;
-pub mod replay_buffer;
-pub mod run_dir;
-pub mod space;
-pub mod target_network;
-pub mod trainer;
+/// What plugins implement and how they are found: the four traits, their config traits and
+/// registrations, spaces, config errors, the registry and `d2q list`'s text.
+pub mod api {
+    pub mod agent;
+    pub mod checkpoint;
+    pub mod config_error;
+    pub mod critic;
+    pub mod env;
+    pub mod listing;
+    pub mod plugin_config;
+    pub mod registry;
+    pub mod replay_buffer;
+    pub mod space;
+}
+
+/// Running a run: the run configuration, the off-policy trainer, the run directory and its
+/// files.
+pub mod run {
+    pub mod config;
+    pub mod run_dir;
+    pub mod trainer;
+}
+
+/// The neural-network engine under the algorithms: layers on libtorch, written-out forward
+/// and backward passes, MKL's products, Adam with its state exposed, soft updates.
+pub mod nn {
+    pub mod backprop;
+    pub mod layers;
+    pub mod mkl;
+    pub mod optimizer;
+    pub mod target_network;
+}
+
+/// The plugins d2q ships in this crate: the `mlp` critic and the `uniform` replay buffer.
+pub mod plugins {
+    pub mod mlp_critic;
+    pub mod uniform_replay_buffer;
+}
+
+// The modules at their earlier, flat paths (`d2q_framework::critic`), which plugin crates use.
+pub use api::{agent, checkpoint, critic, env, plugin_config, registry, replay_buffer, space};
+pub use nn::{backprop, layers, mkl, optimizer, target_network};
+pub use run::{config, run_dir, trainer};
 
 pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Metrics, ReplaySettings};
-pub use config::{ConfigError, Override, RunConfig};
-pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, MlpCritic, MlpCriticConfig};
+pub use api::config_error::ConfigError;
+pub use config::{Override, RunConfig};
+pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec};
 pub use env::{Env, EnvError, EnvPlugin, Step};
-pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferChoice, ReplayBufferConfig, ReplayBufferPlugin, Transition, UniformReplayBuffer, UniformReplayBufferConfig};
+pub use plugins::mlp_critic::{MlpCritic, MlpCriticConfig};
+pub use plugins::uniform_replay_buffer::{UniformReplayBuffer, UniformReplayBufferConfig};
+pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferChoice, ReplayBufferConfig, ReplayBufferPlugin, Transition};
 pub use space::BoxSpace;
 
 /// Makes this crate's tests that seed or draw from torch's global generator take turns (cargo

@@ -16,7 +16,7 @@
 use tch::nn::VarStore;
 use tch::Tensor;
 
-use crate::checkpoint::State;
+use crate::api::checkpoint::State;
 
 /// One parameter's Adam step as libtorch ops (seven passes over the tensor): the path for
 /// tensors [`fused_step`] does not take (on a GPU).

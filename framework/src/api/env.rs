@@ -3,8 +3,8 @@
 //! Nothing here knows about tensors, so an environment can be written and tested without the NN
 //! library.
 
-use crate::config::ConfigError;
-use crate::space::BoxSpace;
+use crate::api::config_error::ConfigError;
+use crate::api::space::BoxSpace;
 
 /// What one call to [`Env::step`] returns, as in Gymnasium's API.
 ///

@@ -16,7 +16,7 @@
 //!   physics state exactly.
 //! - Every `checkpoint_every` steps, at the end, and when interrupted, a checkpoint holds the
 //!   agent, the replay buffer, every generator and counter, and the log files' lengths
-//!   ([`crate::checkpoint`]). Resumed from it, a run continues bit for bit as if it had never
+//!   ([`crate::api::checkpoint`]). Resumed from it, a run continues bit for bit as if it had never
 //!   stopped (on the CPU with the same thread count).
 //! - A non-finite action, reward, observation, loss or Q value stops the run with an error that
 //!   names the step and the quantity, before anything of that step is checkpointed.
@@ -33,14 +33,14 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 
-use crate::agent::{ActMode, Agent, AgentContext};
-use crate::checkpoint::{f32_bytes, f32s, Checkpoints, State};
-use crate::config::{ConfigError, ResolvedConfig, RunConfig};
-use crate::env::Env;
-use crate::registry;
-use crate::replay_buffer::{ReplayBuffer, Transition};
-use crate::run_dir::{EvalResult, LogLengths, RunDir};
-use crate::space::BoxSpace;
+use crate::api::agent::{ActMode, Agent, AgentContext};
+use crate::api::checkpoint::{f32_bytes, f32s, Checkpoints, State};
+use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
+use crate::api::env::Env;
+use crate::api::registry;
+use crate::api::replay_buffer::{ReplayBuffer, Transition};
+use crate::run::run_dir::{EvalResult, LogLengths, RunDir};
+use crate::api::space::BoxSpace;
 
 /// Offset of the evaluation env's seed from the run seed (the TD3 reference's `seed + 100`).
 pub const EVAL_SEED_OFFSET: u64 = 100;
@@ -302,8 +302,8 @@ fn read_checkpoint(checkpoints: &Checkpoints, run: &RunConfig, run_dir: &Path) -
     let mut saved = saved.with_context(|| format!("checkpoint {} holds no readable config", path.display()))?;
     // Compare like with like: the saved `[agent]` as today's plugin resolves it (a critic an
     // older d2q wrote as a name, `"layernorm-mlp"`, is the table of its defaults now).
-    if let Ok(agent) = crate::agent::parse_agent(&saved.algo, &saved.agent) {
-        saved.agent = crate::agent::agent_table(&*agent);
+    if let Ok(agent) = crate::api::agent::parse_agent(&saved.algo, &saved.agent) {
+        saved.agent = crate::api::agent::agent_table(&*agent);
     }
     run.check_resumable_from(&saved).map_err(|e| anyhow::anyhow!("--resume {}: {e}", run_dir.display()))?;
     let progress: Progress = state.json(PROGRESS_SECTION)?;

@@ -15,7 +15,7 @@ pub fn soft_update(target: &VarStore, online: &VarStore, tau: f64) {
             let o = online_vars.get(&name).unwrap_or_else(|| panic!("soft_update: no online variable named {name}"));
             // t += tau (o - t), in place so that views holding `t` see it: one pass in Rust on
             // the CPU, libtorch's lerp elsewhere.
-            let fused = crate::optimizer::with_cpu_slices([&t, o], |[t, o]| {
+            let fused = crate::nn::optimizer::with_cpu_slices([&t, o], |[t, o]| {
                 let tau = tau as f32;
                 t.iter_mut().zip(o.iter()).for_each(|(t, o)| *t += tau * (o - *t));
             });

@@ -12,8 +12,8 @@ use std::fmt;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use crate::config::{parse_table, ConfigError};
-use crate::registry::{self, Plugin};
+use crate::api::config_error::{parse_table, ConfigError};
+use crate::api::registry::{self, Plugin};
 
 /// What every plugin kind's config trait object offers.
 pub trait PluginConfig {

@@ -3,11 +3,7 @@
 //! A crate's registrations only reach a binary if the binary links that crate: the linker drops
 //! crates nothing references. Binaries therefore call each plugin crate's `link()` function.
 
-
-use crate::agent::AlgorithmPlugin;
-use crate::critic::CriticPlugin;
-use crate::env::EnvPlugin;
-use crate::replay_buffer::ReplayBufferPlugin;
+use crate::api::env::EnvPlugin;
 
 /// A kind of plugin, with its registrations reachable by name.
 pub trait Plugin: 'static + Sized {
@@ -88,50 +84,12 @@ pub fn names<P: Plugin>() -> Vec<&'static str> {
     P::all().iter().map(|p| p.name()).collect()
 }
 
-/// `options: a = 1, b = 2, ...` in lines of at most 100 characters, each indented by `indent`
-/// spaces, broken between options.
-fn options_lines(options: &toml::Table, indent: usize) -> String {
-    let (mut out, mut line) = (String::new(), String::from("options:"));
-    let count = options.len();
-    for (i, (key, value)) in options.iter().enumerate() {
-        let item = format!("{key} = {value}{}", if i + 1 < count { "," } else { "" });
-        if indent + line.len() + 1 + item.len() > 100 {
-            out.push_str(&format!("{:indent$}{line}\n", ""));
-            line = String::from("        ");
-        } else {
-            line.push(' ');
-        }
-        line.push_str(&item);
-    }
-    out.push_str(&format!("{:indent$}{line}\n", ""));
-    out
-}
-
-/// The text `d2q list` prints: every plugin of every kind with its description and options.
-pub fn listing() -> String {
-    fn section<P: Plugin>(out: &mut String, title: &str) {
-        out.push_str(title);
-        out.push('\n');
-        let all = P::all();
-        let width = all.iter().map(|p| p.name().len()).max().unwrap_or(0);
-        for p in all {
-            out.push_str(&format!("  {:width$}  {}\n", p.name(), p.description()));
-            if let Some(options) = p.options().filter(|o| !o.is_empty()) {
-                out.push_str(&options_lines(&options, width + 4));
-            }
-        }
-    }
-    let mut out = String::new();
-    section::<AlgorithmPlugin>(&mut out, "algorithms (algo = ...)");
-    section::<CriticPlugin>(&mut out, "critics (agent.critic = ...)");
-    section::<ReplayBufferPlugin>(&mut out, "replay buffers (agent.replay_buffer = ...)");
-    section::<EnvPlugin>(&mut out, "envs (env = ...)");
-    out
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::api::critic::CriticPlugin;
+    use crate::api::listing::listing;
+    use crate::api::replay_buffer::ReplayBufferPlugin;
 
     #[test]
     fn framework_plugins_are_registered_and_unknown_names_list_the_known_ones() {

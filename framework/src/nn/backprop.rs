@@ -16,7 +16,7 @@
 //! ```
 //!
 //! Two implementations compute the same passes:
-//! - on the CPU, products called directly in MKL ([`crate::mkl`]) and Rust loops for bias, ReLU
+//! - on the CPU, products called directly in MKL ([`crate::nn::mkl`]) and Rust loops for bias, ReLU
 //!   and masks: what training runs, and what acting and target networks run;
 //! - in libtorch ops (on a GPU; and wherever autograd must track the pass, as in tests and for
 //!   callers that differentiate [`Mlp::forward`] themselves).
@@ -30,8 +30,8 @@ use std::ops::Range;
 
 use tch::{Kind, Tensor};
 
-use crate::layers::{Dense, EnsembleDense, Precision};
-use crate::mkl::{self, Gemm};
+use crate::nn::layers::{Dense, EnsembleDense, Precision};
+use crate::nn::mkl::{self, Gemm};
 
 /// The activation after the output layer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -547,7 +547,7 @@ fn add_product(bias: &Tensor, a: &Tensor, b: &Tensor) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::layers::{linear_stack, pytorch_init, EnsembleDense};
+    use crate::nn::layers::{linear_stack, pytorch_init, EnsembleDense};
     use tch::nn::{Module, VarStore};
     use tch::Device;
 
@@ -601,7 +601,7 @@ mod tests {
         tch::manual_seed(3);
         let vs = VarStore::new(Device::Cpu);
         let hidden = linear_stack(&(vs.root() / "h"), 5, &[16, 12], Precision::F32);
-        let out = crate::layers::linear(&(vs.root() / "o"), 12, 3);
+        let out = crate::nn::layers::linear(&(vs.root() / "o"), 12, 3);
         let mlp = Mlp::dense(&hidden, &out, OutputActivation::Tanh);
         let x = Tensor::randn([1, 20, 5], (Kind::Float, Device::Cpu));
         // The pass equals the layers applied one by one.

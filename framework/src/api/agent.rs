@@ -4,10 +4,10 @@ use std::path::Path;
 
 use serde::de::DeserializeOwned;
 
-use crate::checkpoint::State;
-use crate::config::ConfigError;
-use crate::plugin_config::{options_without_type, parse_options, parse_plugin, PluginConfig, Registration};
-use crate::replay_buffer::{Batch, ReplayBufferChoice};
+use crate::api::checkpoint::State;
+use crate::api::config_error::ConfigError;
+use crate::api::plugin_config::{options_without_type, parse_options, parse_plugin, PluginConfig, Registration};
+use crate::api::replay_buffer::{Batch, ReplayBufferChoice};
 
 /// Named scalar diagnostics of one update (`critic_loss`, `q1_mean`, ...), in a stable order.
 pub type Metrics = Vec<(&'static str, f64)>;
@@ -77,7 +77,7 @@ pub struct AgentContext {
 /// Implement it for the algorithm's config struct (`#[serde(deny_unknown_fields, default)]`,
 /// a doc comment with the default on every field) under `#[typetag::serde(name = "td3")]`, and
 /// submit `AlgorithmPlugin::of::<YourConfig>()` with `inventory::submit!`. A config's `algo`
-/// is the `type` of its `[agent]` table (see [`crate::plugin_config`]).
+/// is the `type` of its `[agent]` table (see [`crate::api::plugin_config`]).
 #[typetag::serde(tag = "type")]
 pub trait AlgorithmConfig: dyn_clone::DynClone + std::fmt::Debug + Send + Sync {
     /// One line shown by `d2q list`.

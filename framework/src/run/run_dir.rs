@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::Checkpoints;
+use crate::api::checkpoint::Checkpoints;
 use event_file::{EventFile, EVENT_FILE_PREFIX};
 
 /// Files a run writes; an existing directory holding any of them is refused unless forced.

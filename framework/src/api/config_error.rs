@@ -1,0 +1,97 @@
+//! `ConfigError`, and the functions that parse, check and write back one section of a config
+//! (a plugin's options): what every plugin and the run configuration share.
+
+use std::fmt;
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+/// A config value that is wrong, with the dotted path of its key (`agent.batch_size`).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ConfigError {
+    /// Dotted key path; empty for the whole document.
+    pub path: String,
+    /// What is wrong and, where it helps, what would be right.
+    pub message: String,
+}
+
+impl ConfigError {
+    /// An error about the key at `path`.
+    pub fn new(path: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { path: path.into(), message: message.into() }
+    }
+
+    /// An env builder's error placed in the config: a key error under `env_options`, an error
+    /// about the env as a whole (an unknown Gymnasium id, say) on `env`.
+    pub fn under_env_options(self) -> Self {
+        if self.path.is_empty() {
+            Self { path: "env".into(), ..self }
+        } else {
+            self.under("env_options")
+        }
+    }
+
+    /// The same error with its path placed under `prefix` (`batch_size` to `agent.batch_size`).
+    pub fn under(mut self, prefix: &str) -> Self {
+        self.path = if self.path.is_empty() { prefix.to_owned() } else { format!("{prefix}.{}", self.path) };
+        self
+    }
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if self.path.is_empty() {
+            write!(f, "{}", self.message)
+        } else {
+            write!(f, "`{}`: {}", self.path, self.message)
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// Deserialises a table into `T`, reporting the path of the offending key on failure.
+///
+/// `T` should be `#[serde(deny_unknown_fields, default)]` so that typos are caught and absent
+/// keys take their documented defaults. Paths in errors are relative to `table`.
+pub fn parse_table<T: DeserializeOwned>(table: &toml::Table) -> Result<T, ConfigError> {
+    let value = toml::Value::Table(table.clone());
+    serde_path_to_error::deserialize(value).map_err(|err| {
+        let path = err.path().to_string();
+        let path = if path == "." { String::new() } else { path };
+        ConfigError::new(path, friendly_serde_message(&err.inner().to_string()))
+    })
+}
+
+/// `Ok` if `ok`, else an error about `key`: a validation step that reads as one line.
+pub fn ensure(ok: bool, key: &str, message: impl Into<String>) -> Result<(), ConfigError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ConfigError::new(key, message))
+    }
+}
+
+/// Serialises a typed config section back to a table (to write the resolved config).
+///
+/// # Panics
+/// If `T` does not serialise to a TOML table (a programming error in the section's type).
+pub fn to_table<T: Serialize>(section: &T) -> toml::Table {
+    toml::Table::try_from(section).expect("config sections serialise to TOML tables")
+}
+
+/// serde's messages name Rust types (`expected usize`); say what a TOML author would write.
+fn friendly_serde_message(message: &str) -> String {
+    let message = message.lines().next().unwrap_or(message).trim().to_owned();
+    [
+        ("expected usize", "expected a non-negative integer"),
+        ("expected u64", "expected a non-negative integer"),
+        ("expected u32", "expected a non-negative integer"),
+        ("expected i64", "expected an integer"),
+        ("expected f64", "expected a number"),
+        ("expected f32", "expected a number"),
+        ("expected a string", "expected a string (in quotes)"),
+    ]
+    .iter()
+    .fold(message, |m, (from, to)| m.replace(from, to))
+}
