@@ -103,8 +103,8 @@ fn env_step(c: &mut Criterion) {
 /// (what training runs), in float32 and bfloat16.
 fn twin_critics(c: &mut Criterion) {
     use d2q_framework::critic::{build_ensemble, CriticSpec, SeparateCritics};
-    use d2q_framework::MlpCriticConfig;
     use d2q_framework::layers::Precision;
+    use d2q_framework::MlpCriticConfig;
     use tch::{nn::VarStore, Device, Kind, Tensor};
     tch::set_num_threads(1);
     let plugin = &MlpCriticConfig {};

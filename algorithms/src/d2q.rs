@@ -33,10 +33,10 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
-use d2q_framework::critic::CriticOutput;
 use d2q_framework::critic::CriticChoice;
-use d2q_framework::replay_buffer::ReplayBufferChoice;
+use d2q_framework::critic::CriticOutput;
 use d2q_framework::layers::Precision;
+use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -660,10 +660,10 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<D2qConfig>() }
 #[cfg(test)]
 mod tests {
     use super::*;
-    use d2q_framework::config::{parse_table, to_table};
     use crate::networks::gaussian;
     use crate::td3::{Td3, Td3Config};
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};
+    use d2q_framework::config::{parse_table, to_table};
     use d2q_framework::critic::{Critic, CriticSpec};
     use d2q_framework::MlpCritic;
     use tch::nn::VarStore;

@@ -16,8 +16,8 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::critic::CriticChoice;
-use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::layers::Precision;
+use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -201,8 +201,8 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<DdpgConfig>() }
 #[cfg(test)]
 mod tests {
     use super::*;
-    use d2q_framework::config::parse_table;
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};
+    use d2q_framework::config::parse_table;
 
     #[test]
     fn td_target_by_hand() {

@@ -420,7 +420,8 @@ mod tests {
     /// draw from torch's global generator meanwhile, so seeding alone does not make them equal).
     fn networks(like: Option<&(ActorNetworks, CriticNetworks)>) -> (ActorNetworks, CriticNetworks) {
         let ctx = AgentContext { obs_dim: 5, act_dim: 2, seed: 0, device: Device::Cpu };
-        let (mut actor, fused) = build(&ctx, NetworkSpec { hidden: &[16, 12], critic: &MlpCriticConfig {}, critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
+        let (mut actor, fused) =
+            build(&ctx, NetworkSpec { hidden: &[16, 12], critic: &MlpCriticConfig {}, critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
         let Some((like_actor, like_critics)) = like else {
             return (actor, fused);
         };

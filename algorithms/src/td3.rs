@@ -25,8 +25,8 @@ use std::path::Path;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticChoice;
-use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::layers::Precision;
+use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -252,9 +252,9 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3Config>() }
 #[cfg(test)]
 mod tests {
     use super::*;
-    use d2q_framework::config::parse_table;
     use crate::networks::gaussian;
     use crate::test_support::{changed, column, snapshot, tiny_batch, values};
+    use d2q_framework::config::parse_table;
 
     #[test]
     fn clipped_double_q_target_by_hand() {

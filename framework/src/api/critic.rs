@@ -13,10 +13,10 @@ use std::ops::Range;
 use serde::de::DeserializeOwned;
 use tch::{nn, Tensor};
 
-use crate::nn::backprop::{Gradients, Tape};
 use crate::api::config_error::ConfigError;
-use crate::nn::layers::Precision;
 use crate::api::plugin_config::{parse_options, Choice, PluginConfig, Registration};
+use crate::nn::backprop::{Gradients, Tape};
+use crate::nn::layers::Precision;
 
 /// What a critic computes for a batch of (observation, action) pairs.
 pub struct CriticOutput {
@@ -206,7 +206,10 @@ mod tests {
             crate::api::config_error::ensure(self.widen >= 1, "widen", "must be at least 1")
         }
         fn build(&self, path: &nn::Path, spec: &CriticSpec) -> Box<dyn Critic> {
-            Box::new(crate::plugins::mlp_critic::MlpCritic::new(path, &CriticSpec { hidden: spec.hidden.iter().map(|h| h * self.widen).collect(), ..spec.clone() }))
+            Box::new(crate::plugins::mlp_critic::MlpCritic::new(
+                path,
+                &CriticSpec { hidden: spec.hidden.iter().map(|h| h * self.widen).collect(), ..spec.clone() },
+            ))
         }
     }
 
@@ -238,7 +241,8 @@ mod tests {
         let spec = CriticSpec { obs_dim: 2, act_dim: 1, hidden: vec![4], precision: Precision::F32 };
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let _turn = crate::torch_generator_turn();
-        let out = options.0.build(&vs.root(), &spec).forward(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)), &Tensor::zeros([1, 1], (Kind::Float, Device::Cpu)));
+        let out =
+            options.0.build(&vs.root(), &spec).forward(&Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)), &Tensor::zeros([1, 1], (Kind::Float, Device::Cpu)));
         assert_eq!(out.features.size(), vec![1, 12], "the option reached the critic");
     }
 

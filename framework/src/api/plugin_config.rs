@@ -155,7 +155,9 @@ where
         let table = match value {
             toml::Value::String(name) => toml::Table::from_iter([("type".to_owned(), toml::Value::String(name))]),
             toml::Value::Table(table) => table,
-            other => return Err(serde::de::Error::custom(format!("expected a {} name or a table of its `type` and options, got {}", T::KIND, other.type_str()))),
+            other => {
+                return Err(serde::de::Error::custom(format!("expected a {} name or a table of its `type` and options, got {}", T::KIND, other.type_str())))
+            }
         };
         parse_plugin::<T>(table).map(Self).map_err(|e| serde::de::Error::custom(option_error(&e)))
     }

@@ -149,7 +149,6 @@ impl CriticConfig for MlpCriticConfig {
 
 inventory::submit! { CriticPlugin::of::<MlpCriticConfig>() }
 
-
 impl Default for CriticChoice {
     /// The TD3 paper's critic, `"mlp"`.
     fn default() -> Self {

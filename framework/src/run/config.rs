@@ -18,8 +18,8 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-pub use crate::api::config_error::{ensure, parse_table, to_table, ConfigError};
 use crate::api::agent::{agent_table, parse_agent, AlgorithmConfig};
+pub use crate::api::config_error::{ensure, parse_table, to_table, ConfigError};
 use crate::api::registry;
 
 /// Run-level settings: what to train, on what, for how long, and how to evaluate.

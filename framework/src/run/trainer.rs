@@ -35,12 +35,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::api::agent::{ActMode, Agent, AgentContext};
 use crate::api::checkpoint::{f32_bytes, f32s, Checkpoints, State};
-use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
 use crate::api::env::Env;
 use crate::api::registry;
 use crate::api::replay_buffer::{ReplayBuffer, Transition};
-use crate::run::run_dir::{EvalResult, LogLengths, RunDir};
 use crate::api::space::BoxSpace;
+use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
+use crate::run::run_dir::{EvalResult, LogLengths, RunDir};
 
 /// Offset of the evaluation env's seed from the run seed (the TD3 reference's `seed + 100`).
 pub const EVAL_SEED_OFFSET: u64 = 100;
