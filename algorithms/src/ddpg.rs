@@ -46,7 +46,7 @@ pub struct DdpgConfig {
     pub replay_buffer: ReplayBufferChoice,
     /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
     /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
-    /// AMX, see the README).
+    /// AMX, see docs/performance.md).
     pub precision: Precision,
     /// Discount. Default 0.99.
     pub gamma: f64,

@@ -14,7 +14,7 @@ pub enum Precision {
     #[serde(rename = "f32")]
     F32,
     /// bfloat16 products with float32 accumulation: on CPUs with AMX (or AVX-512 BF16) libtorch
-    /// multiplies these shapes several times faster (see the README's Performance section).
+    /// multiplies these shapes several times faster (see docs/performance.md).
     #[serde(rename = "bf16")]
     Bf16,
 }
