@@ -14,21 +14,18 @@ use plotters::prelude::*;
 
 use crate::manifest::{display_value, Setting, MANIFEST_FILE};
 use crate::output_file;
-use crate::run_set::{self, Cell, RunSet, Unfinished};
+use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics;
 
 /// Arguments of `d2q plot`.
 #[derive(Debug, clap::Args)]
 pub struct PlotArgs {
-    /// Run directories, sweep directories, or folders holding them down to three folders deep (runs/, sweeps/, docs/results/).
-    #[arg(required = true, value_name = "DIR")]
-    pub dirs: Vec<PathBuf>,
+    /// The runs to read and the smoothing window.
+    #[command(flatten)]
+    pub runs: RunsArgs,
     /// Write FILE.png and FILE.svg (a .png or .svg extension is dropped), and FILE-lambda.png/.svg for a lambda sweep [default: DIR/learning-curves for one sweep directory, else ./learning-curves].
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
-    /// Evaluations in the trailing moving average of each curve (the paper's 10; 1 = raw curve).
-    #[arg(long, default_value_t = 10, value_name = "N")]
-    pub window: usize,
     /// Runs whose evaluation curve is not complete: use what they have (a cell's curve ends with its shortest run), skip them, or refuse them.
     #[arg(long, value_enum, default_value_t = Unfinished::Include)]
     pub unfinished: Unfinished,
@@ -94,20 +91,19 @@ pub struct Figure {
 
 /// Runs `d2q plot`.
 pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
-    let set = run_set::load(&args.dirs, args.unfinished)?;
+    let set = args.runs.load(args.unfinished)?;
     let stem = match &args.out {
         Some(out) => match out.extension().and_then(|e| e.to_str()) {
             Some("png" | "svg") => out.with_extension(""),
             _ => out.clone(),
         },
-        None => match args.dirs.as_slice() {
+        None => match args.runs.dirs.as_slice() {
             [dir] if dir.join(MANIFEST_FILE).is_file() => dir.join("learning-curves"),
             _ => PathBuf::from("learning-curves"),
         },
     };
-    let mut figures = vec![(stem.clone(), learning_curves(&set, args.window, args.seeds))];
-    if let Some(ablation) = lambda_ablation(&set, args.window) {
+    let mut figures = vec![(stem.clone(), learning_curves(&set, args.runs.window, args.seeds))];
+    if let Some(ablation) = lambda_ablation(&set, args.runs.window) {
         let name = format!("{}-lambda", stem.file_name().map_or("plot".into(), |n| n.to_string_lossy()));
         figures.push((stem.with_file_name(name), ablation));
     }

@@ -16,24 +16,21 @@
 use std::path::PathBuf;
 
 use crate::output_file;
-use crate::run_set::{self, Cell, RunSet, Unfinished};
+use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics::{self, Interval};
 
 /// Arguments of `d2q report`.
 #[derive(Debug, clap::Args)]
 pub struct ReportArgs {
-    /// Run directories, sweep directories, or folders holding them down to three folders deep (runs/, sweeps/, docs/results/).
-    #[arg(required = true, value_name = "DIR")]
-    pub dirs: Vec<PathBuf>,
+    /// The runs to read and the smoothing window.
+    #[command(flatten)]
+    pub runs: RunsArgs,
     /// Write FILE.md and FILE.csv (a .md or .csv extension is dropped) instead of printing Markdown.
     #[arg(long, value_name = "FILE")]
     pub out: Option<PathBuf>,
     /// Print CSV instead of Markdown (when there is no --out).
     #[arg(long)]
     pub csv: bool,
-    /// Evaluations in the trailing moving average of the metric (the paper's 10; 1 = raw curve).
-    #[arg(long, default_value_t = 10, value_name = "N")]
-    pub window: usize,
     /// Bootstrap resamples of the IQM's confidence interval (rliable's default: 50000).
     #[arg(long, default_value_t = 50_000, value_name = "N")]
     pub bootstrap_reps: usize,
@@ -114,11 +111,10 @@ pub fn cell_stats(cell: &Cell, window: usize, bootstrap_reps: usize, fail_below:
 
 /// Runs `d2q report`.
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
-    let set = run_set::load(&args.dirs, args.unfinished)?;
-    let stats: Vec<CellStats> = set.cells.iter().map(|c| cell_stats(c, args.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
-    let markdown = markdown(&set, &stats, args.window);
+    let set = args.runs.load(args.unfinished)?;
+    let stats: Vec<CellStats> = set.cells.iter().map(|c| cell_stats(c, args.runs.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
+    let markdown = markdown(&set, &stats, args.runs.window);
     let csv = csv(&stats);
     match &args.out {
         Some(out) => {

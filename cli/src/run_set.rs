@@ -11,6 +11,29 @@ use std::path::{Path, PathBuf};
 use crate::manifest::{Manifest, Setting};
 use crate::run_record::{config_differences, is_run_dir, RunRecord};
 
+
+/// The runs `d2q plot` and `d2q report` read, and the smoothing window both apply.
+#[derive(Debug, clap::Args)]
+pub struct RunsArgs {
+    /// Run directories, sweep directories, or folders holding them down to three folders deep (runs/, sweeps/, docs/results/).
+    #[arg(required = true, value_name = "DIR")]
+    pub dirs: Vec<PathBuf>,
+    /// Evaluations in the trailing moving average of each curve and of the metric (the paper's 10; 1 = raw curve).
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub window: usize,
+}
+
+impl RunsArgs {
+    /// The runs, grouped into cells, after checking the window.
+    ///
+    /// # Errors
+    /// A window of 0, or what [`load`] refuses.
+    pub fn load(&self, unfinished: Unfinished) -> anyhow::Result<RunSet> {
+        anyhow::ensure!(self.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
+        load(&self.dirs, unfinished)
+    }
+}
+
 /// What to do with runs whose evaluation curve is not complete yet.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Unfinished {
