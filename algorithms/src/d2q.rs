@@ -290,10 +290,7 @@ const COSINE_EPS: f64 = 1e-8;
 pub fn correlation_with_gradient(kind: CorrFeatures, out: &CriticOutput) -> (Tensor, Option<Tensor>, Option<Tensor>) {
     match kind {
         CorrFeatures::LastHidden => {
-            let (corr, grad) = match d2q_framework::mkl::f32_slice(&out.features) {
-                Some(features) => mean_cosine_on_cpu(features, &out.features.size()),
-                None => mean_cosine_in_ops(&out.features),
-            };
+            let (corr, grad) = d2q_framework::nn::cosine::mean_cosine_with_gradient(&out.features, COSINE_EPS);
             (corr, None, Some(grad))
         }
         CorrFeatures::QValues => {
@@ -304,70 +301,6 @@ pub fn correlation_with_gradient(kind: CorrFeatures, out: &CriticOutput) -> (Ten
             (corr.detach(), Some(grad), None)
         }
     }
-}
-
-/// The batch mean of the cosine similarity of `features[0]` and `features[1]` (`[2, batch, f]`)
-/// and its gradient, in libtorch ops (any device).
-fn mean_cosine_in_ops(features: &Tensor) -> (Tensor, Tensor) {
-    tch::no_grad(|| {
-        let batch = features.size()[1] as f64;
-        let norms = features.norm_scalaropt_dim(2, [2], true).clamp_min(COSINE_EPS);
-        let unit = features / &norms;
-        let cos = (unit.get(0) * unit.get(1)).sum_dim_intlist(1, true, Kind::Float);
-        // flip: member 1's unit features against member 0's and the other way round.
-        let grad = (unit.flip([0]) - &unit * cos.unsqueeze(0)) / (norms * batch);
-        (cos.mean(Kind::Float), grad)
-    })
-}
-
-/// [`mean_cosine_in_ops`] in one Rust pass over CPU features `[2, batch, f]` (a dozen libtorch
-/// ops over the features cost several times the arithmetic).
-fn mean_cosine_on_cpu(features: &[f32], size: &[i64]) -> (Tensor, Tensor) {
-    let (batch, width) = (size[1] as usize, size[2] as usize);
-    let (first, second) = features.split_at(batch * width);
-    let mut sum = 0f64;
-    // Written into the tensor itself (every element below): a buffer copied after costs more
-    // than the arithmetic.
-    let grad = d2q_framework::mkl::tensor_from(size, |grad| {
-        let (grad_first, grad_second) = grad.split_at_mut(batch * width);
-        let rows = first.chunks_exact(width).zip(second.chunks_exact(width)).zip(grad_first.chunks_exact_mut(width).zip(grad_second.chunks_exact_mut(width)));
-        for ((f1, f2), (g1, g2)) in rows {
-            let [dot, sq1, sq2] = dot_and_squares(f1, f2);
-            let (n1, n2) = (sq1.sqrt().max(COSINE_EPS as f32), sq2.sqrt().max(COSINE_EPS as f32));
-            let cos = dot / (n1 * n2);
-            sum += f64::from(cos);
-            // dcos/df1 = (f2 / n2 - cos f1 / n1) / n1, and symmetrically; each over the batch.
-            let b = batch as f32;
-            let (w, k1, k2) = (1.0 / (n1 * n2 * b), cos / (n1 * n1 * b), cos / (n2 * n2 * b));
-            for (((g1, g2), &x1), &x2) in g1.iter_mut().zip(g2.iter_mut()).zip(f1).zip(f2) {
-                *g1 = x2 * w - x1 * k1;
-                *g2 = x1 * w - x2 * k2;
-            }
-        }
-    });
-    (Tensor::from((sum / batch as f64) as f32), grad)
-}
-
-/// `[f1 . f2, f1 . f1, f2 . f2]`, summed in 16 lanes so that the loop vectorises.
-fn dot_and_squares(f1: &[f32], f2: &[f32]) -> [f32; 3] {
-    const LANES: usize = 16;
-    let mut lanes = [[0f32; LANES]; 3];
-    let (chunks1, chunks2) = (f1.chunks_exact(LANES), f2.chunks_exact(LANES));
-    let tail = chunks1.remainder().iter().zip(chunks2.remainder());
-    for (a, b) in chunks1.zip(chunks2) {
-        for i in 0..LANES {
-            lanes[0][i] += a[i] * b[i];
-            lanes[1][i] += a[i] * a[i];
-            lanes[2][i] += b[i] * b[i];
-        }
-    }
-    let mut sums = lanes.map(|lane| lane.iter().sum::<f32>());
-    for (a, b) in tail {
-        sums[0] += a * b;
-        sums[1] += a * a;
-        sums[2] += b * b;
-    }
-    sums
 }
 
 /// The gradient of Eq. (qdloss) with respect to the critics' outputs `out` (`[2, batch, ...]`),
@@ -794,15 +727,8 @@ mod tests {
             let loss = CriticLoss::new(&out.q.get(0), &out.q.get(1), &y, &corr, 2.0).total();
             let want = Tensor::run_backward(&[&loss], &[&out.q, &out.features], false, false);
 
-            if kind == CorrFeatures::LastHidden {
-                // Both implementations of the cosine's gradient (`correlation_with_gradient`
-                // below takes the CPU one).
-                let (corr_ops, grad_ops) = mean_cosine_in_ops(&out.features);
-                let (corr_cpu, grad_cpu) = mean_cosine_on_cpu(&values(&out.features.detach()), &out.features.size());
-                close(corr_ops.double_value(&[]), corr.double_value(&[]));
-                assert!(grad_ops.allclose(&grad_cpu, 1e-5, 1e-7, false), "cosine gradient in ops {grad_ops} vs on the CPU {grad_cpu}");
-                close(corr_cpu.double_value(&[]), corr.double_value(&[]));
-            }
+            // Both implementations of the cosine's gradient are checked against autograd in
+            // `d2q_framework::nn::cosine`; `correlation_with_gradient` takes the CPU one here.
             let (corr_by_hand, grad_q_corr, grad_features_corr) = correlation_with_gradient(kind, &out);
             close(corr_by_hand.double_value(&[]), corr.double_value(&[]));
             let (grad_q, grad_features) = critic_loss_gradient(&out, &y, &corr_by_hand, (grad_q_corr, grad_features_corr), 2.0);

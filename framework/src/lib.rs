@@ -34,9 +34,11 @@ pub mod run {
 }
 
 /// The neural-network engine under the algorithms: layers on libtorch, written-out forward
-/// and backward passes, MKL's products, Adam with its state exposed, soft updates.
+/// and backward passes, the cosine similarity D2Q decorrelates with, MKL's products, Adam with
+/// its state exposed, soft updates.
 pub mod nn {
     pub mod backprop;
+    pub mod cosine;
     pub mod layers;
     pub mod mkl;
     pub mod optimizer;
