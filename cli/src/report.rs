@@ -113,7 +113,8 @@ pub fn cell_stats(cell: &Cell, window: usize, bootstrap_reps: usize, fail_below:
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
     let set = args.runs.load(args.unfinished)?;
-    let stats: Vec<CellStats> = set.cells.iter().map(|c| cell_stats(c, args.runs.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
+    let stats: Vec<CellStats> =
+        set.cells.iter().map(|c| cell_stats(c, args.runs.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
     let markdown = markdown(&set, &stats, args.runs.window);
     let csv = csv(&stats);
     match &args.out {

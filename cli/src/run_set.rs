@@ -11,7 +11,6 @@ use std::path::{Path, PathBuf};
 use crate::manifest::{Manifest, Setting};
 use crate::run_record::{config_differences, is_run_dir, RunRecord};
 
-
 /// The runs `d2q plot` and `d2q report` read, and the smoothing window both apply.
 #[derive(Debug, clap::Args)]
 pub struct RunsArgs {
