@@ -23,6 +23,22 @@ fn unknown_critic_lists_the_known_ones() {
     assert_one_line_error(&out, &["--set agent.critic=layernorm-mlp", "unknown critic `layernorm-mlp`", "known: mlp"]);
 }
 
+/// Numbers an env's types accept but its physics cannot use are refused before anything is
+/// written, naming the key.
+#[test]
+fn non_finite_and_out_of_range_env_options_name_their_key() {
+    let dir = tempfile::tempdir().unwrap();
+    for (env, setting, message) in [
+        ("Pendulum-v1", "env_options.g=nan", "must be finite, got NaN"),
+        ("Hopper-v5", "env_options.healthy_z_range=[2.0, 0.7]", "its low end must not exceed its high end"),
+        ("HalfCheetah-v5", "env_options.reset_noise_scale=-0.1", "must be a non-negative number"),
+    ] {
+        let out = d2q(&["train", "--env", env, "--set", setting], dir.path());
+        assert_one_line_error(&out, &[&format!("--set {setting}: "), message]);
+        assert!(!dir.path().join("runs").exists(), "nothing written for {setting}");
+    }
+}
+
 #[test]
 fn unknown_env_lists_the_native_ones_and_the_gym_prefix() {
     let dir = tempfile::tempdir().unwrap();

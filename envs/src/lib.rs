@@ -4,6 +4,7 @@
 
 pub mod gym_bridge;
 pub mod mujoco;
+pub mod option_checks;
 pub mod pendulum;
 pub mod venv;
 

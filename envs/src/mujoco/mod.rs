@@ -49,15 +49,17 @@ pub fn make(name: &str, options: &toml::Table) -> Result<Box<dyn MujocoTask>, Co
     })
 }
 
-/// The task's options: its `defaults` with the user's `[env_options]` on top; unknown keys and
-/// wrong types are errors naming the key. `xml` is accepted as a short name for `xml_file`.
+/// The task's options: its `defaults` with the user's `[env_options]` on top; unknown keys,
+/// wrong types and bad numbers ([`crate::option_checks`]) are errors naming the key. `xml` is accepted as a short name for `xml_file`.
 fn parse_options<T: Serialize + DeserializeOwned>(defaults: T, options: &toml::Table) -> Result<T, ConfigError> {
     let mut merged = toml::Table::try_from(defaults).expect("task options serialise to a table");
     for (key, value) in options {
         let key = if key == "xml" { "xml_file" } else { key.as_str() };
         merged.insert(key.to_owned(), value.clone());
     }
-    parse_table(&merged)
+    let parsed = parse_table(&merged)?;
+    crate::option_checks::check_options(&parsed)?;
+    Ok(parsed)
 }
 
 fn build(name: &str, options: &toml::Table) -> Result<Box<dyn Env>, ConfigError> {
