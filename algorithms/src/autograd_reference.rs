@@ -26,6 +26,7 @@
 
 use std::path::Path;
 
+use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::layers::{linear, Dense, Precision};
@@ -370,6 +371,10 @@ impl AlgorithmConfig for Td3AutogradConfig {
         check_td3(&self.0)
     }
 
+    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
+        self.0.memory_needs(obs_dim, act_dim)
+    }
+
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
         Ok(Box::new(AutogradAgent::td3(ctx, self.0.clone())?))
     }
@@ -390,6 +395,10 @@ impl AlgorithmConfig for D2qAutogradConfig {
 
     fn validate(&self) -> Result<(), ConfigError> {
         check_d2q(&self.0)
+    }
+
+    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
+        self.0.memory_needs(obs_dim, act_dim)
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

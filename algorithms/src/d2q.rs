@@ -31,6 +31,7 @@
 
 use std::path::Path;
 
+use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticChoice;
@@ -581,6 +582,10 @@ impl AlgorithmConfig for D2qConfig {
 
     fn validate(&self) -> Result<(), ConfigError> {
         D2qConfig::validate(self)
+    }
+
+    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
+        self.shared().memory_needs(obs_dim, act_dim, 2)
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

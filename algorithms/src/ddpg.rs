@@ -14,6 +14,7 @@
 
 use std::path::Path;
 
+use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
@@ -189,6 +190,10 @@ impl AlgorithmConfig for DdpgConfig {
 
     fn validate(&self) -> Result<(), ConfigError> {
         self.shared().validate()
+    }
+
+    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
+        self.shared().memory_needs(obs_dim, act_dim, 1)
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

@@ -1,6 +1,7 @@
 //! Checks of the hyperparameters that TD3, D2Q and DDPG share (same names, same meaning, as in
 //! Stable-Baselines3 every algorithm uses the same names).
 
+use d2q_framework::api::memory::{mlp_params, trained_network_bytes, MemoryNeed};
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
@@ -49,6 +50,19 @@ impl Shared<'_> {
     /// The replay buffer these settings ask for.
     pub fn replay_settings(&self) -> ReplaySettings {
         ReplaySettings { buffer: self.replay_buffer.clone(), capacity: self.buffer_size, batch_size: self.batch_size }
+    }
+
+    /// What these settings hold in memory for a task of `obs_dim` and `act_dim` with `critics`
+    /// critics: the replay buffer (float32 rows of observation, action, reward, next
+    /// observation and `terminated`), and the actor and critics (MLPs of `hidden`) with their
+    /// targets and Adam's moments.
+    pub fn memory_needs(&self, obs_dim: usize, act_dim: usize, critics: usize) -> Vec<MemoryNeed> {
+        let row = (2 * obs_dim + act_dim + 2) as u64 * 4;
+        let params = mlp_params(obs_dim, self.hidden, act_dim).saturating_add(mlp_params(obs_dim + act_dim, self.hidden, 1).saturating_mul(critics as u64));
+        vec![
+            MemoryNeed { what: "the replay buffer", bytes: row.saturating_mul(self.buffer_size as u64), key: "agent.buffer_size" },
+            MemoryNeed { what: "the networks, their targets and Adam's moments", bytes: trained_network_bytes(params), key: "agent.hidden" },
+        ]
     }
 }
 

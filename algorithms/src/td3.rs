@@ -22,6 +22,7 @@
 
 use std::path::Path;
 
+use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticChoice;
@@ -242,6 +243,10 @@ impl AlgorithmConfig for Td3Config {
         Td3Config::validate(self)
     }
 
+    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
+        self.shared().memory_needs(obs_dim, act_dim, 2)
+    }
+
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
         Ok(Box::new(Td3::new(ctx, self.clone())?))
     }
@@ -363,6 +368,17 @@ mod tests {
         ] {
             assert!(!changed(&snapshot(a), b));
         }
+    }
+
+    #[test]
+    fn memory_needs_by_hand() {
+        use d2q_framework::AlgorithmConfig;
+        let needs = Td3Config::default().memory_needs(11, 3);
+        // Hopper's rows: 11 + 3 + 1 + 11 + 1 float32s, a million of them.
+        assert_eq!((needs[0].key, needs[0].bytes), ("agent.buffer_size", 1_000_000 * 27 * 4));
+        // Actor 11-400-300-3 and two critics 14-400-300-1, four float32 copies of each parameter.
+        let (actor, critic) = (4400 + 400 + 120_000 + 300 + 900 + 3, 5600 + 400 + 120_000 + 300 + 300 + 1);
+        assert_eq!((needs[1].key, needs[1].bytes), ("agent.hidden", (actor + 2 * critic) * 16));
     }
 
     #[test]

@@ -131,7 +131,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let run = &resolved.run;
     if args.resume.is_none() {
         RunDir::ensure_free(&run_dir, args.force)?;
-        eprintln!("training {} on {} for {} steps (seed {}) into {}", run.algo, run.env, run.steps, run.seed, run_dir.display());
+        let memory = d2q_framework::api::memory::human(resolved.memory);
+        eprintln!("training {} on {} for {} steps (seed {}; about {memory} of memory) into {}", run.algo, run.env, run.steps, run.seed, run_dir.display());
     }
     let options =
         TrainOptions { progress: !args.quiet, force: args.force, resume: args.resume.is_some(), interrupt: Some(interrupt_flag()?), stop_after: None };

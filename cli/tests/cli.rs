@@ -39,6 +39,23 @@ fn non_finite_and_out_of_range_env_options_name_their_key() {
     }
 }
 
+/// A run that asks for more memory than the machine has is refused before anything is
+/// allocated or written, at the key that sizes the largest part (these once aborted, panicked in
+/// libtorch, or were killed by the kernel).
+#[test]
+fn a_run_that_cannot_fit_in_memory_is_one_line_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    for (setting, key) in [
+        ("agent.buffer_size=100000000000", "lower agent.buffer_size"),
+        ("agent.hidden=[100000,100000]", "lower agent.hidden"),
+        ("agent.hidden=[2000000000]", "lower agent.hidden"),
+    ] {
+        let out = d2q(&["train", "--algo", "td3", "--steps", "300", "--set", setting], dir.path());
+        assert_one_line_error(&out, &[&format!("--set {setting}: needs about "), "this machine allows about", key]);
+        assert!(!dir.path().join("runs").exists(), "nothing written for {setting}");
+    }
+}
+
 #[test]
 fn unknown_env_lists_the_native_ones_and_the_gym_prefix() {
     let dir = tempfile::tempdir().unwrap();

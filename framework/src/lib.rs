@@ -19,6 +19,7 @@ pub mod api {
     pub mod critic;
     pub mod env;
     pub mod listing;
+    pub mod memory;
     pub mod plugin_config;
     pub mod registry;
     pub mod replay_buffer;

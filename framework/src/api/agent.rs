@@ -86,6 +86,12 @@ pub trait AlgorithmConfig: dyn_clone::DynClone + std::fmt::Debug + Send + Sync {
     fn validate(&self) -> Result<(), ConfigError>;
     /// The agent, its networks initialised from torch's global generator.
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError>;
+    /// What the agent and its replay buffer will hold in memory for a task of these
+    /// dimensions (checked against the machine before anything is allocated); empty when
+    /// unknown.
+    fn memory_needs(&self, _obs_dim: usize, _act_dim: usize) -> Vec<crate::api::memory::MemoryNeed> {
+        Vec::new()
+    }
 }
 
 dyn_clone::clone_trait_object!(AlgorithmConfig);

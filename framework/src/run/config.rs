@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::api::agent::{agent_table, parse_agent, AlgorithmConfig};
 pub use crate::api::config_error::{ensure, parse_table, to_table, ConfigError};
+use crate::api::memory::{self, MemoryNeed};
 use crate::api::registry;
 
 /// Run-level settings: what to train, on what, for how long, and how to evaluate.
@@ -282,6 +283,9 @@ pub struct ResolvedConfig {
     pub run: RunConfig,
     /// The algorithm and its hyperparameters, typed and validated.
     pub agent: Box<dyn AlgorithmConfig>,
+    /// About how many bytes the run will hold ([`crate::api::memory`]); checked against what the
+    /// machine allows.
+    pub memory: u64,
 }
 
 /// Where a config came from, to point errors at the right line.
@@ -360,10 +364,17 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     run.validate().map_err(|e| source.locate(e))?;
     let env = registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
     // Build the env once so that a bad `[env_options]` key or model file fails here, with its line.
-    (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under_env_options()))?;
+    let built = (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under_env_options()))?;
     let agent = parse_agent(&run.algo, &run.agent).map_err(|e| source.locate(e))?;
     run.agent = agent_table(&*agent);
-    Ok(ResolvedConfig { run, agent })
+    // Before anything is allocated or written: a run that cannot fit is one line, not an abort.
+    let mut needs = agent.memory_needs(built.observation_space().dim(), built.action_space().dim());
+    if let (true, Some(buffer)) = (run.checkpoint_buffer, needs.iter().find(|n| n.key == "agent.buffer_size").cloned()) {
+        needs.push(MemoryNeed { what: "the replay buffer and its copy while a checkpoint is written", bytes: buffer.bytes.saturating_mul(2), ..buffer });
+        needs.retain(|n| n.what != buffer.what);
+    }
+    let memory = memory::check(&needs, memory::allowed_bytes()).map_err(|e| source.locate(e))?;
+    Ok(ResolvedConfig { run, agent, memory })
 }
 
 fn read_config_file(path: &Path) -> anyhow::Result<String> {
