@@ -250,7 +250,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     }
     tch::manual_seed(run.seed as i64);
     let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
-    let agent = config.agent.build(&ctx).map_err(|e| anyhow::anyhow!("{}", e.under("agent")))?;
+    let agent = without_panics("building the agent's networks", || config.agent.build(&ctx).map_err(|e| anyhow::anyhow!("{}", e.under("agent"))))?;
     let replay = agent.replay_settings();
     let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
 
@@ -292,6 +292,27 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
         }
     };
     trainer.train(dir, options)
+}
+
+/// `build()` with a panic turned into a one-line error: libtorch's allocator fails through a
+/// panic in tch when a tensor cannot be allocated (a size the memory estimate let through), and
+/// a panic prints a backtrace, not a message a user can act on.
+fn without_panics<T>(what: &str, build: impl FnOnce() -> anyhow::Result<T>) -> anyhow::Result<T> {
+    // The panic hook is the process's: one swap at a time, so that runs built on other threads
+    // (tests) cannot leave the silent one in place.
+    static SWAP: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = SWAP.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(build));
+    std::panic::set_hook(hook);
+    result.unwrap_or_else(|payload| {
+        let message = payload.downcast_ref::<String>().map(String::as_str).or_else(|| payload.downcast_ref::<&str>().copied()).unwrap_or("a panic");
+        // tch's message is libtorch's error as Rust debug text: its frames after an escaped "\n".
+        let first = message.split("\\n").next().and_then(|m| m.lines().next()).unwrap_or(message);
+        let first = first.find("DefaultCPUAllocator: ").map_or(first, |at| &first[at..]).trim();
+        Err(anyhow::anyhow!("{what} failed: {first} (lower agent.hidden or agent.buffer_size)"))
+    })
 }
 
 /// The newest good checkpoint of a run and the trainer's progress in it, after checking that
@@ -519,5 +540,24 @@ impl Trainer<'_> {
         self.agent.checkpoint(&mut state).context("checkpointing the agent")?;
         self.buffer.checkpoint(&mut state, self.run.checkpoint_buffer);
         self.checkpoints.save(self.progress.step, &state)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_panic_while_building_is_a_one_line_error() {
+        let err = without_panics("building x", || -> anyhow::Result<()> { panic!("a failure\nbacktrace ...") }).unwrap_err();
+        assert_eq!(err.to_string(), "building x failed: a failure (lower agent.hidden or agent.buffer_size)");
+        // What tch's panic says when libtorch cannot allocate (seen under `ulimit -v`).
+        let tch = r#"called `Result::unwrap()` on an `Err` value: Torch("[enforce fail at alloc_cpu.cpp:127] err == 0. DefaultCPUAllocator: can't allocate memory: you tried to allocate 1152000000 bytes. Error code 12 (Cannot allocate memory)\nframe #0: c10::ThrowEnforceNotMet")"#;
+        let err = without_panics("building x", || -> anyhow::Result<()> { panic!("{tch}") }).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "building x failed: DefaultCPUAllocator: can't allocate memory: you tried to allocate 1152000000 bytes. Error code 12 (Cannot allocate memory) (lower agent.hidden or agent.buffer_size)"
+        );
+        assert_eq!(without_panics("building x", || Ok(7)).unwrap(), 7);
     }
 }
