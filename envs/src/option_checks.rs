@@ -4,16 +4,14 @@
 //! these; a NaN gravity or an empty healthy range would otherwise train on nonsense.
 
 use d2q_framework::ConfigError;
-use serde::Serialize;
 
-/// Checks the options `options` (a task's parsed options, defaults included) as the module
+/// Checks the `[env_options]` table `options` (after its types were checked) as the module
 /// says; the error names the key (`g`, `healthy_z_range`).
 ///
 /// # Errors
 /// A non-finite number, a range whose low end exceeds its high end, or a negative `*_scale`.
-pub fn check_options<T: Serialize>(options: &T) -> Result<(), ConfigError> {
-    let table = toml::Table::try_from(options).expect("env options serialise to a table");
-    for (key, value) in &table {
+pub fn check_options(options: &toml::Table) -> Result<(), ConfigError> {
+    for (key, value) in options {
         let numbers: Vec<f64> = match value {
             toml::Value::Float(x) => vec![*x],
             toml::Value::Array(items) => items.iter().filter_map(toml::Value::as_float).collect(),
@@ -39,24 +37,24 @@ pub fn check_options<T: Serialize>(options: &T) -> Result<(), ConfigError> {
 mod tests {
     use super::*;
 
-    #[derive(Serialize)]
-    struct Options {
-        g: f64,
-        healthy_z_range: (f64, f64),
-        reset_noise_scale: f64,
-        frame_skip: usize,
+    fn options(g: f64, healthy_z_range: (f64, f64), reset_noise_scale: f64) -> toml::Table {
+        let mut table = toml::Table::new();
+        table.insert("g".into(), g.into());
+        table.insert("healthy_z_range".into(), toml::Value::Array(vec![healthy_z_range.0.into(), healthy_z_range.1.into()]));
+        table.insert("reset_noise_scale".into(), reset_noise_scale.into());
+        table.insert("frame_skip".into(), 4.into());
+        table
     }
 
     #[test]
     fn bad_numbers_name_their_key() {
-        let good = || Options { g: 9.81, healthy_z_range: (0.2, 1.0), reset_noise_scale: 0.1, frame_skip: 4 };
-        assert!(check_options(&good()).is_ok());
-        let path = |o: Options| check_options(&o).unwrap_err().to_string();
-        assert_eq!(path(Options { g: f64::NAN, ..good() }), "`g`: must be finite, got NaN");
-        assert_eq!(path(Options { g: f64::INFINITY, ..good() }), "`g`: must be finite, got inf");
-        assert_eq!(path(Options { healthy_z_range: (1.0, 0.2), ..good() }), "`healthy_z_range`: is [1, 0.2]: its low end must not exceed its high end");
-        assert_eq!(path(Options { healthy_z_range: (0.2, f64::NAN), ..good() }), "`healthy_z_range`: must be numbers, got NaN");
-        assert!(check_options(&Options { healthy_z_range: (0.7, f64::INFINITY), ..good() }).is_ok(), "an open range");
-        assert_eq!(path(Options { reset_noise_scale: -0.1, ..good() }), "`reset_noise_scale`: must be a non-negative number, got -0.1");
+        assert!(check_options(&options(9.81, (0.2, 1.0), 0.1)).is_ok());
+        let path = |o: toml::Table| check_options(&o).unwrap_err().to_string();
+        assert_eq!(path(options(f64::NAN, (0.2, 1.0), 0.1)), "`g`: must be finite, got NaN");
+        assert_eq!(path(options(f64::INFINITY, (0.2, 1.0), 0.1)), "`g`: must be finite, got inf");
+        assert_eq!(path(options(9.81, (1.0, 0.2), 0.1)), "`healthy_z_range`: is [1, 0.2]: its low end must not exceed its high end");
+        assert_eq!(path(options(9.81, (0.2, f64::NAN), 0.1)), "`healthy_z_range`: must be numbers, got NaN");
+        assert!(check_options(&options(9.81, (0.7, f64::INFINITY), 0.1)).is_ok(), "an open range");
+        assert_eq!(path(options(9.81, (0.2, 1.0), -0.1)), "`reset_noise_scale`: must be a non-negative number, got -0.1");
     }
 }

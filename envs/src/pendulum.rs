@@ -20,7 +20,7 @@ use d2q_framework::env::check_action;
 use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, EnvPlugin, Step};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 const MAX_SPEED: f64 = 8.0;
 const MAX_TORQUE: f64 = 2.0;
@@ -29,7 +29,7 @@ const MASS: f64 = 1.0;
 const LENGTH: f64 = 1.0;
 
 /// Options of Pendulum-v1 (`[env_options]`), as `gymnasium.make("Pendulum-v1", g=...)` takes.
-#[derive(Clone, Debug, Deserialize, Serialize)]
+#[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PendulumOptions {
     /// Gravity in m/s^2. Default 10.0 (Gymnasium's).
@@ -127,12 +127,12 @@ impl Env for Pendulum {
 }
 
 fn build(_name: &str, options: &toml::Table) -> Result<Box<dyn Env>, ConfigError> {
-    let options: PendulumOptions = parse_table(options)?;
-    crate::option_checks::check_options(&options)?;
-    if options.max_episode_steps == 0 {
+    let parsed: PendulumOptions = parse_table(options)?;
+    crate::option_checks::check_options(options)?;
+    if parsed.max_episode_steps == 0 {
         return Err(ConfigError::new("max_episode_steps", "must be at least 1"));
     }
-    Ok(Box::new(Pendulum::new(options)))
+    Ok(Box::new(Pendulum::new(parsed)))
 }
 
 d2q_framework::inventory::submit! {

@@ -58,7 +58,7 @@ fn parse_options<T: Serialize + DeserializeOwned>(defaults: T, options: &toml::T
         merged.insert(key.to_owned(), value.clone());
     }
     let parsed = parse_table(&merged)?;
-    crate::option_checks::check_options(&parsed)?;
+    crate::option_checks::check_options(&merged)?;
     Ok(parsed)
 }
 

@@ -369,9 +369,8 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     run.agent = agent_table(&*agent);
     // Before anything is allocated or written: a run that cannot fit is one line, not an abort.
     let mut needs = agent.memory_needs(built.observation_space().dim(), built.action_space().dim());
-    if let (true, Some(buffer)) = (run.checkpoint_buffer, needs.iter().find(|n| n.key == "agent.buffer_size").cloned()) {
-        needs.push(MemoryNeed { what: "the replay buffer and its copy while a checkpoint is written", bytes: buffer.bytes.saturating_mul(2), ..buffer });
-        needs.retain(|n| n.what != buffer.what);
+    if let (true, Some(buffer)) = (run.checkpoint_buffer, needs.iter_mut().find(|n| n.key == "agent.buffer_size")) {
+        *buffer = MemoryNeed { what: "the replay buffer and its copy while a checkpoint is written", bytes: buffer.bytes.saturating_mul(2), key: buffer.key };
     }
     let memory = memory::check(&needs, memory::allowed_bytes()).map_err(|e| source.locate(e))?;
     Ok(ResolvedConfig { run, agent, memory })
