@@ -13,11 +13,12 @@
 //! `cfrc_ext` is current because each step ends with `mj_rnePostConstraint`.
 //! Reset: `qpos0 + U(±reset_noise_scale)`, `qvel0 + reset_noise_scale * N(0, 1)`.
 
-use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
+use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
+use super::native::{Native, Scored, Task};
+use super::parse_options;
 use super::sim::{model_path, squared_norm, MujocoSim, VelocityNoise};
-use super::{parse_options, MujocoTask};
 
 /// A body given by index or by name, as Gymnasium's `main_body: int | str`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -84,14 +85,12 @@ impl Default for AntOptions {
 /// The Ant-v5 task.
 pub struct Ant {
     options: AntOptions,
-    sim: MujocoSim,
     main_body: usize,
-    observation_space: BoxSpace,
 }
 
 impl Ant {
-    /// Builds the task from `[env_options]`.
-    pub fn new(options: &toml::Table) -> Result<Self, ConfigError> {
+    /// Builds the env from `[env_options]`.
+    pub fn env(options: &toml::Table) -> Result<Native<Self>, ConfigError> {
         let options = parse_options(AntOptions::default(), options)?;
         let sim = MujocoSim::load("Ant-v5", &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
         let nbody = sim.data().xpos().len();
@@ -100,75 +99,57 @@ impl Ant {
             BodyRef::Index(i) => return Err(ConfigError::new("main_body", format!("body {i} does not exist; the model has {nbody} bodies"))),
             BodyRef::Name(name) => sim.try_body_id(name).ok_or_else(|| ConfigError::new("main_body", format!("the model has no body `{name}`")))?,
         };
-        let contact_dim = if options.include_cfrc_ext_in_observation { (nbody - 1) * 6 } else { 0 };
-        let obs_dim = sim.init_qpos().len() - 2 + sim.init_qvel().len() + contact_dim;
-        Ok(Self { options, sim, main_body, observation_space: BoxSpace::uniform(obs_dim, f64::NEG_INFINITY, f64::INFINITY) })
+        Ok(Native::new(Self { options, main_body }, sim))
     }
 
-    fn contact_forces(&self) -> impl Iterator<Item = f64> + '_ {
+    fn contact_forces<'a>(&self, sim: &'a MujocoSim) -> impl Iterator<Item = f64> + 'a {
         let (lo, hi) = self.options.contact_force_range;
-        self.sim.data().cfrc_ext().iter().flatten().map(move |f| f.clamp(lo, hi))
+        sim.data().cfrc_ext().iter().flatten().map(move |f| f.clamp(lo, hi))
     }
 
-    fn observation(&self) -> Vec<f64> {
-        let data = self.sim.data();
-        let mut obs: Vec<f64> = data.qpos()[2..].iter().chain(data.qvel()).copied().collect();
-        if self.options.include_cfrc_ext_in_observation {
-            obs.extend(self.contact_forces().skip(6));
-        }
-        obs
-    }
-
-    fn is_healthy(&self) -> bool {
-        let (qpos, qvel) = (self.sim.data().qpos(), self.sim.data().qvel());
+    fn is_healthy(&self, sim: &MujocoSim) -> bool {
+        let (qpos, qvel) = (sim.data().qpos(), sim.data().qvel());
         let (min_z, max_z) = self.options.healthy_z_range;
         qpos.iter().chain(qvel).all(|v| v.is_finite()) && min_z <= qpos[2] && qpos[2] <= max_z
     }
 
-    fn main_body_xy(&self) -> [f64; 2] {
-        let p = self.sim.data().xpos()[self.main_body];
+    fn main_body_xy(&self, sim: &MujocoSim) -> [f64; 2] {
+        let p = sim.data().xpos()[self.main_body];
         [p[0], p[1]]
     }
 }
 
-impl Env for Ant {
-    fn id(&self) -> &str {
-        "Ant-v5"
+impl Task for Ant {
+    fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
+        let data = sim.data();
+        let mut obs: Vec<f64> = data.qpos()[2..].iter().chain(data.qvel()).copied().collect();
+        if self.options.include_cfrc_ext_in_observation {
+            obs.extend(self.contact_forces(sim).skip(6));
+        }
+        obs
     }
 
-    fn observation_space(&self) -> &BoxSpace {
-        &self.observation_space
+    fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>) {
+        sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Normal)
     }
 
-    fn action_space(&self) -> &BoxSpace {
-        self.sim.action_space()
-    }
-
-    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
-        self.sim.begin_reset(seed);
-        let (qpos, qvel) = self.sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Normal);
-        Ok(self.set_state(&qpos, &qvel))
-    }
-
-    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
-        let before = self.main_body_xy();
-        self.sim.do_simulation(action)?;
-        let after = self.main_body_xy();
-        let dt = self.sim.dt();
+    fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {
+        let before = self.main_body_xy(sim);
+        sim.do_simulation(action)?;
+        let after = self.main_body_xy(sim);
+        let dt = sim.dt();
         let (x_velocity, y_velocity) = ((after[0] - before[0]) / dt, (after[1] - before[1]) / dt);
         let o = &self.options;
-        let healthy = self.is_healthy();
+        let healthy = self.is_healthy(sim);
         let forward = x_velocity * o.forward_reward_weight;
         let survive = if healthy { o.healthy_reward } else { 0.0 };
         let ctrl_cost = o.ctrl_cost_weight * squared_norm(action);
-        let contact_cost = o.contact_cost_weight * self.contact_forces().map(|f| f * f).sum::<f64>();
-        let qpos = self.sim.data().qpos();
+        let contact_cost = o.contact_cost_weight * self.contact_forces(sim).map(|f| f * f).sum::<f64>();
+        let qpos = sim.data().qpos();
         let (x, y) = (qpos[0], qpos[1]);
-        Ok(Step {
-            obs: self.observation(),
+        Ok(Scored {
             reward: forward + survive - ctrl_cost - contact_cost,
             terminated: !healthy && o.terminate_when_unhealthy,
-            truncated: self.sim.truncated(),
             info: vec![
                 ("x_position".into(), x),
                 ("y_position".into(), y),
@@ -181,16 +162,5 @@ impl Env for Ant {
                 ("reward_survive".into(), survive),
             ],
         })
-    }
-}
-
-impl MujocoTask for Ant {
-    fn sim(&self) -> &MujocoSim {
-        &self.sim
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
-        self.sim.set_state(qpos, qvel);
-        self.observation()
     }
 }

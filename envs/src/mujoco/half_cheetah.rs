@@ -8,11 +8,12 @@
 //!
 //! Reset: `qpos0 + U(±reset_noise_scale)`, `qvel0 + reset_noise_scale * N(0, 1)`.
 
-use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
+use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
+use super::native::{Native, Scored, Task};
+use super::parse_options;
 use super::sim::{model_path, squared_norm, MujocoSim, VelocityNoise};
-use super::{parse_options, MujocoTask};
 
 /// Options of HalfCheetah-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -48,56 +49,37 @@ impl Default for HalfCheetahOptions {
 /// The HalfCheetah-v5 task.
 pub struct HalfCheetah {
     options: HalfCheetahOptions,
-    sim: MujocoSim,
-    observation_space: BoxSpace,
 }
 
 impl HalfCheetah {
-    /// Builds the task from `[env_options]`.
-    pub fn new(options: &toml::Table) -> Result<Self, ConfigError> {
+    /// Builds the env from `[env_options]`.
+    pub fn env(options: &toml::Table) -> Result<Native<Self>, ConfigError> {
         let options = parse_options(HalfCheetahOptions::default(), options)?;
         let sim = MujocoSim::load("HalfCheetah-v5", &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
-        let obs_dim = sim.init_qpos().len() - 1 + sim.init_qvel().len();
-        Ok(Self { options, sim, observation_space: BoxSpace::uniform(obs_dim, f64::NEG_INFINITY, f64::INFINITY) })
-    }
-
-    fn observation(&self) -> Vec<f64> {
-        let data = self.sim.data();
-        data.qpos()[1..].iter().chain(data.qvel()).copied().collect()
+        Ok(Native::new(Self { options }, sim))
     }
 }
 
-impl Env for HalfCheetah {
-    fn id(&self) -> &str {
-        "HalfCheetah-v5"
+impl Task for HalfCheetah {
+    fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
+        let data = sim.data();
+        data.qpos()[1..].iter().chain(data.qvel()).copied().collect()
     }
 
-    fn observation_space(&self) -> &BoxSpace {
-        &self.observation_space
+    fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>) {
+        sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Normal)
     }
 
-    fn action_space(&self) -> &BoxSpace {
-        self.sim.action_space()
-    }
-
-    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
-        self.sim.begin_reset(seed);
-        let (qpos, qvel) = self.sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Normal);
-        Ok(self.set_state(&qpos, &qvel))
-    }
-
-    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
-        let x_before = self.sim.data().qpos()[0];
-        self.sim.do_simulation(action)?;
-        let x_after = self.sim.data().qpos()[0];
-        let x_velocity = (x_after - x_before) / self.sim.dt();
+    fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {
+        let x_before = sim.data().qpos()[0];
+        sim.do_simulation(action)?;
+        let x_after = sim.data().qpos()[0];
+        let x_velocity = (x_after - x_before) / sim.dt();
         let forward = self.options.forward_reward_weight * x_velocity;
         let ctrl_cost = self.options.ctrl_cost_weight * squared_norm(action);
-        Ok(Step {
-            obs: self.observation(),
+        Ok(Scored {
             reward: forward - ctrl_cost,
             terminated: false,
-            truncated: self.sim.truncated(),
             info: vec![
                 ("x_position".into(), x_after),
                 ("x_velocity".into(), x_velocity),
@@ -105,16 +87,5 @@ impl Env for HalfCheetah {
                 ("reward_ctrl".into(), -ctrl_cost),
             ],
         })
-    }
-}
-
-impl MujocoTask for HalfCheetah {
-    fn sim(&self) -> &MujocoSim {
-        &self.sim
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
-        self.sim.set_state(qpos, qvel);
-        self.observation()
     }
 }

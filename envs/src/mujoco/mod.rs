@@ -11,6 +11,7 @@ pub mod ant;
 pub mod half_cheetah;
 pub mod inverted_double_pendulum;
 pub mod inverted_pendulum;
+pub mod native;
 pub mod planar_walker;
 pub mod reacher;
 pub mod sim;
@@ -20,6 +21,7 @@ use d2q_framework::{ConfigError, Env, EnvPlugin};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+pub use native::{Native, Scored, Task};
 pub use sim::MujocoSim;
 
 /// A native MuJoCo task: an [`Env`] whose physical state can be set, for parity tests against
@@ -38,13 +40,13 @@ pub const TASKS: [&str; 7] = ["Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Inverted
 pub fn make(name: &str, options: &toml::Table) -> Result<Box<dyn MujocoTask>, ConfigError> {
     use planar_walker::{PlanarWalker, Walker};
     Ok(match name {
-        "Hopper-v5" => Box::new(PlanarWalker::new(Walker::Hopper, options)?),
-        "Walker2d-v5" => Box::new(PlanarWalker::new(Walker::Walker2d, options)?),
-        "HalfCheetah-v5" => Box::new(half_cheetah::HalfCheetah::new(options)?),
-        "Ant-v5" => Box::new(ant::Ant::new(options)?),
-        "Reacher-v5" => Box::new(reacher::Reacher::new(options)?),
-        "InvertedPendulum-v5" => Box::new(inverted_pendulum::InvertedPendulum::new(options)?),
-        "InvertedDoublePendulum-v5" => Box::new(inverted_double_pendulum::InvertedDoublePendulum::new(options)?),
+        "Hopper-v5" => Box::new(PlanarWalker::env(Walker::Hopper, options)?),
+        "Walker2d-v5" => Box::new(PlanarWalker::env(Walker::Walker2d, options)?),
+        "HalfCheetah-v5" => Box::new(half_cheetah::HalfCheetah::env(options)?),
+        "Ant-v5" => Box::new(ant::Ant::env(options)?),
+        "Reacher-v5" => Box::new(reacher::Reacher::env(options)?),
+        "InvertedPendulum-v5" => Box::new(inverted_pendulum::InvertedPendulum::env(options)?),
+        "InvertedDoublePendulum-v5" => Box::new(inverted_double_pendulum::InvertedDoublePendulum::env(options)?),
         other => return Err(ConfigError::new("env", format!("`{other}` is not a native MuJoCo task; known: {}", TASKS.join(", ")))),
     })
 }

@@ -12,12 +12,12 @@
 //! `[qpos, qvel][2:]` lies strictly inside `healthy_state_range`; Walker2d checks z and angle only.
 //! Reset: `qpos0`, `qvel0` plus uniform noise in `±reset_noise_scale`.
 
-use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
-
+use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
+use super::native::{Native, Scored, Task};
+use super::parse_options;
 use super::sim::{clip, model_path, squared_norm, MujocoSim, VelocityNoise};
-use super::{parse_options, MujocoTask};
 
 /// Which of the two walkers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -81,8 +81,6 @@ impl WalkerOptions {
 pub struct PlanarWalker {
     walker: Walker,
     options: WalkerOptions,
-    sim: MujocoSim,
-    observation_space: BoxSpace,
 }
 
 fn inside((low, high): (f64, f64), v: f64) -> bool {
@@ -90,22 +88,16 @@ fn inside((low, high): (f64, f64), v: f64) -> bool {
 }
 
 impl PlanarWalker {
-    /// Builds the task from `[env_options]`.
-    pub fn new(walker: Walker, options: &toml::Table) -> Result<Self, ConfigError> {
+    /// Builds the env from `[env_options]`.
+    pub fn env(walker: Walker, options: &toml::Table) -> Result<Native<Self>, ConfigError> {
         let options = parse_options(WalkerOptions::defaults(walker), options)?;
         let id = if walker == Walker::Hopper { "Hopper-v5" } else { "Walker2d-v5" };
         let sim = MujocoSim::load(id, &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
-        let obs_dim = sim.init_qpos().len() + sim.init_qvel().len() - 1;
-        Ok(Self { walker, options, sim, observation_space: BoxSpace::uniform(obs_dim, f64::NEG_INFINITY, f64::INFINITY) })
+        Ok(Native::new(Self { walker, options }, sim))
     }
 
-    fn observation(&self) -> Vec<f64> {
-        let data = self.sim.data();
-        data.qpos()[1..].iter().copied().chain(clip(data.qvel(), 10.0)).collect()
-    }
-
-    fn is_healthy(&self) -> bool {
-        let (qpos, qvel) = (self.sim.data().qpos(), self.sim.data().qvel());
+    fn is_healthy(&self, sim: &MujocoSim) -> bool {
+        let (qpos, qvel) = (sim.data().qpos(), sim.data().qvel());
         let (z, angle) = (qpos[1], qpos[2]);
         let state_ok = match self.walker {
             Walker::Hopper => qpos[2..].iter().chain(qvel).all(|&v| inside(self.options.healthy_state_range, v)),
@@ -115,44 +107,30 @@ impl PlanarWalker {
     }
 }
 
-impl Env for PlanarWalker {
-    fn id(&self) -> &str {
-        match self.walker {
-            Walker::Hopper => "Hopper-v5",
-            Walker::Walker2d => "Walker2d-v5",
-        }
+impl Task for PlanarWalker {
+    fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
+        let data = sim.data();
+        data.qpos()[1..].iter().copied().chain(clip(data.qvel(), 10.0)).collect()
     }
 
-    fn observation_space(&self) -> &BoxSpace {
-        &self.observation_space
+    fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>) {
+        sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Uniform)
     }
 
-    fn action_space(&self) -> &BoxSpace {
-        self.sim.action_space()
-    }
-
-    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
-        self.sim.begin_reset(seed);
-        let (qpos, qvel) = self.sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Uniform);
-        Ok(self.set_state(&qpos, &qvel))
-    }
-
-    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
-        let x_before = self.sim.data().qpos()[0];
-        self.sim.do_simulation(action)?;
-        let x_after = self.sim.data().qpos()[0];
-        let x_velocity = (x_after - x_before) / self.sim.dt();
+    fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {
+        let x_before = sim.data().qpos()[0];
+        sim.do_simulation(action)?;
+        let x_after = sim.data().qpos()[0];
+        let x_velocity = (x_after - x_before) / sim.dt();
         let o = &self.options;
-        let healthy = self.is_healthy();
+        let healthy = self.is_healthy(sim);
         let forward = o.forward_reward_weight * x_velocity;
         let survive = if healthy { o.healthy_reward } else { 0.0 };
         let ctrl_cost = o.ctrl_cost_weight * squared_norm(action);
-        let z_distance = self.sim.data().qpos()[1] - self.sim.init_qpos()[1];
-        Ok(Step {
-            obs: self.observation(),
+        let z_distance = sim.data().qpos()[1] - sim.init_qpos()[1];
+        Ok(Scored {
             reward: forward + survive - ctrl_cost,
             terminated: !healthy && o.terminate_when_unhealthy,
-            truncated: self.sim.truncated(),
             info: vec![
                 ("x_position".into(), x_after),
                 ("z_distance_from_origin".into(), z_distance),
@@ -162,16 +140,5 @@ impl Env for PlanarWalker {
                 ("reward_survive".into(), survive),
             ],
         })
-    }
-}
-
-impl MujocoTask for PlanarWalker {
-    fn sim(&self) -> &MujocoSim {
-        &self.sim
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
-        self.sim.set_state(qpos, qvel);
-        self.observation()
     }
 }

@@ -10,11 +10,12 @@
 //! Reset: `qpos0 + U(±0.1)`, the target drawn uniform in `[-0.2, 0.2]^2` until inside the disc of
 //! radius 0.2, `qvel0 + U(±0.005)` with the target's velocity zeroed.
 
-use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
+use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
+use super::native::{Native, Scored, Task};
+use super::parse_options;
 use super::sim::{model_path, squared_norm, MujocoSim};
-use super::{parse_options, MujocoTask};
 
 /// Options of Reacher-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -41,93 +42,65 @@ impl Default for ReacherOptions {
 /// The Reacher-v5 task.
 pub struct Reacher {
     options: ReacherOptions,
-    sim: MujocoSim,
     fingertip: usize,
     target: usize,
-    observation_space: BoxSpace,
 }
 
 impl Reacher {
-    /// Builds the task from `[env_options]`.
-    pub fn new(options: &toml::Table) -> Result<Self, ConfigError> {
+    /// Builds the env from `[env_options]`.
+    pub fn env(options: &toml::Table) -> Result<Native<Self>, ConfigError> {
         let options = parse_options(ReacherOptions::default(), options)?;
         let sim = MujocoSim::load("Reacher-v5", &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
         let (fingertip, target) = (sim.body_id("fingertip")?, sim.body_id("target")?);
         if sim.init_qpos().len() < 4 || sim.init_qvel().len() < 2 {
             return Err(ConfigError::new("xml_file", "Reacher needs a model with two arm joints and two target joints"));
         }
-        Ok(Self { options, sim, fingertip, target, observation_space: BoxSpace::uniform(10, f64::NEG_INFINITY, f64::INFINITY) })
+        Ok(Native::new(Self { options, fingertip, target }, sim))
     }
 
     /// `fingertip - target`, from the bodies' frames.
-    fn to_target(&self) -> [f64; 3] {
-        let xpos = self.sim.data().xpos();
+    fn to_target(&self, sim: &MujocoSim) -> [f64; 3] {
+        let xpos = sim.data().xpos();
         let (f, t) = (xpos[self.fingertip], xpos[self.target]);
         [f[0] - t[0], f[1] - t[1], f[2] - t[2]]
     }
+}
 
-    fn observation(&self) -> Vec<f64> {
-        let (qpos, qvel) = (self.sim.data().qpos(), self.sim.data().qvel());
-        let v = self.to_target();
+impl Task for Reacher {
+    fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
+        let (qpos, qvel) = (sim.data().qpos(), sim.data().qvel());
+        let v = self.to_target(sim);
         let mut obs: Vec<f64> = qpos[..2].iter().map(|q| q.cos()).chain(qpos[..2].iter().map(|q| q.sin())).collect();
         obs.extend(&qpos[2..]);
         obs.extend(&qvel[..2]);
         obs.extend(&v[..2]);
         obs
     }
-}
 
-impl Env for Reacher {
-    fn id(&self) -> &str {
-        "Reacher-v5"
-    }
-
-    fn observation_space(&self) -> &BoxSpace {
-        &self.observation_space
-    }
-
-    fn action_space(&self) -> &BoxSpace {
-        self.sim.action_space()
-    }
-
-    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
-        self.sim.begin_reset(seed);
-        let (nq, nv) = (self.sim.init_qpos().len(), self.sim.init_qvel().len());
-        let mut qpos: Vec<f64> = self.sim.uniform(-0.1, 0.1, nq).iter().zip(self.sim.init_qpos()).map(|(n, q)| n + q).collect();
+    fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>) {
+        let (nq, nv) = (sim.init_qpos().len(), sim.init_qvel().len());
+        let mut qpos: Vec<f64> = sim.uniform(-0.1, 0.1, nq).iter().zip(sim.init_qpos()).map(|(n, q)| n + q).collect();
         let goal = loop {
-            let g = self.sim.uniform(-0.2, 0.2, 2);
+            let g = sim.uniform(-0.2, 0.2, 2);
             if (g[0] * g[0] + g[1] * g[1]).sqrt() < 0.2 {
                 break g;
             }
         };
         qpos[nq - 2..].copy_from_slice(&goal);
-        let mut qvel: Vec<f64> = self.sim.uniform(-0.005, 0.005, nv).iter().zip(self.sim.init_qvel()).map(|(n, v)| v + n).collect();
+        let mut qvel: Vec<f64> = sim.uniform(-0.005, 0.005, nv).iter().zip(sim.init_qvel()).map(|(n, v)| v + n).collect();
         qvel[nv - 2..].fill(0.0);
-        Ok(self.set_state(&qpos, &qvel))
+        (qpos, qvel)
     }
 
-    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
-        self.sim.do_simulation(action)?;
-        let v = self.to_target();
+    fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {
+        sim.do_simulation(action)?;
+        let v = self.to_target(sim);
         let reward_dist = -(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() * self.options.reward_dist_weight;
         let reward_ctrl = -squared_norm(action) * self.options.reward_control_weight;
-        Ok(Step {
-            obs: self.observation(),
+        Ok(Scored {
             reward: reward_dist + reward_ctrl,
             terminated: false,
-            truncated: self.sim.truncated(),
             info: vec![("reward_dist".into(), reward_dist), ("reward_ctrl".into(), reward_ctrl)],
         })
-    }
-}
-
-impl MujocoTask for Reacher {
-    fn sim(&self) -> &MujocoSim {
-        &self.sim
-    }
-
-    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
-        self.sim.set_state(qpos, qvel);
-        self.observation()
     }
 }

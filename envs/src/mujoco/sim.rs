@@ -72,6 +72,11 @@ impl MujocoSim {
         Ok(Self { id, data, frame_skip, init_qpos, init_qvel, action_space, max_episode_steps, elapsed: 0, started: false, rng: Pcg64::seed_from_u64(0) })
     }
 
+    /// The task's id (for example `Hopper-v5`).
+    pub fn id(&self) -> &'static str {
+        self.id
+    }
+
     /// The MuJoCo data (positions, velocities, forces).
     pub fn data(&self) -> &MjData<Box<MjModel>> {
         &self.data

@@ -1,0 +1,86 @@
+//! The one [`Env`] of every native MuJoCo task: [`Native`] steps the simulation, keeps the time
+//! limit and builds the [`Step`]; a [`Task`] says only what differs between tasks (the
+//! observation, the reset state, the reward and termination), as Gymnasium's per-task files do
+//! on top of its `MujocoEnv`.
+
+use d2q_framework::{BoxSpace, Env, EnvError, Step};
+
+use super::sim::MujocoSim;
+use super::MujocoTask;
+
+/// What one MuJoCo task adds to the shared simulation.
+pub trait Task {
+    /// The observation of the simulation's current state.
+    fn observation(&self, sim: &MujocoSim) -> Vec<f64>;
+    /// The `(qpos, qvel)` an episode starts from, drawn from `sim`'s generator (already reseeded
+    /// and reset by [`MujocoSim::begin_reset`]).
+    fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>);
+    /// Applies `action` (through [`MujocoSim::do_simulation`]) and scores the transition.
+    fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError>;
+}
+
+/// A task's score of one transition: everything of a [`Step`] but the observation and the time limit.
+pub struct Scored {
+    /// The reward.
+    pub reward: f64,
+    /// Whether the episode ended in a terminal state.
+    pub terminated: bool,
+    /// Gymnasium's `info` entries, in its order.
+    pub info: Vec<(String, f64)>,
+}
+
+/// A native MuJoCo env: a [`Task`] over its [`MujocoSim`].
+pub struct Native<T> {
+    task: T,
+    sim: MujocoSim,
+    observation_space: BoxSpace,
+}
+
+impl<T: Task> Native<T> {
+    /// The env of `task` on `sim`; the observation space is unbounded, of the task's observation's length.
+    pub fn new(task: T, sim: MujocoSim) -> Self {
+        let obs_dim = task.observation(&sim).len();
+        Self { task, sim, observation_space: BoxSpace::uniform(obs_dim, f64::NEG_INFINITY, f64::INFINITY) }
+    }
+
+    /// The task.
+    pub fn task(&self) -> &T {
+        &self.task
+    }
+}
+
+impl<T: Task> Env for Native<T> {
+    fn id(&self) -> &str {
+        self.sim.id()
+    }
+
+    fn observation_space(&self) -> &BoxSpace {
+        &self.observation_space
+    }
+
+    fn action_space(&self) -> &BoxSpace {
+        self.sim.action_space()
+    }
+
+    fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError> {
+        self.sim.begin_reset(seed);
+        let (qpos, qvel) = self.task.initial_state(&mut self.sim);
+        Ok(self.set_state(&qpos, &qvel))
+    }
+
+    fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
+        let Scored { reward, terminated, info } = self.task.step(&mut self.sim, action)?;
+        Ok(Step { obs: self.task.observation(&self.sim), reward, terminated, truncated: self.sim.truncated(), info })
+    }
+}
+
+impl<T: Task> MujocoTask for Native<T> {
+    fn sim(&self) -> &MujocoSim {
+        &self.sim
+    }
+
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Vec<f64> {
+        self.sim.set_state(qpos, qvel);
+        self.task.observation(&self.sim)
+    }
+}
