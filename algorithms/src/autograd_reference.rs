@@ -38,7 +38,7 @@ use tch::nn::{self, Module, OptimizerConfig, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::d2q::{ActorObjective, Beta, CorrFeatures, D2qConfig, Expectation, TargetMin};
-use crate::hyperparameters::Shared;
+use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, NOISE_SEED};
 use crate::td3::Td3Config;
 
@@ -97,9 +97,10 @@ struct Common {
 }
 
 impl Common {
-    fn new(shared: Shared<'_>, policy_noise: f64, noise_clip: f64, policy_delay: u64) -> Self {
-        let (lr, gamma, tau, exploration_noise) = (shared.lr, shared.gamma, shared.tau, shared.exploration_noise);
-        Self { lr, gamma, tau, exploration_noise, policy_noise, noise_clip, policy_delay, replay: shared.replay_settings() }
+    fn new(common: &ActorCriticConfig, twin_delayed: &TwinDelayedConfig) -> Self {
+        let (lr, gamma, tau, exploration_noise) = (common.lr, common.gamma, common.tau, common.exploration_noise);
+        let TwinDelayedConfig { policy_noise, noise_clip, policy_delay } = *twin_delayed;
+        Self { lr, gamma, tau, exploration_noise, policy_noise, noise_clip, policy_delay, replay: common.replay_settings() }
     }
 }
 
@@ -126,16 +127,15 @@ impl AutogradAgent {
     /// TD3 (seed torch's generator first, as for [`crate::td3::Td3::new`]).
     pub fn td3(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
         check_td3(&config)?;
-        let common = Common::new(config.shared(), config.policy_noise, config.noise_clip, config.policy_delay);
-        let hidden = config.hidden.clone();
-        Self::build(ctx, &hidden, common, Algorithm::Td3)
+        let common = Common::new(&config.common, &config.twin_delayed);
+        Self::build(ctx, &config.common.hidden, common, Algorithm::Td3)
     }
 
     /// D2Q (seed torch's generator first, as for [`crate::d2q::D2q::new`]).
     pub fn d2q(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
         check_d2q(&config)?;
-        let common = Common::new(config.shared(), config.policy_noise, config.noise_clip, config.policy_delay);
-        let hidden = config.hidden.clone();
+        let common = Common::new(&config.common, &config.twin_delayed);
+        let hidden = config.common.hidden.clone();
         Self::build(ctx, &hidden, common, Algorithm::D2q(config))
     }
 
@@ -343,15 +343,15 @@ impl Agent for AutogradAgent {
 /// What the references implement of TD3's config: everything but other critics and bf16.
 fn check_td3(config: &Td3Config) -> Result<(), ConfigError> {
     config.validate()?;
-    ensure(config.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
-    ensure(config.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")
+    ensure(config.common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
+    ensure(config.common.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")
 }
 
 /// What the references implement of D2Q's config.
 fn check_d2q(config: &D2qConfig) -> Result<(), ConfigError> {
     config.validate()?;
-    ensure(config.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
-    ensure(config.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")?;
+    ensure(config.common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
+    ensure(config.common.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")?;
     ensure(config.expectation != Expectation::RunningMean, "expectation", "the autograd reference implements \"target\" and \"batch-mean\" only")?;
     ensure(config.corr_features == CorrFeatures::LastHidden, "corr_features", "the autograd reference implements \"last-hidden\" only")
 }
@@ -419,6 +419,7 @@ mod tests {
     use crate::d2q::D2q;
     use crate::networks::{ActorNetworks, CriticNetworks};
     use crate::td3::Td3;
+    use crate::test_support::config;
 
     const OBS: i64 = 9;
     const ACT: i64 = 1;
@@ -612,7 +613,7 @@ mod tests {
     /// faster, a shorter horizon.
     #[test]
     fn td3_updates_equal_autograds_with_clipped_noise_and_fast_targets() {
-        let worst = td3_lockstep(Td3Config { policy_noise: 0.5, noise_clip: 0.5, tau: 0.05, gamma: 0.9, ..Td3Config::default() }, 12);
+        let worst = td3_lockstep(config("policy_noise = 0.5\nnoise_clip = 0.5\ntau = 0.05\ngamma = 0.9"), 12);
         eprintln!("td3, clipped noise and fast targets: worst relative parameter difference {worst:.2e}");
     }
 
@@ -629,11 +630,8 @@ mod tests {
     /// shows at once.
     #[test]
     fn d2q_decorrelation_and_control_variate_gradients_equal_autograds() {
-        let fixed = d2q_lockstep(D2qConfig { lambda: 50.0, beta: Beta::Fixed(0.9), tau: 0.05, policy_noise: 0.5, ..D2qConfig::default() }, 6);
-        let cov = d2q_lockstep(
-            D2qConfig { lambda: 50.0, beta: Beta::Cov, expectation: Expectation::BatchMean, target_min: TargetMin::Q1AndQ2, ..D2qConfig::default() },
-            6,
-        );
+        let fixed = d2q_lockstep(config("lambda = 50.0\nbeta = 0.9\ntau = 0.05\npolicy_noise = 0.5"), 6);
+        let cov = d2q_lockstep(config("lambda = 50.0\nbeta = \"cov\"\nexpectation = \"batch-mean\"\ntarget_min = \"q1-q2\""), 6);
         eprintln!("d2q, lambda 50: worst relative parameter difference {fixed:.2e} (beta 0.9), {cov:.2e} (beta = cov)");
     }
 
@@ -641,7 +639,7 @@ mod tests {
     /// final weights of a reference run load like any other run's.
     #[test]
     fn save_and_checkpoint_name_every_network_as_the_fast_path_does() {
-        let mut reference = AutogradAgent::td3(&ctx(), Td3Config { hidden: vec![8], ..Td3Config::default() }).unwrap();
+        let mut reference = AutogradAgent::td3(&ctx(), config("hidden = [8]")).unwrap();
         for k in 1..=2 {
             reference.update(&batch(k)); // the targets now differ from the online networks
         }
@@ -649,9 +647,9 @@ mod tests {
         reference.save(dir.path()).unwrap();
         let mut state = State::new();
         reference.checkpoint(&mut state).unwrap();
-        let mut other = AutogradAgent::td3(&ctx(), Td3Config { hidden: vec![8], ..Td3Config::default() }).unwrap();
+        let mut other = AutogradAgent::td3(&ctx(), config("hidden = [8]")).unwrap();
         other.load(dir.path()).unwrap();
-        let mut from_state = AutogradAgent::td3(&ctx(), Td3Config { hidden: vec![8], ..Td3Config::default() }).unwrap();
+        let mut from_state = AutogradAgent::td3(&ctx(), config("hidden = [8]")).unwrap();
         for (name, vs) in networks::STATE_SECTIONS.iter().zip([
             &mut from_state.actor_vs,
             &mut from_state.critic_vs,

@@ -34,17 +34,14 @@ use std::path::Path;
 use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
-use d2q_framework::critic::CriticChoice;
 use d2q_framework::critic::CriticOutput;
-use d2q_framework::layers::Precision;
-use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
-use crate::hyperparameters::{non_negative, Shared};
+use crate::hyperparameters::{non_negative, ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, gaussian_tensor, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
 use crate::td3::smoothed_target_action;
 
@@ -146,40 +143,19 @@ pub enum TargetMin {
 
 /// D2Q's hyperparameters (`[agent]`), defaults from the paper's Section 4.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[serde(default)]
 pub struct D2qConfig {
-    /// Hidden widths of the actor and of each critic. Default `[400, 300]`: the paper says it
-    /// uses "the same networks as TD3", which are 400-300 (its text also writes [400, 300, 300]).
-    pub hidden: Vec<i64>,
-    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
-    /// Default `"mlp"`.
-    pub critic: CriticChoice,
-    /// Adam learning rate of actor and critics. Default 1e-3 (paper).
-    pub lr: f64,
-    /// Transitions per update. Default 100 (paper).
-    pub batch_size: usize,
-    /// Replay capacity. Default 1,000,000 (paper).
-    pub buffer_size: usize,
-    /// Replay buffer plugin: a name or a table of its `type` and options. Default `"uniform"`.
-    pub replay_buffer: ReplayBufferChoice,
-    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
-    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
-    /// AMX, see docs/performance.md).
-    pub precision: Precision,
-    /// Discount. Default 0.99.
-    pub gamma: f64,
-    /// Target averaging rate. Default 0.005 (paper).
-    pub tau: f64,
-    /// Std of the Gaussian exploration noise (fraction of the action half-range). Default 0.1 (paper).
-    pub exploration_noise: f64,
-    /// Std of the target policy smoothing noise. Default 0.2 (paper).
-    pub policy_noise: f64,
-    /// Clip of the smoothing noise. Default 0.5 (TD3; the paper is silent).
-    pub noise_clip: f64,
-    /// Critic updates per actor and target update. Default 2: the paper is silent, and it builds
-    /// on TD3 (its networks, target smoothing and baselines); Algorithm 1 is a summary that omits
-    /// the smoothing noise too, so it is not read as a schedule. Set 1 for Algorithm 1 literally.
-    pub policy_delay: u64,
+    /// `hidden`, `critic`, `lr`, `batch_size`, `buffer_size`, `replay_buffer`, `precision`,
+    /// `gamma`, `tau`, `exploration_noise`. The paper says it uses "the same networks as TD3",
+    /// which are 400-300 (its text also writes [400, 300, 300]).
+    #[serde(flatten)]
+    pub common: ActorCriticConfig,
+    /// `policy_noise`, `noise_clip`, `policy_delay`. `policy_delay` stays TD3's 2: the paper is
+    /// silent, and it builds on TD3 (its networks, target smoothing and baselines); Algorithm 1
+    /// is a summary that omits the smoothing noise too, so it is not read as a schedule. Set 1
+    /// for Algorithm 1 literally.
+    #[serde(flatten)]
+    pub twin_delayed: TwinDelayedConfig,
     /// `lambda`, weight of the decorrelation term in Eq. (qdloss). Default 2 (paper), >= 0.
     pub lambda: f64,
     /// `beta` of Eq. (dqlearning): "corr" (default), "cov", "zero" or a number in [0, 1].
@@ -199,19 +175,8 @@ pub struct D2qConfig {
 impl Default for D2qConfig {
     fn default() -> Self {
         Self {
-            hidden: vec![400, 300],
-            critic: CriticChoice::default(),
-            lr: 1e-3,
-            batch_size: 100,
-            buffer_size: 1_000_000,
-            replay_buffer: ReplayBufferChoice::default(),
-            precision: Precision::F32,
-            gamma: 0.99,
-            tau: 0.005,
-            exploration_noise: 0.1,
-            policy_noise: 0.2,
-            noise_clip: 0.5,
-            policy_delay: 2,
+            common: ActorCriticConfig::default(),
+            twin_delayed: TwinDelayedConfig::default(),
             lambda: 2.0,
             beta: Beta::Corr,
             expectation: Expectation::Target,
@@ -224,28 +189,10 @@ impl Default for D2qConfig {
 }
 
 impl D2qConfig {
-    /// The hyperparameters every actor-critic algorithm shares.
-    pub fn shared(&self) -> Shared<'_> {
-        Shared {
-            hidden: &self.hidden,
-            critic: &self.critic,
-            lr: self.lr,
-            batch_size: self.batch_size,
-            buffer_size: self.buffer_size,
-            replay_buffer: &self.replay_buffer,
-            gamma: self.gamma,
-            tau: self.tau,
-            exploration_noise: self.exploration_noise,
-            precision: self.precision,
-        }
-    }
-
     /// Checks ranges and plugin names.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        self.shared().validate()?;
-        non_negative("policy_noise", self.policy_noise)?;
-        non_negative("noise_clip", self.noise_clip)?;
-        ensure(self.policy_delay >= 1, "policy_delay", "must be at least 1")?;
+        self.common.validate()?;
+        self.twin_delayed.validate()?;
         non_negative("lambda", self.lambda)?;
         if let Beta::Fixed(b) = self.beta {
             ensure((0.0..=1.0).contains(&b), "beta", format!("a fixed beta must be in [0, 1], got {b}"))?;
@@ -409,8 +356,7 @@ impl D2q {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
         config.validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &*config.critic.0, critics: 2, lr: config.lr, precision: config.precision };
-        let (actor, critics) = networks::build(ctx, spec)?;
+        let (actor, critics) = networks::build(ctx, NetworkSpec::new(&config.common, 2))?;
         Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, running_q2: None, config, actor, critics })
     }
 
@@ -442,7 +388,7 @@ impl D2q {
 
 impl Agent for D2q {
     fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
-        self.actor.act(obs, mode, self.config.exploration_noise, &mut self.rng)
+        self.actor.act(obs, mode, self.config.common.exploration_noise, &mut self.rng)
     }
 
     fn update(&mut self, batch: &Batch) -> Metrics {
@@ -468,21 +414,21 @@ impl Agent for D2q {
         }
 
         // Target, Eq. (tgtvalue), from the target networks with smoothed target actions.
-        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
+        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.twin_delayed.policy_noise, self.actor.vs.device());
         let y = tch::no_grad(|| {
-            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
+            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.twin_delayed.noise_clip);
             let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
             let (q1_next, q2_next) = (q_next.get(0), q_next.get(1));
             // E[q2'(s', a')]: the target critic estimates itself here, so "target" gives Q' = q1'.
             let expected = self.expected_q2(&q2_next, || q2_next.shallow_clone());
             let q_next = decorrelated_q(&q1_next, &q2_next, &expected, &beta);
-            d2q_target(&batch.reward, &batch.terminated, &NextValues { q1: q1_next, q2: q2_next, q: q_next }, c.target_min, c.gamma)
+            d2q_target(&batch.reward, &batch.terminated, &NextValues { q1: q1_next, q2: q2_next, q: q_next }, c.target_min, c.common.gamma)
         });
 
         // Q(s, a) for the log only. With the "target" estimator it takes a target-critic pass of
         // its own (about 5% of an update), so it is measured on the updates that step the actor
         // and averaged over those, as `actor_loss` is.
-        let actor_update = self.updates % c.policy_delay == 0;
+        let actor_update = self.updates % c.twin_delayed.policy_delay == 0;
         let q_value = (actor_update || c.expectation != Expectation::Target).then(|| {
             tch::no_grad(|| {
                 let expected = self.expected_q2(&out2.q, || critics_target.forward_member(1, &batch.obs, &batch.action).q);
@@ -540,15 +486,15 @@ impl Agent for D2q {
             };
             let actor_loss = tch::no_grad(|| -objective.mean(Kind::Float));
             self.actor.step_with_gradients(pass, &grad_q);
-            self.critics.soft_update(c.tau);
-            self.actor.soft_update(c.tau);
+            self.critics.soft_update(c.common.tau);
+            self.actor.soft_update(c.common.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));
         }
         metrics
     }
 
     fn replay_settings(&self) -> ReplaySettings {
-        self.config.shared().replay_settings()
+        self.config.common.replay_settings()
     }
 
     fn save(&self, dir: &Path) -> anyhow::Result<()> {
@@ -585,7 +531,7 @@ impl AlgorithmConfig for D2qConfig {
     }
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.shared().memory_needs(obs_dim, act_dim, 2)
+        self.common.memory_needs(obs_dim, act_dim, 2)
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
@@ -600,9 +546,10 @@ mod tests {
     use super::*;
     use crate::networks::gaussian;
     use crate::td3::{Td3, Td3Config};
-    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
-    use d2q_framework::config::{parse_table, to_table};
+    use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
+    use d2q_framework::config::{parse_section, to_table};
     use d2q_framework::critic::{Critic, CriticSpec};
+    use d2q_framework::layers::Precision;
     use d2q_framework::MlpCritic;
     use tch::nn::VarStore;
     use tch::Device;
@@ -761,15 +708,16 @@ mod tests {
         close_all(&d2q_target(&r, &d, &next, TargetMin::Q1AndQ2, 0.5), &[2.5, 0.0, -1.5, 3.0]);
     }
 
-    fn tiny(config: D2qConfig) -> D2q {
+    /// A D2Q agent of 8-8 networks and batch 4, with `keys` of `[agent]` on top.
+    fn tiny(keys: &str) -> D2q {
         tch::manual_seed(0);
-        let config = D2qConfig { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, ..config };
+        let config = config(&format!("hidden = [8, 8]\nbatch_size = 4\nbuffer_size = 10\n{keys}"));
         D2q::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0, device: tch::Device::Cpu }, config).unwrap()
     }
 
     #[test]
     fn one_update_logs_the_loss_of_eq_qdloss() {
-        let mut agent = tiny(D2qConfig { policy_delay: 1000, ..D2qConfig::default() });
+        let mut agent = tiny("policy_delay = 1000");
         let batch = tiny_batch(3, 2);
         // Each member on its own (not the fused pass the update takes).
         let critics = &agent.critics.online;
@@ -796,18 +744,10 @@ mod tests {
 
     #[test]
     fn reduced_d2q_is_td3() {
-        let reduced = D2qConfig {
-            hidden: vec![16, 16],
-            lambda: 0.0,
-            beta: Beta::Zero,
-            target_min: TargetMin::Q1AndQ2,
-            actor_objective: ActorObjective::Q1,
-            policy_delay: 2,
-            ..D2qConfig::default()
-        };
+        let reduced = config("hidden = [16, 16]\nlambda = 0.0\nbeta = \"zero\"\ntarget_min = \"q1-q2\"\nactor_objective = \"q1\"\npolicy_delay = 2");
         let ctx = AgentContext { obs_dim: 3, act_dim: 2, seed: 5, device: tch::Device::Cpu };
         let mut d2q = D2q::new(&ctx, reduced).unwrap();
-        let mut td3 = Td3::new(&ctx, Td3Config { hidden: vec![16, 16], ..Td3Config::default() }).unwrap();
+        let mut td3 = Td3::new(&ctx, config::<Td3Config>("hidden = [16, 16]")).unwrap();
         // The same initial weights (through files: tests share torch's global generator, so
         // seeding it twice would race with other tests).
         let dir = tempfile::tempdir().unwrap();
@@ -840,7 +780,7 @@ mod tests {
     /// estimators keep no running mean.
     #[test]
     fn running_mean_of_q2_by_hand() {
-        let mut agent = tiny(D2qConfig { expectation: Expectation::RunningMean, running_mean_rate: 0.25, ..D2qConfig::default() });
+        let mut agent = tiny("expectation = \"running-mean\"\nrunning_mean_rate = 0.25");
         let q2_mean = |agent: &D2q, batch: &Batch| agent.critics.online.forward(&batch.obs, &batch.action).q.get(1).mean(Kind::Float).double_value(&[]);
         let (first, second) = (tiny_batch(3, 2), tiny_batch(3, 2));
         let m1 = q2_mean(&agent, &first);
@@ -852,19 +792,20 @@ mod tests {
         let want = 0.75 * m1 + 0.25 * m2;
         assert!((agent.running_q2.unwrap() - want).abs() < 1e-6, "{:?} vs {want}", agent.running_q2);
 
-        let mut target = tiny(D2qConfig::default());
+        let mut target = tiny("");
         target.update(&first);
         assert_eq!(target.running_q2, None, "expectation = \"target\" keeps no running mean");
     }
 
     #[test]
     fn every_knob_runs_an_update_with_finite_metrics() {
-        for expectation in [Expectation::Target, Expectation::BatchMean, Expectation::RunningMean] {
-            for corr_features in [CorrFeatures::LastHidden, CorrFeatures::QValues] {
-                for beta in [Beta::Corr, Beta::Cov, Beta::Fixed(0.5)] {
-                    let mut agent = tiny(D2qConfig { expectation, corr_features, beta: beta.clone(), policy_delay: 1, ..D2qConfig::default() });
+        for expectation in ["target", "batch-mean", "running-mean"] {
+            for corr_features in ["last-hidden", "q-values"] {
+                for beta in ["\"corr\"", "\"cov\"", "0.5"] {
+                    let keys = format!("expectation = \"{expectation}\"\ncorr_features = \"{corr_features}\"\nbeta = {beta}\npolicy_delay = 1");
+                    let mut agent = tiny(&keys);
                     let metrics = agent.update(&tiny_batch(3, 2));
-                    assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{expectation:?} {corr_features:?} {beta:?}: {metrics:?}");
+                    assert!(metrics.iter().all(|(_, v)| v.is_finite()), "{keys}: {metrics:?}");
                     assert!(metrics.iter().any(|(n, _)| *n == "actor_loss"));
                 }
             }
@@ -874,7 +815,7 @@ mod tests {
     #[test]
     fn config_accepts_every_beta_form_and_names_bad_values() {
         let parse = |text: &str| -> Result<D2qConfig, ConfigError> {
-            let config: D2qConfig = parse_table(&toml::from_str(text).unwrap())?;
+            let config: D2qConfig = parse_section(&toml::from_str(text).unwrap())?;
             config.validate().map(|()| config)
         };
         assert_eq!(parse("beta = \"corr\"").unwrap().beta, Beta::Corr);
@@ -894,6 +835,6 @@ mod tests {
         assert_eq!((parsed.target_min, parsed.actor_objective, parsed.corr_features), (TargetMin::Q1AndQ2, ActorObjective::Q1, CorrFeatures::QValues));
         // The resolved table round-trips.
         let table = to_table(&D2qConfig { beta: Beta::Fixed(0.25), ..D2qConfig::default() });
-        assert_eq!(parse_table::<D2qConfig>(&table).unwrap().beta, Beta::Fixed(0.25));
+        assert_eq!(parse_section::<D2qConfig>(&table).unwrap().beta, Beta::Fixed(0.25));
     }
 }

@@ -16,81 +16,23 @@ use std::path::Path;
 
 use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
-use d2q_framework::critic::CriticChoice;
-use d2q_framework::layers::Precision;
-use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
-use crate::hyperparameters::Shared;
+use crate::hyperparameters::ActorCriticConfig;
 use crate::networks::{self, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
 
 /// DDPG's hyperparameters (`[agent]`), with the D2Q paper's settings as defaults.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct DdpgConfig {
-    /// Hidden widths of the actor and of the critic. Default `[400, 300]` (TD3 paper's DDPG).
-    pub hidden: Vec<i64>,
-    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
-    /// Default `"mlp"`.
-    pub critic: CriticChoice,
-    /// Adam learning rate of actor and critic. Default 1e-3 (paper).
-    pub lr: f64,
-    /// Transitions per update. Default 100 (paper).
-    pub batch_size: usize,
-    /// Replay capacity. Default 1,000,000 (paper).
-    pub buffer_size: usize,
-    /// Replay buffer plugin: a name or a table of its `type` and options. Default `"uniform"`.
-    pub replay_buffer: ReplayBufferChoice,
-    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
-    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
-    /// AMX, see docs/performance.md).
-    pub precision: Precision,
-    /// Discount. Default 0.99.
-    pub gamma: f64,
-    /// Target averaging rate. Default 0.005 (paper).
-    pub tau: f64,
-    /// Std of the Gaussian exploration noise (fraction of the action half-range). Default 0.1
-    /// (paper; the TD3 paper's DDPG also uses Gaussian rather than Ornstein-Uhlenbeck noise).
-    pub exploration_noise: f64,
-}
-
-impl Default for DdpgConfig {
-    fn default() -> Self {
-        Self {
-            hidden: vec![400, 300],
-            critic: CriticChoice::default(),
-            lr: 1e-3,
-            batch_size: 100,
-            buffer_size: 1_000_000,
-            replay_buffer: ReplayBufferChoice::default(),
-            precision: Precision::F32,
-            gamma: 0.99,
-            tau: 0.005,
-            exploration_noise: 0.1,
-        }
-    }
-}
-
-impl DdpgConfig {
-    /// The hyperparameters every actor-critic algorithm shares.
-    pub fn shared(&self) -> Shared<'_> {
-        Shared {
-            hidden: &self.hidden,
-            critic: &self.critic,
-            lr: self.lr,
-            batch_size: self.batch_size,
-            buffer_size: self.buffer_size,
-            replay_buffer: &self.replay_buffer,
-            gamma: self.gamma,
-            tau: self.tau,
-            exploration_noise: self.exploration_noise,
-            precision: self.precision,
-        }
-    }
+    /// `hidden`, `critic`, `lr`, `batch_size`, `buffer_size`, `replay_buffer`, `precision`,
+    /// `gamma`, `tau`, `exploration_noise` (Gaussian, as the TD3 paper's DDPG).
+    #[serde(flatten)]
+    pub common: ActorCriticConfig,
 }
 
 /// The one-step TD target `y = r + gamma (1 - terminated) q'(s', pi'(s'))`.
@@ -110,9 +52,8 @@ impl Ddpg {
     /// Builds the networks (initialised from torch's global generator: seed it first with
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: DdpgConfig) -> Result<Self, ConfigError> {
-        config.shared().validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &*config.critic.0, critics: 1, lr: config.lr, precision: config.precision };
-        let (actor, critics) = networks::build(ctx, spec)?;
+        config.common.validate()?;
+        let (actor, critics) = networks::build(ctx, NetworkSpec::new(&config.common, 1))?;
         Ok(Self { rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), config, actor, critics })
     }
 
@@ -124,12 +65,12 @@ impl Ddpg {
 
 impl Agent for Ddpg {
     fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
-        self.actor.act(obs, mode, self.config.exploration_noise, &mut self.rng)
+        self.actor.act(obs, mode, self.config.common.exploration_noise, &mut self.rng)
     }
 
     fn update(&mut self, batch: &Batch) -> Metrics {
         let batch = &batch.to_device(self.actor.vs.device());
-        let c = &self.config;
+        let c = &self.config.common;
         // One critic: member 0 of a one-member ensemble.
         let q_target = &self.critics.target;
 
@@ -160,7 +101,7 @@ impl Agent for Ddpg {
     }
 
     fn replay_settings(&self) -> ReplaySettings {
-        self.config.shared().replay_settings()
+        self.config.common.replay_settings()
     }
 
     fn save(&self, dir: &Path) -> anyhow::Result<()> {
@@ -189,11 +130,11 @@ impl AlgorithmConfig for DdpgConfig {
     }
 
     fn validate(&self) -> Result<(), ConfigError> {
-        self.shared().validate()
+        self.common.validate()
     }
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.shared().memory_needs(obs_dim, act_dim, 1)
+        self.common.memory_needs(obs_dim, act_dim, 1)
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
@@ -206,8 +147,8 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<DdpgConfig>() }
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
-    use d2q_framework::config::parse_table;
+    use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
+    use d2q_framework::config::parse_section;
 
     #[test]
     fn td_target_by_hand() {
@@ -217,7 +158,7 @@ mod tests {
     }
 
     fn tiny() -> Ddpg {
-        let config = DdpgConfig { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, tau: 0.5, ..DdpgConfig::default() };
+        let config = config("hidden = [8, 8]\nbatch_size = 4\nbuffer_size = 10\ntau = 0.5");
         Ddpg::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0, device: tch::Device::Cpu }, config).unwrap()
     }
 
@@ -244,9 +185,9 @@ mod tests {
 
     #[test]
     fn validation_names_the_bad_key() {
-        let err = DdpgConfig { tau: 1.5, ..DdpgConfig::default() }.shared().validate().unwrap_err();
+        let err = config::<DdpgConfig>("tau = 1.5").validate().unwrap_err();
         assert_eq!(err.path, "tau");
-        let err = parse_table::<DdpgConfig>(&toml::from_str("policy_delay = 2").unwrap()).unwrap_err();
+        let err = parse_section::<DdpgConfig>(&toml::from_str("policy_delay = 2").unwrap()).unwrap_err();
         assert_eq!(err.path, "policy_delay", "DDPG has no policy delay");
     }
 }

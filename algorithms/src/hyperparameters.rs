@@ -1,5 +1,8 @@
-//! Checks of the hyperparameters that TD3, D2Q and DDPG share (same names, same meaning, as in
-//! Stable-Baselines3 every algorithm uses the same names).
+//! The hyperparameters TD3, D2Q and DDPG share, defined once: each algorithm's config
+//! flattens [`ActorCriticConfig`] (and TD3 and D2Q [`TwinDelayedConfig`]) into its `[agent]`
+//! table, so every algorithm reads the same keys with the same meaning and defaults, as in
+//! Stable-Baselines3. serde's `flatten` loses error paths and unknown keys; the framework's
+//! `parse_section` (what every plugin's parse goes through) puts both back.
 
 use d2q_framework::api::memory::{mlp_params, trained_network_bytes, MemoryNeed};
 use d2q_framework::config::ensure;
@@ -7,33 +10,59 @@ use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ConfigError, ReplaySettings};
+use serde::{Deserialize, Serialize};
 
-/// A view of the shared hyperparameters of an algorithm's config.
-#[derive(Clone, Copy, Debug)]
-pub struct Shared<'a> {
-    /// Hidden widths of actor and critics.
-    pub hidden: &'a [i64],
-    /// Critic plugin and its options.
-    pub critic: &'a CriticChoice,
-    /// Adam learning rate.
+/// What every actor-critic algorithm reads from `[agent]`, with the D2Q paper's settings
+/// (Section 4, which are the TD3 paper's) as defaults.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ActorCriticConfig {
+    /// Hidden layer widths of the actor and of each critic. Default `[400, 300]` (TD3 paper;
+    /// D2Q uses "the same networks as TD3").
+    pub hidden: Vec<i64>,
+    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
+    /// Default `"mlp"`.
+    pub critic: CriticChoice,
+    /// Adam learning rate of actor and critics. Default 1e-3 (paper).
     pub lr: f64,
-    /// Transitions per update.
+    /// Transitions per update. Default 100 (paper).
     pub batch_size: usize,
-    /// Replay capacity.
+    /// Replay buffer capacity. Default 1,000,000 (paper).
     pub buffer_size: usize,
-    /// Replay buffer plugin and its options.
-    pub replay_buffer: &'a ReplayBufferChoice,
-    /// Discount.
-    pub gamma: f64,
-    /// Target averaging rate.
-    pub tau: f64,
-    /// Std of the exploration noise.
-    pub exploration_noise: f64,
-    /// What the hidden layers' products run in.
+    /// Replay buffer plugin: a name or a table of its `type` and options. Default `"uniform"`.
+    pub replay_buffer: ReplayBufferChoice,
+    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
+    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
+    /// AMX, see docs/performance.md).
     pub precision: Precision,
+    /// Discount factor. Default 0.99.
+    pub gamma: f64,
+    /// Target network averaging rate. Default 0.005 (paper).
+    pub tau: f64,
+    /// Std of the Gaussian exploration noise, as a fraction of the action range's half-width.
+    /// Default 0.1 (paper; the TD3 paper's DDPG also uses Gaussian rather than
+    /// Ornstein-Uhlenbeck noise).
+    pub exploration_noise: f64,
 }
 
-impl Shared<'_> {
+impl Default for ActorCriticConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![400, 300],
+            critic: CriticChoice::default(),
+            lr: 1e-3,
+            batch_size: 100,
+            buffer_size: 1_000_000,
+            replay_buffer: ReplayBufferChoice::default(),
+            precision: Precision::F32,
+            gamma: 0.99,
+            tau: 0.005,
+            exploration_noise: 0.1,
+        }
+    }
+}
+
+impl ActorCriticConfig {
     /// Checks ranges (the plugins' names and options were checked as they were parsed); error
     /// paths are the key names (`tau`, `gamma`, ...).
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -43,8 +72,7 @@ impl Shared<'_> {
         ensure(self.buffer_size >= self.batch_size, "buffer_size", format!("must be at least batch_size ({})", self.batch_size))?;
         ensure((0.0..1.0).contains(&self.gamma), "gamma", format!("must be in [0, 1), got {}", self.gamma))?;
         ensure(self.tau > 0.0 && self.tau <= 1.0, "tau", format!("must be in (0, 1], got {}", self.tau))?;
-        non_negative("exploration_noise", self.exploration_noise)?;
-        Ok(())
+        non_negative("exploration_noise", self.exploration_noise)
     }
 
     /// The replay buffer these settings ask for.
@@ -58,7 +86,7 @@ impl Shared<'_> {
     /// targets and Adam's moments.
     pub fn memory_needs(&self, obs_dim: usize, act_dim: usize, critics: usize) -> Vec<MemoryNeed> {
         let row = (2 * obs_dim + act_dim + 2) as u64 * 4;
-        let params = mlp_params(obs_dim, self.hidden, act_dim).saturating_add(mlp_params(obs_dim + act_dim, self.hidden, 1).saturating_mul(critics as u64));
+        let params = mlp_params(obs_dim, &self.hidden, act_dim).saturating_add(mlp_params(obs_dim + act_dim, &self.hidden, 1).saturating_mul(critics as u64));
         vec![
             MemoryNeed { what: "the replay buffer", bytes: row.saturating_mul(self.buffer_size as u64), key: "agent.buffer_size" },
             MemoryNeed { what: "the networks, their targets and Adam's moments", bytes: trained_network_bytes(params), key: "agent.hidden" },
@@ -66,7 +94,88 @@ impl Shared<'_> {
     }
 }
 
+/// TD3's target policy smoothing and delayed policy updates, which D2Q keeps.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TwinDelayedConfig {
+    /// Std of the target policy smoothing noise (fraction of the action half-range). Default
+    /// 0.2 (paper).
+    pub policy_noise: f64,
+    /// Clip of the target policy smoothing noise. Default 0.5 (TD3; the D2Q paper is silent).
+    pub noise_clip: f64,
+    /// Update the actor and the targets every this many critic updates. Default 2 (TD3).
+    pub policy_delay: u64,
+}
+
+impl Default for TwinDelayedConfig {
+    fn default() -> Self {
+        Self { policy_noise: 0.2, noise_clip: 0.5, policy_delay: 2 }
+    }
+}
+
+impl TwinDelayedConfig {
+    /// Checks ranges; error paths are the key names.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        non_negative("policy_noise", self.policy_noise)?;
+        non_negative("noise_clip", self.noise_clip)?;
+        ensure(self.policy_delay >= 1, "policy_delay", "must be at least 1")
+    }
+}
+
 /// `Ok` if `value` is a finite number >= 0.
 pub fn non_negative(key: &str, value: f64) -> Result<(), ConfigError> {
     ensure(value >= 0.0 && value.is_finite(), key, format!("must be a non-negative number, got {value}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::d2q::D2qConfig;
+    use crate::ddpg::DdpgConfig;
+    use crate::td3::Td3Config;
+    use d2q_framework::agent::parse_agent;
+
+    fn agent_error(algo: &str, text: &str) -> ConfigError {
+        parse_agent(algo, &toml::from_str(text).unwrap()).err().expect("an error")
+    }
+
+    #[test]
+    fn shared_keys_parse_into_every_algorithm_alike() {
+        let text = "lr = 3e-4\nbatch_size = 256\nhidden = [64, 64]\ncritic = \"mlp\"\npolicy_delay = 3";
+        let td3: Td3Config = d2q_framework::config::parse_section(&toml::from_str(text).unwrap()).unwrap();
+        let d2q: D2qConfig = d2q_framework::config::parse_section(&toml::from_str(text).unwrap()).unwrap();
+        assert_eq!(td3.common, d2q.common);
+        assert_eq!((td3.common.lr, td3.common.batch_size, td3.common.hidden.clone()), (3e-4, 256, vec![64, 64]));
+        assert_eq!((td3.twin_delayed.policy_delay, d2q.twin_delayed.policy_delay), (3, 3));
+        assert_eq!(d2q.lambda, D2qConfig::default().lambda, "D2Q's own keys keep their defaults");
+    }
+
+    #[test]
+    fn errors_in_shared_keys_name_the_key_for_every_algorithm() {
+        for algo in ["td3", "d2q", "ddpg", "td3-autograd", "d2q-autograd"] {
+            let err = agent_error(algo, "batch_size = \"big\"");
+            assert_eq!(err.path, "agent.batch_size", "{algo}: {err}");
+            assert!(err.message.contains("expected a non-negative integer"), "{algo}: {err}");
+            let err = agent_error(algo, "batch_sise = 10");
+            assert_eq!(err.path, "agent.batch_sise", "{algo}");
+            assert!(err.message.starts_with("unknown field `batch_sise`") && err.message.contains("`batch_size`"), "{algo}: {err}");
+            let err = agent_error(algo, "tau = 2.0");
+            assert_eq!(err.path, "agent.tau", "{algo}");
+        }
+        let err = agent_error("d2q", "lambda = \"two\"");
+        assert_eq!(err.path, "agent.lambda", "{err}");
+        let err = agent_error("td3", "policy_delay = -1");
+        assert_eq!(err.path, "agent.policy_delay", "{err}");
+        let err = agent_error("ddpg", "policy_delay = 2");
+        assert_eq!(err.path, "agent.policy_delay", "DDPG has no policy delay: {err}");
+        let err = agent_error("td3", "critic = { type = \"mlp\", widen = 3 }");
+        assert_eq!(err.path, "agent.critic", "{err}");
+    }
+
+    #[test]
+    fn the_shared_keys_are_written_back_flat() {
+        let table = d2q_framework::config::to_table(&DdpgConfig::default());
+        assert!(["hidden", "lr", "tau", "critic", "replay_buffer"].iter().all(|k| table.contains_key(*k)), "{table:?}");
+        assert!(!table.contains_key("common"));
+    }
 }

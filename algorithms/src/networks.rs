@@ -4,6 +4,7 @@
 //! critics, then the targets as copies), so that equal seeds give equal initial weights across
 //! algorithms.
 
+use crate::hyperparameters::ActorCriticConfig;
 use std::path::Path;
 
 use anyhow::Context;
@@ -67,6 +68,13 @@ pub struct NetworkSpec<'a> {
     pub lr: f64,
     /// What the hidden layers' products run in.
     pub precision: Precision,
+}
+
+impl<'a> NetworkSpec<'a> {
+    /// The networks `common` describes, with `critics` critics.
+    pub fn new(common: &'a ActorCriticConfig, critics: usize) -> Self {
+        Self { hidden: &common.hidden, critic: &*common.critic.0, critics, lr: common.lr, precision: common.precision }
+    }
 }
 
 /// Builds actor and critics from torch's global generator (seed it first with

@@ -24,98 +24,33 @@ use std::path::Path;
 
 use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
-use d2q_framework::config::ensure;
-use d2q_framework::critic::CriticChoice;
-use d2q_framework::layers::Precision;
-use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
-use crate::hyperparameters::{non_negative, Shared};
+use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, gaussian_tensor, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
 
 /// TD3's hyperparameters (`[agent]`), with the D2Q paper's settings (Section 4) as defaults.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct Td3Config {
-    /// Hidden layer widths of the actor and of each critic. Default `[400, 300]` (TD3 paper).
-    pub hidden: Vec<i64>,
-    /// Critic plugin: a name (`"layernorm-mlp"`) or a table of its `type` and options.
-    /// Default `"mlp"`.
-    pub critic: CriticChoice,
-    /// Adam learning rate of actor and critics. Default 1e-3 (paper).
-    pub lr: f64,
-    /// Transitions per update. Default 100 (paper).
-    pub batch_size: usize,
-    /// Replay buffer capacity. Default 1,000,000 (paper).
-    pub buffer_size: usize,
-    /// Replay buffer plugin: a name or a table of its `type` and options. Default `"uniform"`.
-    pub replay_buffer: ReplayBufferChoice,
-    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
-    /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
-    /// AMX, see docs/performance.md).
-    pub precision: Precision,
-    /// Discount factor. Default 0.99.
-    pub gamma: f64,
-    /// Target network averaging rate. Default 0.005 (paper).
-    pub tau: f64,
-    /// Std of the Gaussian exploration noise, as a fraction of the action range's half-width.
-    /// Default 0.1 (paper).
-    pub exploration_noise: f64,
-    /// Std of the target policy smoothing noise. Default 0.2 (paper).
-    pub policy_noise: f64,
-    /// Clip of the target policy smoothing noise. Default 0.5 (TD3).
-    pub noise_clip: f64,
-    /// Update the actor and the targets every this many critic updates. Default 2 (TD3).
-    pub policy_delay: u64,
-}
-
-impl Default for Td3Config {
-    fn default() -> Self {
-        Self {
-            hidden: vec![400, 300],
-            critic: CriticChoice::default(),
-            lr: 1e-3,
-            batch_size: 100,
-            buffer_size: 1_000_000,
-            replay_buffer: ReplayBufferChoice::default(),
-            precision: Precision::F32,
-            gamma: 0.99,
-            tau: 0.005,
-            exploration_noise: 0.1,
-            policy_noise: 0.2,
-            noise_clip: 0.5,
-            policy_delay: 2,
-        }
-    }
+    /// `hidden`, `critic`, `lr`, `batch_size`, `buffer_size`, `replay_buffer`, `precision`,
+    /// `gamma`, `tau`, `exploration_noise`.
+    #[serde(flatten)]
+    pub common: ActorCriticConfig,
+    /// `policy_noise`, `noise_clip`, `policy_delay`.
+    #[serde(flatten)]
+    pub twin_delayed: TwinDelayedConfig,
 }
 
 impl Td3Config {
-    /// The hyperparameters every actor-critic algorithm shares.
-    pub fn shared(&self) -> Shared<'_> {
-        Shared {
-            hidden: &self.hidden,
-            critic: &self.critic,
-            lr: self.lr,
-            batch_size: self.batch_size,
-            buffer_size: self.buffer_size,
-            replay_buffer: &self.replay_buffer,
-            gamma: self.gamma,
-            tau: self.tau,
-            exploration_noise: self.exploration_noise,
-            precision: self.precision,
-        }
-    }
-
     /// Checks ranges and plugin names.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        self.shared().validate()?;
-        non_negative("policy_noise", self.policy_noise)?;
-        non_negative("noise_clip", self.noise_clip)?;
-        ensure(self.policy_delay >= 1, "policy_delay", "must be at least 1")
+        self.common.validate()?;
+        self.twin_delayed.validate()
     }
 }
 
@@ -145,8 +80,7 @@ impl Td3 {
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
         config.validate()?;
-        let spec = NetworkSpec { hidden: &config.hidden, critic: &*config.critic.0, critics: 2, lr: config.lr, precision: config.precision };
-        let (actor, critics) = networks::build(ctx, spec)?;
+        let (actor, critics) = networks::build(ctx, NetworkSpec::new(&config.common, 2))?;
         Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, config, actor, critics })
     }
 
@@ -168,18 +102,18 @@ impl Td3 {
 
 impl Agent for Td3 {
     fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
-        self.actor.act(obs, mode, self.config.exploration_noise, &mut self.rng)
+        self.actor.act(obs, mode, self.config.common.exploration_noise, &mut self.rng)
     }
 
     fn update(&mut self, batch: &Batch) -> Metrics {
         let batch = &batch.to_device(self.actor.vs.device());
         self.updates += 1;
-        let c = &self.config;
+        let (c, td3) = (&self.config.common, &self.config.twin_delayed);
         let critics_target = &self.critics.target;
 
-        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.policy_noise, self.actor.vs.device());
+        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, td3.policy_noise, self.actor.vs.device());
         let target = tch::no_grad(|| {
-            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.noise_clip);
+            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, td3.noise_clip);
             // q1' and q2' in one pass of the fused twin critics: [2, batch, 1].
             let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
             clipped_double_q_target(&batch.reward, &batch.terminated, &q_next.get(0), &q_next.get(1), c.gamma)
@@ -195,7 +129,7 @@ impl Agent for Td3 {
         let means = tch::no_grad(|| [&q1_value, &q2_value, &target].map(|t| t.mean(Kind::Float)));
         let mut metrics = networks::scalars(&[("critic_loss", &critic_loss), ("q1_mean", &means[0]), ("q2_mean", &means[1]), ("target_mean", &means[2])]);
 
-        if self.updates % c.policy_delay == 0 {
+        if self.updates % td3.policy_delay == 0 {
             let mut pass = self.actor.forward_for_step(&batch.obs);
             let q1_pi = pass.critic(&*self.critics.online, 0..1).q;
             let actor_loss = tch::no_grad(|| -q1_pi.mean(Kind::Float));
@@ -209,7 +143,7 @@ impl Agent for Td3 {
     }
 
     fn replay_settings(&self) -> ReplaySettings {
-        self.config.shared().replay_settings()
+        self.config.common.replay_settings()
     }
 
     fn save(&self, dir: &Path) -> anyhow::Result<()> {
@@ -244,7 +178,7 @@ impl AlgorithmConfig for Td3Config {
     }
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.shared().memory_needs(obs_dim, act_dim, 2)
+        self.common.memory_needs(obs_dim, act_dim, 2)
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
@@ -258,8 +192,8 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3Config>() }
 mod tests {
     use super::*;
     use crate::networks::gaussian;
-    use crate::test_support::{changed, column, snapshot, tiny_batch, values};
-    use d2q_framework::config::parse_table;
+    use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
+    use d2q_framework::config::parse_section;
 
     #[test]
     fn clipped_double_q_target_by_hand() {
@@ -285,7 +219,7 @@ mod tests {
 
     fn tiny(policy_delay: u64) -> Td3 {
         tch::manual_seed(0);
-        let config = Td3Config { hidden: vec![8, 8], batch_size: 4, buffer_size: 10, policy_delay, tau: 0.5, ..Td3Config::default() };
+        let config = config(&format!("hidden = [8, 8]\nbatch_size = 4\nbuffer_size = 10\npolicy_delay = {policy_delay}\ntau = 0.5"));
         Td3::new(&AgentContext { obs_dim: 3, act_dim: 2, seed: 0, device: tch::Device::Cpu }, config).unwrap()
     }
 
@@ -383,14 +317,14 @@ mod tests {
 
     #[test]
     fn validation_names_the_bad_key() {
-        let bad = |c: Td3Config| c.validate().unwrap_err().path;
-        assert_eq!(bad(Td3Config { tau: 0.0, ..Td3Config::default() }), "tau");
-        assert_eq!(bad(Td3Config { gamma: 1.0, ..Td3Config::default() }), "gamma");
-        assert_eq!(bad(Td3Config { batch_size: 0, ..Td3Config::default() }), "batch_size");
-        assert_eq!(bad(Td3Config { buffer_size: 10, batch_size: 100, ..Td3Config::default() }), "buffer_size");
-        assert_eq!(bad(Td3Config { hidden: vec![], ..Td3Config::default() }), "hidden");
-        let unknown_critic = parse_table::<Td3Config>(&toml::from_str("critic = \"nope\"").unwrap()).unwrap_err();
+        let bad = |keys: &str| config::<Td3Config>(keys).validate().unwrap_err().path;
+        assert_eq!(bad("tau = 0.0"), "tau");
+        assert_eq!(bad("gamma = 1.0"), "gamma");
+        assert_eq!(bad("batch_size = 0"), "batch_size");
+        assert_eq!(bad("buffer_size = 10\nbatch_size = 100"), "buffer_size");
+        assert_eq!(bad("hidden = []"), "hidden");
+        let unknown_critic = parse_section::<Td3Config>(&toml::from_str("critic = \"nope\"").unwrap()).unwrap_err();
         assert_eq!((unknown_critic.path.as_str(), unknown_critic.message.as_str()), ("critic", "unknown critic `nope`; known: mlp"));
-        assert_eq!(bad(Td3Config { policy_delay: 0, ..Td3Config::default() }), "policy_delay");
+        assert_eq!(bad("policy_delay = 0"), "policy_delay");
     }
 }

@@ -5,6 +5,12 @@ use tch::{Device, Kind, Tensor};
 
 use d2q_framework::Batch;
 
+/// An algorithm's config parsed from `[agent]` keys in TOML (`"tau = 0.5\nhidden = [8]"`),
+/// every other key at its default: how the tests set hyperparameters, as a user would.
+pub fn config<T: serde::de::DeserializeOwned + serde::Serialize + Default>(keys: &str) -> T {
+    d2q_framework::config::parse_section(&toml::from_str(keys).expect("TOML keys")).expect("a valid config")
+}
+
 /// A `[n, 1]` float tensor.
 pub fn column(values: &[f32]) -> Tensor {
     Tensor::from_slice(values).view([-1, 1])

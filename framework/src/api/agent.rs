@@ -115,7 +115,7 @@ pub type AlgorithmPlugin = Registration<dyn AlgorithmConfig>;
 
 impl AlgorithmPlugin {
     /// The registration of the algorithm whose config is `C`.
-    pub const fn of<C: AlgorithmConfig + Default + DeserializeOwned + 'static>() -> Self {
+    pub const fn of<C: AlgorithmConfig + Default + DeserializeOwned + serde::Serialize + 'static>() -> Self {
         Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
     }
 }

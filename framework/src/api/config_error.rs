@@ -63,6 +63,40 @@ pub fn parse_table<T: DeserializeOwned>(table: &toml::Table) -> Result<T, Config
     })
 }
 
+/// Parses a plugin's options (or any config section) into `T`, as [`parse_table`] does, for
+/// types made of `#[serde(flatten)]`ed parts too (the hyperparameters TD3, D2Q and DDPG share).
+///
+/// serde's `flatten` lets such a type down twice: it takes unknown keys without a word, and an
+/// error inside a flattened part loses its key. So a key the parsed value does not write back
+/// is reported as unknown (with the keys `T` knows), and an error without a key is placed by
+/// parsing the keys one at a time.
+pub fn parse_section<T: DeserializeOwned + Serialize + Default>(table: &toml::Table) -> Result<T, ConfigError> {
+    let parsed: T = parse_table(table).map_err(|error| if error.path.is_empty() { locate_error::<T>(table).unwrap_or(error) } else { error })?;
+    let written = to_table(&parsed);
+    match table.keys().find(|key| !written.contains_key(*key)) {
+        None => Ok(parsed),
+        Some(key) => {
+            let mut known: Vec<String> = to_table(&T::default()).keys().chain(written.keys()).map(|k| format!("`{k}`")).collect();
+            known.sort();
+            known.dedup();
+            let expected = match known.len() {
+                0 => "there are no fields".to_owned(),
+                1 => format!("expected {}", known[0]),
+                _ => format!("expected one of {}", known.join(", ")),
+            };
+            Err(ConfigError::new(key.clone(), format!("unknown field `{key}`, {expected}")))
+        }
+    }
+}
+
+/// The error of the first key of `table` that `T` cannot parse on its own, with that key as its path.
+fn locate_error<T: DeserializeOwned>(table: &toml::Table) -> Option<ConfigError> {
+    table.iter().find_map(|(key, value)| {
+        let alone = toml::Table::from_iter([(key.clone(), value.clone())]);
+        parse_table::<T>(&alone).err().map(|error| if error.path.is_empty() { ConfigError { path: key.clone(), ..error } } else { error })
+    })
+}
+
 /// `Ok` if `ok`, else an error about `key`: a validation step that reads as one line.
 pub fn ensure(ok: bool, key: &str, message: impl Into<String>) -> Result<(), ConfigError> {
     if ok {

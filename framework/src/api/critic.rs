@@ -167,7 +167,7 @@ pub type CriticPlugin = Registration<dyn CriticConfig>;
 
 impl CriticPlugin {
     /// The registration of the critic plugin whose options are `C`.
-    pub const fn of<C: CriticConfig + Default + DeserializeOwned + 'static>() -> Self {
+    pub const fn of<C: CriticConfig + Default + DeserializeOwned + serde::Serialize + 'static>() -> Self {
         Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
     }
 }

@@ -12,7 +12,7 @@ use std::fmt;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
-use crate::api::config_error::{parse_table, ConfigError};
+use crate::api::config_error::{parse_section, ConfigError};
 use crate::api::registry::{self, Plugin};
 
 /// What every plugin kind's config trait object offers.
@@ -80,8 +80,8 @@ where
 
 /// `T`'s options (a plugin's config struct) parsed from a table, boxed by `boxed`: the body of
 /// each kind's `parse` function.
-pub fn parse_options<C: DeserializeOwned, T: ?Sized>(options: &toml::Table, boxed: fn(C) -> Box<T>) -> Result<Box<T>, ConfigError> {
-    parse_table::<C>(options).map(boxed)
+pub fn parse_options<C: DeserializeOwned + Serialize + Default, T: ?Sized>(options: &toml::Table, boxed: fn(C) -> Box<T>) -> Result<Box<T>, ConfigError> {
+    parse_section::<C>(options).map(boxed)
 }
 
 /// A plugin's options as a table, `type` included.
@@ -179,14 +179,18 @@ where
         return Err(ConfigError::new("", format!("a {} table needs a `type`, one of: {}", T::KIND, registry::names::<Registration<T>>().join(", "))));
     };
     let plugin = registry::find::<Registration<T>>(name).map_err(|e| ConfigError::new("type", e.to_string()))?;
-    let config = <Box<T>>::deserialize(toml::Value::Table(table.clone())).map_err(|typetag_error| {
-        let mut options = table;
-        options.remove("type");
-        match (plugin.parse)(&options) {
-            Err(error) => error,
-            Ok(_) => ConfigError::new("", typetag_error.to_string()),
-        }
+    let mut options = table.clone();
+    options.remove("type");
+    let config = <Box<T>>::deserialize(toml::Value::Table(table.clone())).map_err(|typetag_error| match (plugin.parse)(&options) {
+        Err(error) => error,
+        Ok(_) => ConfigError::new("", typetag_error.to_string()),
     })?;
+    // A plugin made of flattened parts takes unknown keys silently; a key it does not write
+    // back is one it did not read, and its own parse names it.
+    let written = options_table(&*config);
+    if table.keys().any(|key| !written.contains_key(key)) {
+        (plugin.parse)(&options)?;
+    }
     config.validate()?;
     Ok(config)
 }

@@ -119,7 +119,7 @@ pub type ReplayBufferPlugin = Registration<dyn ReplayBufferConfig>;
 
 impl ReplayBufferPlugin {
     /// The registration of the replay buffer plugin whose options are `C`.
-    pub const fn of<C: ReplayBufferConfig + Default + DeserializeOwned + 'static>() -> Self {
+    pub const fn of<C: ReplayBufferConfig + Default + DeserializeOwned + serde::Serialize + 'static>() -> Self {
         Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
     }
 }
