@@ -29,20 +29,17 @@
 //! Every choice the ablations need is a config field ([`D2qConfig`]); with `lambda = 0`,
 //! `beta = "zero"`, `target_min = "q1-q2"` and `actor_objective = "q1"` D2Q is TD3 exactly.
 
-use std::path::Path;
-
 use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::critic::CriticOutput;
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
+use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
+use crate::actor_critic::{ActorCriticAgent, UpdateRule};
 use crate::hyperparameters::{non_negative, ActorCriticConfig, TwinDelayedConfig};
-use crate::networks::{self, gaussian_tensor, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
+use crate::networks::{self, gaussian_tensor, ActorPass, CriticNetworks};
 use crate::td3::smoothed_target_action;
 
 /// How `beta`, the control-variate coefficient of Eq. (dqlearning), is set.
@@ -339,42 +336,32 @@ impl CriticLoss {
     }
 }
 
-/// The D2Q agent: actor, twin critics, their targets, two Adam optimizers.
-pub struct D2q {
+/// D2Q's update rule, its hyperparameters and its one piece of state.
+#[derive(Clone, Debug)]
+pub struct D2qUpdate {
     config: D2qConfig,
-    act_dim: usize,
-    actor: ActorNetworks,
-    critics: CriticNetworks,
-    rng: Pcg64,
-    updates: u64,
     /// Running mean of `q2` for `expectation = "running-mean"`; `None` before the first batch.
     running_q2: Option<f64>,
 }
+
+/// The D2Q agent: actor, twin critics, their targets, two Adam optimizers.
+pub type D2q = ActorCriticAgent<D2qUpdate>;
 
 impl D2q {
     /// Builds the networks (initialised from torch's global generator: seed it first with
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
         config.validate()?;
-        let (actor, critics) = networks::build(ctx, NetworkSpec::new(&config.common, 2))?;
-        Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, running_q2: None, config, actor, critics })
+        ActorCriticAgent::build(ctx, D2qUpdate { config, running_q2: None }, 2)
     }
 
     /// The hyperparameters.
     pub fn config(&self) -> &D2qConfig {
-        &self.config
+        &self.rule.config
     }
+}
 
-    /// The actor with its target and optimizer.
-    pub fn actor(&self) -> &ActorNetworks {
-        &self.actor
-    }
-
-    /// The twin critics with their targets and optimizer.
-    pub fn critics(&self) -> &CriticNetworks {
-        &self.critics
-    }
-
+impl D2qUpdate {
     /// `E[q2]` at points where the online critic gives `q2` and the target critic (evaluated
     /// lazily, only for `Expectation::Target`) gives `q2_target()`.
     fn expected_q2(&self, q2: &Tensor, q2_target: impl FnOnce() -> Tensor) -> Tensor {
@@ -384,54 +371,82 @@ impl D2q {
             Expectation::RunningMean => Tensor::from(self.running_q2.unwrap_or(0.0) as f32),
         }
     }
+
+    /// Moves the running mean of `q2` towards this batch's, for `expectation = "running-mean"`
+    /// only: it reads a value back to the host, a synchronisation on a GPU.
+    fn track_running_q2(&mut self, q2: &Tensor) {
+        if self.config.expectation == Expectation::RunningMean {
+            let rate = self.config.running_mean_rate;
+            let batch_mean = q2.mean(Kind::Float).double_value(&[]);
+            self.running_q2 = Some(self.running_q2.map_or(batch_mean, |m| (1.0 - rate) * m + rate * batch_mean));
+        }
+    }
 }
 
-impl Agent for D2q {
-    fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
-        self.actor.act(obs, mode, self.config.common.exploration_noise, &mut self.rng)
+/// The target of Eq. (tgtvalue), from the target networks with TD3's smoothed target actions.
+fn target_value(agent: &mut D2q, batch: &Batch, beta: &Tensor) -> Tensor {
+    let c = &agent.rule.config;
+    let noise = gaussian_tensor(&mut agent.rng, batch.obs.size()[0], agent.act_dim, c.twin_delayed.policy_noise, batch.obs.device());
+    tch::no_grad(|| {
+        let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, c.twin_delayed.noise_clip);
+        let q_next = agent.critics.target.forward(&batch.next_obs, &next_action).q;
+        let (q1_next, q2_next) = (q_next.get(0), q_next.get(1));
+        // E[q2'(s', a')]: the target critic estimates itself here, so "target" gives Q' = q1'.
+        let expected = agent.rule.expected_q2(&q2_next, || q2_next.shallow_clone());
+        let q_next = decorrelated_q(&q1_next, &q2_next, &expected, beta);
+        d2q_target(&batch.reward, &batch.terminated, &NextValues { q1: q1_next, q2: q2_next, q: q_next }, c.target_min, c.common.gamma)
+    })
+}
+
+/// What the actor maximises on `pass` (Algorithm 1: `Q(s, pi(s))`, or TD3's `q1`), with its
+/// gradient at the critics' outputs: `L_pi = -mean(objective)`, so each sample's value gets
+/// `-weight / batch` for the weight it carries in the objective.
+fn actor_objective<'a>(rule: &D2qUpdate, pass: &mut ActorPass<'a>, critics: &'a CriticNetworks, beta: &Tensor, obs: &Tensor) -> (Tensor, Vec<Tensor>) {
+    let per_sample = |weight: f64| networks::negative_mean_gradient(weight, obs.size()[0], obs.device());
+    match rule.config.actor_objective {
+        ActorObjective::Q1 => (pass.critic(&*critics.online, 0..1).q.get(0), vec![per_sample(1.0)]),
+        ActorObjective::Q => {
+            let q_pi = pass.critic(&*critics.online, 0..2).q;
+            let (q1_pi, q2_pi) = (q_pi.get(0), q_pi.get(1));
+            // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed, the
+            // gradient reaches the actor through the action.
+            let expected = rule.expected_q2(&q2_pi, || pass.critic(&*critics.target, 1..2).q.get(0));
+            // Q = q1 - beta q2 + beta E: weights 1 and -beta for the online critics, and beta
+            // for q2' when it is E (the other estimators are constants).
+            let b = beta.double_value(&[]);
+            let mut grad_q = vec![Tensor::cat(&[per_sample(1.0), per_sample(-b)], 0)];
+            if rule.config.expectation == Expectation::Target {
+                grad_q.push(per_sample(b));
+            }
+            (tch::no_grad(|| decorrelated_q(&q1_pi, &q2_pi, &expected, beta)), grad_q)
+        }
+    }
+}
+
+impl UpdateRule for D2qUpdate {
+    fn common(&self) -> &ActorCriticConfig {
+        &self.config.common
     }
 
-    fn update(&mut self, batch: &Batch) -> Metrics {
-        let batch = &batch.to_device(self.actor.vs.device());
-        self.updates += 1;
-        let c = &self.config;
-        let critics_target = &self.critics.target;
-
+    /// Algorithm 1, one iteration.
+    fn update(agent: &mut D2q, batch: &Batch) -> Metrics {
         // Current estimates, their correlation and beta (Section 3.2). One pass of the fused
         // twin critics gives both, `[2, batch, ...]`.
-        let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
+        let pass = agent.critics.forward_for_step(&batch.obs, &batch.action);
         let (out1, out2) = (pass.out.member(0), pass.out.member(1));
-        let (corr, grad_q_corr, grad_features_corr) = correlation_with_gradient(c.corr_features, &pass.out);
-        let beta = beta_coefficient(&c.beta, &corr, &out1.q, &out2.q);
-        // The running mean of q2, for `expectation = "running-mean"` only: it reads a value back
-        // to the host, a synchronisation on a GPU.
-        if c.expectation == Expectation::RunningMean {
-            let q2_batch_mean = out2.q.mean(Kind::Float).double_value(&[]);
-            self.running_q2 = Some(match self.running_q2 {
-                Some(m) => (1.0 - c.running_mean_rate) * m + c.running_mean_rate * q2_batch_mean,
-                None => q2_batch_mean,
-            });
-        }
-
-        // Target, Eq. (tgtvalue), from the target networks with smoothed target actions.
-        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, c.twin_delayed.policy_noise, self.actor.vs.device());
-        let y = tch::no_grad(|| {
-            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, c.twin_delayed.noise_clip);
-            let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
-            let (q1_next, q2_next) = (q_next.get(0), q_next.get(1));
-            // E[q2'(s', a')]: the target critic estimates itself here, so "target" gives Q' = q1'.
-            let expected = self.expected_q2(&q2_next, || q2_next.shallow_clone());
-            let q_next = decorrelated_q(&q1_next, &q2_next, &expected, &beta);
-            d2q_target(&batch.reward, &batch.terminated, &NextValues { q1: q1_next, q2: q2_next, q: q_next }, c.target_min, c.common.gamma)
-        });
+        let (corr, grad_q_corr, grad_features_corr) = correlation_with_gradient(agent.rule.config.corr_features, &pass.out);
+        let beta = beta_coefficient(&agent.rule.config.beta, &corr, &out1.q, &out2.q);
+        agent.rule.track_running_q2(&out2.q);
+        let y = target_value(agent, batch, &beta);
 
         // Q(s, a) for the log only. With the "target" estimator it takes a target-critic pass of
         // its own (about 5% of an update), so it is measured on the updates that step the actor
         // and averaged over those, as `actor_loss` is.
-        let actor_update = self.updates % c.twin_delayed.policy_delay == 0;
+        let c = &agent.rule.config;
+        let actor_update = agent.updates % c.twin_delayed.policy_delay == 0;
         let q_value = (actor_update || c.expectation != Expectation::Target).then(|| {
             tch::no_grad(|| {
-                let expected = self.expected_q2(&out2.q, || critics_target.forward_member(1, &batch.obs, &batch.action).q);
+                let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, &batch.obs, &batch.action).q);
                 decorrelated_q(&out1.q, &out2.q, &expected, &beta).mean(Kind::Float)
             })
         });
@@ -441,7 +456,7 @@ impl Agent for D2q {
         let loss = tch::no_grad(|| CriticLoss::new(&out1.q, &out2.q, &y, &corr, c.lambda));
         let critic_loss = loss.total();
         let (grad_q, grad_features) = critic_loss_gradient(&pass.out, &y, &corr, (grad_q_corr, grad_features_corr), c.lambda);
-        self.critics.step_with_gradients(pass, &grad_q, grad_features.as_ref());
+        agent.critics.step_with_gradients(pass, &grad_q, grad_features.as_ref());
 
         let means = tch::no_grad(|| [&out1.q, &out2.q, &y].map(|t| t.mean(Kind::Float)));
         let mut logged = vec![
@@ -455,66 +470,27 @@ impl Agent for D2q {
             ("q2_mean", &means[1]),
             ("target_mean", &means[2]),
         ];
-        if let Some(q_value) = &q_value {
-            logged.push(("Q_mean", q_value));
-        }
+        logged.extend(q_value.as_ref().map(|q| ("Q_mean", q)));
         let mut metrics = networks::scalars(&logged);
 
         // Algorithm 1: the actor maximises Q(s, pi(s)); then the targets follow.
         if actor_update {
-            let mut pass = self.actor.forward_for_step(&batch.obs);
-            // L_pi = -mean(objective), differentiated by hand at the critics' outputs: each
-            // sample's value gets `-weight / batch` for the weight it carries in the objective.
-            let per_sample = |weight: f64| networks::negative_mean_gradient(weight, batch.obs.size()[0], batch.obs.device());
-            let (objective, grad_q) = match c.actor_objective {
-                ActorObjective::Q1 => (pass.critic(&*self.critics.online, 0..1).q.get(0), vec![per_sample(1.0)]),
-                ActorObjective::Q => {
-                    let q_pi = pass.critic(&*self.critics.online, 0..2).q;
-                    let (q1_pi, q2_pi) = (q_pi.get(0), q_pi.get(1));
-                    // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed,
-                    // the gradient reaches the actor through the action.
-                    let expected = self.expected_q2(&q2_pi, || pass.critic(&*self.critics.target, 1..2).q.get(0));
-                    // Q = q1 - beta q2 + beta E: weights 1 and -beta for the online critics, and
-                    // beta for q2' when it is E (the other estimators are constants).
-                    let b = beta.double_value(&[]);
-                    let mut grad_q = vec![Tensor::cat(&[per_sample(1.0), per_sample(-b)], 0)];
-                    if c.expectation == Expectation::Target {
-                        grad_q.push(per_sample(b));
-                    }
-                    (tch::no_grad(|| decorrelated_q(&q1_pi, &q2_pi, &expected, &beta)), grad_q)
-                }
-            };
+            let mut pass = agent.actor.forward_for_step(&batch.obs);
+            let (objective, grad_q) = actor_objective(&agent.rule, &mut pass, &agent.critics, &beta, &batch.obs);
             let actor_loss = tch::no_grad(|| -objective.mean(Kind::Float));
-            self.actor.step_with_gradients(pass, &grad_q);
-            self.critics.soft_update(c.common.tau);
-            self.actor.soft_update(c.common.tau);
+            agent.actor.step_with_gradients(pass, &grad_q);
+            agent.critics.soft_update(c.common.tau);
+            agent.actor.soft_update(c.common.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));
         }
         metrics
     }
 
-    fn replay_settings(&self) -> ReplaySettings {
-        self.config.common.replay_settings()
-    }
-
-    fn save(&self, dir: &Path) -> anyhow::Result<()> {
-        networks::save(dir, &self.actor, &self.critics)
-    }
-
-    fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
-        networks::load(dir, &mut self.actor, &mut self.critics)
-    }
-
-    fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
-        networks::checkpoint(state, &self.actor, &self.critics, &self.rng)?;
-        state.put_json("agent/updates", &self.updates);
+    fn checkpoint(&self, state: &mut State) {
         state.put_json("agent/running_q2", &self.running_q2);
-        Ok(())
     }
 
     fn restore(&mut self, state: &State) -> anyhow::Result<()> {
-        networks::restore(state, &mut self.actor, &mut self.critics, &mut self.rng)?;
-        self.updates = state.json("agent/updates")?;
         self.running_q2 = state.json("agent/running_q2")?;
         Ok(())
     }
@@ -544,13 +520,16 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<D2qConfig>() }
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::networks::gaussian;
+    use crate::networks::{gaussian, NOISE_SEED};
     use crate::td3::{Td3, Td3Config};
     use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
     use d2q_framework::config::{parse_section, to_table};
     use d2q_framework::critic::{Critic, CriticSpec};
     use d2q_framework::layers::Precision;
+    use d2q_framework::ActMode;
     use d2q_framework::MlpCritic;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64;
     use tch::nn::VarStore;
     use tch::Device;
 
@@ -785,16 +764,16 @@ mod tests {
         let (first, second) = (tiny_batch(3, 2), tiny_batch(3, 2));
         let m1 = q2_mean(&agent, &first);
         agent.update(&first);
-        assert!((agent.running_q2.unwrap() - m1).abs() < 1e-6, "{:?} vs {m1}", agent.running_q2);
+        assert!((agent.rule.running_q2.unwrap() - m1).abs() < 1e-6, "{:?} vs {m1}", agent.rule.running_q2);
         let m2 = q2_mean(&agent, &second);
         assert!((m2 - m1).abs() > 1e-3, "the two batch means differ: {m1} {m2}");
         agent.update(&second);
         let want = 0.75 * m1 + 0.25 * m2;
-        assert!((agent.running_q2.unwrap() - want).abs() < 1e-6, "{:?} vs {want}", agent.running_q2);
+        assert!((agent.rule.running_q2.unwrap() - want).abs() < 1e-6, "{:?} vs {want}", agent.rule.running_q2);
 
         let mut target = tiny("");
         target.update(&first);
-        assert_eq!(target.running_q2, None, "expectation = \"target\" keeps no running mean");
+        assert_eq!(target.rule.running_q2, None, "expectation = \"target\" keeps no running mean");
     }
 
     #[test]

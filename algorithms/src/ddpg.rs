@@ -12,18 +12,14 @@
 //! theta' <- tau theta + (1 - tau) theta'         actor and critic, every update
 //! ```
 
-use std::path::Path;
-
 use d2q_framework::api::memory::MemoryNeed;
-use d2q_framework::checkpoint::State;
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
+use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
+use crate::actor_critic::{ActorCriticAgent, UpdateRule};
 use crate::hyperparameters::ActorCriticConfig;
-use crate::networks::{self, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
+use crate::networks;
 
 /// DDPG's hyperparameters (`[agent]`), with the D2Q paper's settings as defaults.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -40,57 +36,56 @@ pub fn td_target(reward: &Tensor, terminated: &Tensor, q_next: &Tensor, gamma: f
     reward + (1.0 - terminated) * gamma * q_next
 }
 
-/// The DDPG agent: actor, one critic, their targets, two Adam optimizers.
-pub struct Ddpg {
+/// DDPG's update rule and hyperparameters.
+#[derive(Clone, Debug)]
+pub struct DdpgUpdate {
     config: DdpgConfig,
-    actor: ActorNetworks,
-    critics: CriticNetworks,
-    rng: Pcg64,
 }
+
+/// The DDPG agent: actor, one critic, their targets, two Adam optimizers.
+pub type Ddpg = ActorCriticAgent<DdpgUpdate>;
 
 impl Ddpg {
     /// Builds the networks (initialised from torch's global generator: seed it first with
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: DdpgConfig) -> Result<Self, ConfigError> {
         config.common.validate()?;
-        let (actor, critics) = networks::build(ctx, NetworkSpec::new(&config.common, 1))?;
-        Ok(Self { rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), config, actor, critics })
+        ActorCriticAgent::build(ctx, DdpgUpdate { config }, 1)
     }
 
     /// The hyperparameters.
     pub fn config(&self) -> &DdpgConfig {
-        &self.config
+        &self.rule.config
     }
 }
 
-impl Agent for Ddpg {
-    fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
-        self.actor.act(obs, mode, self.config.common.exploration_noise, &mut self.rng)
+impl UpdateRule for DdpgUpdate {
+    fn common(&self) -> &ActorCriticConfig {
+        &self.config.common
     }
 
-    fn update(&mut self, batch: &Batch) -> Metrics {
-        let batch = &batch.to_device(self.actor.vs.device());
-        let c = &self.config.common;
+    fn update(agent: &mut Ddpg, batch: &Batch) -> Metrics {
+        let c = &agent.rule.config.common;
         // One critic: member 0 of a one-member ensemble.
-        let q_target = &self.critics.target;
+        let q_target = &agent.critics.target;
 
         let target = tch::no_grad(|| {
-            let next_action = self.actor.target.forward(&batch.next_obs);
+            let next_action = agent.actor.target.forward(&batch.next_obs);
             td_target(&batch.reward, &batch.terminated, &q_target.forward_member(0, &batch.next_obs, &next_action).q, c.gamma)
         });
-        let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
+        let pass = agent.critics.forward_for_step(&batch.obs, &batch.action);
         let q_value = pass.out.q.get(0);
         let critic_loss = tch::no_grad(|| q_value.mse_loss(&target, Reduction::Mean));
         // dL_q/dq = 2 (q - y) / batch and dL_pi/dq = -1 / batch, by hand (cheaper than autograd).
         let grad_q = networks::mse_gradient(&pass.out.q, &target);
-        self.critics.step_with_gradients(pass, &grad_q, None);
+        agent.critics.step_with_gradients(pass, &grad_q, None);
 
-        let mut pass = self.actor.forward_for_step(&batch.obs);
-        let q_pi = pass.critic(&*self.critics.online, 0..1).q;
+        let mut pass = agent.actor.forward_for_step(&batch.obs);
+        let q_pi = pass.critic(&*agent.critics.online, 0..1).q;
         let actor_loss = tch::no_grad(|| -q_pi.mean(Kind::Float));
-        self.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
-        self.critics.soft_update(c.tau);
-        self.actor.soft_update(c.tau);
+        agent.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
+        agent.critics.soft_update(c.tau);
+        agent.actor.soft_update(c.tau);
 
         vec![
             ("critic_loss", critic_loss.double_value(&[])),
@@ -98,28 +93,6 @@ impl Agent for Ddpg {
             ("q_mean", q_value.mean(Kind::Float).double_value(&[])),
             ("target_mean", target.mean(Kind::Float).double_value(&[])),
         ]
-    }
-
-    fn replay_settings(&self) -> ReplaySettings {
-        self.config.common.replay_settings()
-    }
-
-    fn save(&self, dir: &Path) -> anyhow::Result<()> {
-        networks::save(dir, &self.actor, &self.critics)
-    }
-
-    fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
-        networks::load(dir, &mut self.actor, &mut self.critics)
-    }
-
-    fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
-        networks::checkpoint(state, &self.actor, &self.critics, &self.rng)?;
-        Ok(())
-    }
-
-    fn restore(&mut self, state: &State) -> anyhow::Result<()> {
-        networks::restore(state, &mut self.actor, &mut self.critics, &mut self.rng)?;
-        Ok(())
     }
 }
 

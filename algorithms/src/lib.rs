@@ -5,6 +5,7 @@
 //! implements. They share the deterministic actor ([`actor::Actor`]) and the framework's critics.
 
 pub mod actor;
+pub mod actor_critic;
 pub mod autograd_reference;
 pub mod d2q;
 pub mod ddpg;

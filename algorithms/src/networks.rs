@@ -351,7 +351,7 @@ pub fn gaussian_tensor(rng: &mut Pcg64, batch: i64, act_dim: usize, std: f64, de
     Tensor::from_slice(&gaussian(rng, batch as usize * act_dim, std)).view([batch, act_dim as i64]).to_device(device)
 }
 
-/// File names under which [`save`] writes actor, critics and their targets.
+/// File names under which [`d2q_framework::Agent::save`] writes actor, critics and their targets.
 pub const NETWORK_FILES: [&str; 4] = ["actor.safetensors", "critic.safetensors", "actor_target.safetensors", "critic_target.safetensors"];
 
 /// `pi`, `q`, `pi'`, `q'`: the order of [`NETWORK_FILES`] and [`STATE_SECTIONS`].
@@ -381,40 +381,8 @@ pub fn put_stores(state: &mut State, stores: Stores<'_>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Writes every network as safetensors into `dir`.
-pub fn save(dir: &Path, actor: &ActorNetworks, critics: &CriticNetworks) -> anyhow::Result<()> {
-    save_stores(dir, [&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs])
-}
-
-/// Reads every network written by [`save`] from `dir`.
-pub fn load(dir: &Path, actor: &mut ActorNetworks, critics: &mut CriticNetworks) -> anyhow::Result<()> {
-    load_stores(dir, [&mut actor.vs, &mut critics.vs, &mut actor.target_vs, &mut critics.target_vs])
-}
-
 /// Checkpoint sections of actor, critics and their targets, in [`NETWORK_FILES`]' order.
 pub const STATE_SECTIONS: [&str; 4] = ["agent/actor", "agent/critic", "agent/actor_target", "agent/critic_target"];
-
-/// Stores every network, both optimizers' moments and step counts, and the noise generator
-/// `rng`: what all three algorithms share of [`d2q_framework::Agent::checkpoint`].
-pub fn checkpoint(state: &mut State, actor: &ActorNetworks, critics: &CriticNetworks, rng: &Pcg64) -> anyhow::Result<()> {
-    put_stores(state, [&actor.vs, &critics.vs, &actor.target_vs, &critics.target_vs])?;
-    actor.opt.save_state(state, "agent/actor_adam")?;
-    critics.opt.save_state(state, "agent/critic_adam")?;
-    state.put_json("agent/noise_rng", rng);
-    Ok(())
-}
-
-/// Restores what [`checkpoint`] stored.
-pub fn restore(state: &State, actor: &mut ActorNetworks, critics: &mut CriticNetworks, rng: &mut Pcg64) -> anyhow::Result<()> {
-    let stores = [&mut actor.vs, &mut critics.vs, &mut actor.target_vs, &mut critics.target_vs];
-    for (name, vs) in STATE_SECTIONS.iter().zip(stores) {
-        state.load_var_store(name, vs)?;
-    }
-    actor.opt.load_state(state, "agent/actor_adam")?;
-    critics.opt.load_state(state, "agent/critic_adam")?;
-    *rng = state.json("agent/noise_rng")?;
-    Ok(())
-}
 
 #[cfg(test)]
 mod tests {

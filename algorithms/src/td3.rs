@@ -20,18 +20,14 @@
 //! `noise_clip`) are fractions of the action range, exactly as the reference multiplies them by
 //! `max_action`.
 
-use std::path::Path;
-
 use d2q_framework::api::memory::MemoryNeed;
-use d2q_framework::checkpoint::State;
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
-use rand::SeedableRng;
-use rand_pcg::Pcg64;
+use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
+use crate::actor_critic::{ActorCriticAgent, UpdateRule};
 use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
-use crate::networks::{self, gaussian_tensor, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};
+use crate::networks::{self, gaussian_tensor};
 
 /// TD3's hyperparameters (`[agent]`), with the D2Q paper's settings (Section 4) as defaults.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -64,106 +60,67 @@ pub fn clipped_double_q_target(reward: &Tensor, terminated: &Tensor, q1_next: &T
     reward + (1.0 - terminated) * gamma * q1_next.minimum(q2_next)
 }
 
-/// The TD3 agent: actor, twin critics and their target copies, two Adam optimizers.
-pub struct Td3 {
+/// TD3's update rule and hyperparameters.
+#[derive(Clone, Debug)]
+pub struct Td3Update {
     config: Td3Config,
-    act_dim: usize,
-    actor: ActorNetworks,
-    critics: CriticNetworks,
-    /// Exploration and target-smoothing noise.
-    rng: Pcg64,
-    updates: u64,
 }
+
+/// The TD3 agent: actor, twin critics and their target copies, two Adam optimizers.
+pub type Td3 = ActorCriticAgent<Td3Update>;
 
 impl Td3 {
     /// Builds the networks (initialised from torch's global generator: seed it first with
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
         config.validate()?;
-        let (actor, critics) = networks::build(ctx, NetworkSpec::new(&config.common, 2))?;
-        Ok(Self { act_dim: ctx.act_dim, rng: Pcg64::seed_from_u64(ctx.seed ^ NOISE_SEED), updates: 0, config, actor, critics })
+        ActorCriticAgent::build(ctx, Td3Update { config }, 2)
     }
 
     /// The hyperparameters.
     pub fn config(&self) -> &Td3Config {
-        &self.config
-    }
-
-    /// The actor with its target and optimizer.
-    pub fn actor(&self) -> &ActorNetworks {
-        &self.actor
-    }
-
-    /// The twin critics with their targets and optimizer.
-    pub fn critics(&self) -> &CriticNetworks {
-        &self.critics
+        &self.rule.config
     }
 }
 
-impl Agent for Td3 {
-    fn act(&mut self, obs: &[f32], mode: ActMode) -> Vec<f32> {
-        self.actor.act(obs, mode, self.config.common.exploration_noise, &mut self.rng)
+impl UpdateRule for Td3Update {
+    fn common(&self) -> &ActorCriticConfig {
+        &self.config.common
     }
 
-    fn update(&mut self, batch: &Batch) -> Metrics {
-        let batch = &batch.to_device(self.actor.vs.device());
-        self.updates += 1;
-        let (c, td3) = (&self.config.common, &self.config.twin_delayed);
-        let critics_target = &self.critics.target;
+    fn update(agent: &mut Td3, batch: &Batch) -> Metrics {
+        let (c, td3) = (&agent.rule.config.common, &agent.rule.config.twin_delayed);
+        let critics_target = &agent.critics.target;
 
-        let noise = gaussian_tensor(&mut self.rng, batch.obs.size()[0], self.act_dim, td3.policy_noise, self.actor.vs.device());
+        let noise = gaussian_tensor(&mut agent.rng, batch.obs.size()[0], agent.act_dim, td3.policy_noise, batch.obs.device());
         let target = tch::no_grad(|| {
-            let next_action = smoothed_target_action(&self.actor.target.forward(&batch.next_obs), &noise, td3.noise_clip);
+            let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, td3.noise_clip);
             // q1' and q2' in one pass of the fused twin critics: [2, batch, 1].
             let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
             clipped_double_q_target(&batch.reward, &batch.terminated, &q_next.get(0), &q_next.get(1), c.gamma)
         });
 
-        let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
+        let pass = agent.critics.forward_for_step(&batch.obs, &batch.action);
         let (q1_value, q2_value) = (pass.out.q.get(0), pass.out.q.get(1));
         let critic_loss = tch::no_grad(|| q1_value.mse_loss(&target, Reduction::Mean) + q2_value.mse_loss(&target, Reduction::Mean));
         // dL_q/dq_m = 2 (q_m - y) / batch, by hand: cheaper than autograd through two MSEs.
         let grad_q = networks::mse_gradient(&pass.out.q, &target);
-        self.critics.step_with_gradients(pass, &grad_q, None);
+        agent.critics.step_with_gradients(pass, &grad_q, None);
 
         let means = tch::no_grad(|| [&q1_value, &q2_value, &target].map(|t| t.mean(Kind::Float)));
         let mut metrics = networks::scalars(&[("critic_loss", &critic_loss), ("q1_mean", &means[0]), ("q2_mean", &means[1]), ("target_mean", &means[2])]);
 
-        if self.updates % td3.policy_delay == 0 {
-            let mut pass = self.actor.forward_for_step(&batch.obs);
-            let q1_pi = pass.critic(&*self.critics.online, 0..1).q;
+        if agent.updates % td3.policy_delay == 0 {
+            let mut pass = agent.actor.forward_for_step(&batch.obs);
+            let q1_pi = pass.critic(&*agent.critics.online, 0..1).q;
             let actor_loss = tch::no_grad(|| -q1_pi.mean(Kind::Float));
             // dL_pi/dq1 = -1 / batch, by hand.
-            self.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
-            self.critics.soft_update(c.tau);
-            self.actor.soft_update(c.tau);
+            agent.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
+            agent.critics.soft_update(c.tau);
+            agent.actor.soft_update(c.tau);
             metrics.push(("actor_loss", actor_loss.double_value(&[])));
         }
         metrics
-    }
-
-    fn replay_settings(&self) -> ReplaySettings {
-        self.config.common.replay_settings()
-    }
-
-    fn save(&self, dir: &Path) -> anyhow::Result<()> {
-        networks::save(dir, &self.actor, &self.critics)
-    }
-
-    fn load(&mut self, dir: &Path) -> anyhow::Result<()> {
-        networks::load(dir, &mut self.actor, &mut self.critics)
-    }
-
-    fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
-        networks::checkpoint(state, &self.actor, &self.critics, &self.rng)?;
-        state.put_json("agent/updates", &self.updates);
-        Ok(())
-    }
-
-    fn restore(&mut self, state: &State) -> anyhow::Result<()> {
-        networks::restore(state, &mut self.actor, &mut self.critics, &mut self.rng)?;
-        self.updates = state.json("agent/updates")?;
-        Ok(())
     }
 }
 
@@ -191,9 +148,12 @@ d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3Config>() }
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::networks::gaussian;
+    use crate::networks::{gaussian, NOISE_SEED};
     use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
     use d2q_framework::config::parse_section;
+    use d2q_framework::ActMode;
+    use rand::SeedableRng;
+    use rand_pcg::Pcg64;
 
     #[test]
     fn clipped_double_q_target_by_hand() {
