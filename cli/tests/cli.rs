@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 mod common;
-use common::{assert_one_line_error, d2q, write};
+use common::{assert_one_line_error, d2q, words, write};
 
 #[test]
 fn unknown_algorithm_lists_the_known_ones() {
@@ -130,30 +130,7 @@ fn list_names_every_shipped_plugin() {
 #[test]
 fn a_small_run_writes_a_complete_run_directory_and_refuses_to_overwrite_it() {
     let dir = tempfile::tempdir().unwrap();
-    let args = [
-        "train",
-        "--algo",
-        "td3",
-        "--env",
-        "Pendulum-v1",
-        "--steps",
-        "300",
-        "--seed",
-        "3",
-        "--run-dir",
-        "run",
-        "--quiet",
-        "--set",
-        "start_steps=100",
-        "--set",
-        "eval_every=200",
-        "--set",
-        "eval_episodes=2",
-        "--set",
-        "log_every=100",
-        "--set",
-        "agent.hidden=[32, 32]",
-    ];
+    let args = words("train --algo td3 --env Pendulum-v1 --steps 300 --seed 3 --run-dir run --quiet --set start_steps=100 --set eval_every=200 --set eval_episodes=2 --set log_every=100 --set agent.hidden=[32,32]");
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let run = dir.path().join("run");
@@ -216,26 +193,7 @@ fn assert_run_error(out: &Output, needles: &[&str]) {
 #[test]
 fn td3_trains_on_a_bridged_gymnasium_pendulum() {
     let dir = tempfile::tempdir().unwrap();
-    let args = [
-        "train",
-        "--algo",
-        "td3",
-        "--env",
-        "gym:Pendulum-v1",
-        "--steps",
-        "300",
-        "--run-dir",
-        "run",
-        "--quiet",
-        "--set",
-        "start_steps=100",
-        "--set",
-        "eval_every=200",
-        "--set",
-        "eval_episodes=1",
-        "--set",
-        "agent.hidden=[32, 32]",
-    ];
+    let args = words("train --algo td3 --env gym:Pendulum-v1 --steps 300 --run-dir run --quiet --set start_steps=100 --set eval_every=200 --set eval_episodes=1 --set agent.hidden=[32,32]");
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let eval = fs::read_to_string(dir.path().join("run/eval.csv")).unwrap();
@@ -296,22 +254,7 @@ fn python_exceptions_in_reset_and_step_are_one_line_errors() {
 fn gym_envs_find_their_python_whatever_path_holds() {
     // With only /usr/bin on PATH, Python's default start-up would take Debian's standard library.
     let dir = tempfile::tempdir().unwrap();
-    let args = [
-        "train",
-        "--env",
-        "gym:Pendulum-v1",
-        "--steps",
-        "20",
-        "--quiet",
-        "--run-dir",
-        "run",
-        "--set",
-        "start_steps=20",
-        "--set",
-        "eval_episodes=1",
-        "--set",
-        "agent.hidden=[8]",
-    ];
+    let args = words("train --env gym:Pendulum-v1 --steps 20 --quiet --run-dir run --set start_steps=20 --set eval_episodes=1 --set agent.hidden=[8]");
     let out = d2q_with(&args, dir.path(), &[("PATH", "/usr/bin:/bin")]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
@@ -319,28 +262,7 @@ fn gym_envs_find_their_python_whatever_path_holds() {
 #[test]
 fn a_native_mujoco_run_logs_the_envs_info_numbers() {
     let dir = tempfile::tempdir().unwrap();
-    let args = [
-        "train",
-        "--algo",
-        "d2q",
-        "--env",
-        "Hopper-v5",
-        "--steps",
-        "200",
-        "--run-dir",
-        "run",
-        "--quiet",
-        "--set",
-        "start_steps=100",
-        "--set",
-        "eval_every=200",
-        "--set",
-        "eval_episodes=1",
-        "--set",
-        "log_every=100",
-        "--set",
-        "agent.hidden=[32, 32]",
-    ];
+    let args = words("train --algo d2q --env Hopper-v5 --steps 200 --run-dir run --quiet --set start_steps=100 --set eval_every=200 --set eval_episodes=1 --set log_every=100 --set agent.hidden=[32,32]");
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let metrics = fs::read_to_string(dir.path().join("run/metrics.jsonl")).unwrap();
@@ -360,24 +282,9 @@ fn a_sweep_file_given_to_train_says_to_use_sweep() {
 #[test]
 fn device_cuda_without_a_gpu_falls_back_to_the_cpu_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
-    let args = [
-        "train",
-        "--steps",
-        "150",
-        "--run-dir",
-        "run",
-        "--quiet",
-        "--set",
-        "device=cuda",
-        "--set",
-        "start_steps=100",
-        "--set",
-        "eval_every=150",
-        "--set",
-        "eval_episodes=1",
-        "--set",
-        "agent.hidden=[16, 16]",
-    ];
+    let args = words(
+        "train --steps 150 --run-dir run --quiet --set device=cuda --set start_steps=100 --set eval_every=150 --set eval_episodes=1 --set agent.hidden=[16,16]",
+    );
     let out = d2q(&args, dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);
     if out.status.success() && stderr.contains("warning: device = \"cuda\"") {

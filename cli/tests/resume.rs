@@ -8,36 +8,13 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
 mod common;
-use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint, write};
+use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint, words, write};
 
 /// A Pendulum-v1 TD3 run of about three seconds, checkpointing every 500 steps.
-const RUN: [&str; 22] = [
-    "train",
-    "--algo",
-    "td3",
-    "--env",
-    "Pendulum-v1",
-    "--steps",
-    "3000",
-    "--seed",
-    "1",
-    "--quiet",
-    "--set",
-    "start_steps=200",
-    "--set",
-    "checkpoint_every=500",
-    "--set",
-    "eval_episodes=2",
-    "--set",
-    "eval_every=1000",
-    "--set",
-    "log_every=100",
-    "--set",
-    "agent.hidden=[32, 32]",
-];
+const RUN: &str = "train --algo td3 --env Pendulum-v1 --steps 3000 --seed 1 --quiet --set start_steps=200 --set checkpoint_every=500 --set eval_episodes=2 --set eval_every=1000 --set log_every=100 --set agent.hidden=[32,32]";
 
 fn run_args(run_dir: &str) -> Vec<&str> {
-    RUN.iter().copied().chain(["--run-dir", run_dir]).collect()
+    words(RUN).into_iter().chain(["--run-dir", run_dir]).collect()
 }
 
 fn spawn(args: &[&str], cwd: &Path) -> Child {

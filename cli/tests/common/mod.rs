@@ -13,6 +13,11 @@ pub fn d2q(args: &[&str], cwd: &Path) -> Output {
     Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).output().expect("d2q starts")
 }
 
+/// A command line split at spaces: `words("train --steps 300")`.
+pub fn words(line: &str) -> Vec<&str> {
+    line.split_whitespace().collect()
+}
+
 /// Asserts a failed command: exit code 1, exactly one line on stderr starting with `error:` and
 /// containing every `needle`, no panic.
 pub fn assert_one_line_error(out: &Output, needles: &[&str]) {
