@@ -182,6 +182,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 
 /// The whole program: parse, run, print a one-line error and exit 1 on failure.
 pub fn main_with_plugins() -> std::process::ExitCode {
+    report_file_size_limits_as_errors();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(err) => return usage_error(err),
@@ -199,6 +200,17 @@ pub fn main_with_plugins() -> std::process::ExitCode {
             }
         },
     }
+}
+
+/// A write past the file-size limit (`ulimit -f`) kills the process with SIGXFSZ by default,
+/// mid-write and without a word; ignored, the write fails with EFBIG instead, and the run stops
+/// with one line naming the file, like any other write error (a full disk, EIO).
+#[allow(unsafe_code)]
+fn report_file_size_limits_as_errors() {
+    use nix::sys::signal::{signal, SigHandler, Signal};
+    // SAFETY: sets SIGXFSZ's disposition to "ignore" before any other thread exists; no
+    // handler code runs.
+    let _ = unsafe { signal(Signal::SIGXFSZ, SigHandler::SigIgn) };
 }
 
 /// Help and version go out as clap writes them; a bad argument as clap's first line (`error:

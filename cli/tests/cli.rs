@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 mod common;
-use common::{assert_one_line_error, d2q, words, write};
+use common::{assert_one_line_error, assert_run_error, d2q, words, write};
 
 #[test]
 fn unknown_algorithm_lists_the_known_ones() {
@@ -173,21 +173,6 @@ fn d2q_with(args: &[&str], cwd: &Path, vars: &[(&str, &str)]) -> Output {
         command.env(key, value);
     }
     command.output().expect("d2q starts")
-}
-
-/// Asserts a run that failed once training had been announced: exit code 1, no panic, the
-/// announcement and then one `error:` line containing every `needle`.
-fn assert_run_error(out: &Output, needles: &[&str]) {
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
-    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace") && !stderr.contains("Traceback"), "no panic: {stderr}");
-    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
-    let (error, before) = lines.split_last().expect("an error line");
-    assert!(before.iter().all(|l| l.starts_with("training ")), "only the announcement before the error: {stderr}");
-    assert!(error.starts_with("error: "), "{stderr}");
-    for needle in needles {
-        assert!(error.contains(needle), "`{needle}` in: {stderr}");
-    }
 }
 
 #[test]

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 
 mod common;
-use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint, words, write};
+use common::{assert_one_line_error, assert_run_error, d2q, snapshot, wait_for_checkpoint, words, write};
 
 /// A Pendulum-v1 TD3 run of about three seconds, checkpointing every 500 steps.
 const RUN: &str = "train --algo td3 --env Pendulum-v1 --steps 3000 --seed 1 --quiet --set start_steps=200 --set checkpoint_every=500 --set eval_episodes=2 --set eval_every=1000 --set log_every=100 --set agent.hidden=[32,32]";
@@ -83,6 +83,39 @@ fn a_half_written_last_line_is_dropped_on_resume() {
     let (dir, run_dir) = killed_after_checkpoint(500);
     // What a kill in the middle of a write leaves.
     fs::OpenOptions::new().append(true).open(run_dir.join("metrics.jsonl")).unwrap().write_all(b"{\"kind\":\"train\",\"st").unwrap();
+    let out = d2q(&["train", "--resume", "run", "--quiet"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_matches_reference(&run_dir);
+}
+
+/// A disk that fills, for real: the run under a file-size limit (`ulimit -f`) that the first
+/// checkpoints fit and a later one does not (the replay buffer in it grows with the steps). The
+/// run stops at that write with one line naming the file and the cause, the earlier checkpoint and
+/// the log lines stay, and `--resume` without the limit ends as the uninterrupted run does.
+#[test]
+fn a_checkpoint_write_that_fails_stops_the_run_and_resume_continues_once_there_is_room() {
+    let full = fs::metadata(reference().join("checkpoints/step-000000003000.ckpt")).unwrap().len();
+    let limit_kib = full * 65 / 100 / 1024;
+    let dir = tempfile::tempdir().unwrap();
+    // bash's `ulimit -f` counts KiB (POSIX sh's counts 512-byte blocks).
+    let out = Command::new("bash")
+        .arg("-c")
+        .arg(format!("ulimit -f {limit_kib} && exec \"$0\" \"$@\""))
+        .arg(env!("CARGO_BIN_EXE_d2q"))
+        .args(run_args("run"))
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert_run_error(&out, &["cannot write checkpoint run/checkpoints/step-", "File too large"]);
+    let run_dir = dir.path().join("run");
+    let left: Vec<String> = fs::read_dir(run_dir.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    assert!(
+        !left.is_empty() && left.iter().all(|name| name.ends_with(".ckpt") && !name.starts_with('.')),
+        "an earlier checkpoint and no partial file: {left:?}"
+    );
+    let metrics = fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
+    assert!(metrics.ends_with('\n') && steps(&metrics, "train").len() < 30, "complete lines, stopped early");
+
     let out = d2q(&["train", "--resume", "run", "--quiet"], dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_matches_reference(&run_dir);

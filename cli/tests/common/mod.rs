@@ -32,6 +32,21 @@ pub fn assert_one_line_error(out: &Output, needles: &[&str]) {
     }
 }
 
+/// Asserts a run that failed once training had been announced: exit code 1, no panic, the
+/// announcement and then one `error:` line containing every `needle`.
+pub fn assert_run_error(out: &Output, needles: &[&str]) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("backtrace") && !stderr.contains("Traceback"), "no panic: {stderr}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    let (error, before) = lines.split_last().expect("an error line");
+    assert!(before.iter().all(|l| l.starts_with("training ")), "only the announcement before the error: {stderr}");
+    assert!(error.starts_with("error: "), "{stderr}");
+    for needle in needles {
+        assert!(error.contains(needle), "`{needle}` in: {stderr}");
+    }
+}
+
 /// Writes `text` to `dir/name`; returns the path as a string.
 pub fn write(dir: &Path, name: &str, text: &str) -> String {
     let path = dir.join(name);

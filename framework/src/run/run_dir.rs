@@ -168,8 +168,9 @@ impl RunDir {
     /// Appends one JSON object to `metrics.jsonl`, and its numbers to the TensorBoard event file
     /// as scalars tagged `<kind>/<name>` (`train/critic_loss`, `eval/return_mean`) at its `step`.
     pub fn log(&mut self, row: &serde_json::Map<String, serde_json::Value>) -> anyhow::Result<()> {
-        serde_json::to_writer(&mut self.metrics, row)?;
-        self.metrics.write_all(b"\n")?;
+        let cannot = || format!("cannot write {}/metrics.jsonl", self.path.display());
+        serde_json::to_writer(&mut self.metrics, row).with_context(cannot)?;
+        self.metrics.write_all(b"\n").with_context(cannot)?;
         let kind = row.get("kind").and_then(|k| k.as_str()).unwrap_or("metrics");
         let step = row.get("step").and_then(|s| s.as_u64()).unwrap_or(0);
         let scalars: Vec<(String, f64)> =
@@ -183,7 +184,8 @@ impl RunDir {
     /// Appends an evaluation to `eval.csv` and `metrics.jsonl`, and flushes both so a crash
     /// never loses a finished evaluation.
     pub fn log_eval(&mut self, eval: &EvalResult) -> anyhow::Result<()> {
-        writeln!(self.eval, "{},{},{},{}", eval.step, eval.return_mean, eval.return_std, eval.length_mean)?;
+        writeln!(self.eval, "{},{},{},{}", eval.step, eval.return_mean, eval.return_std, eval.length_mean)
+            .with_context(|| format!("cannot write {}/eval.csv", self.path.display()))?;
         let mut row = serde_json::Map::new();
         row.insert("kind".into(), "eval".into());
         row.insert("step".into(), eval.step.into());
