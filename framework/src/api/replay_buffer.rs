@@ -95,7 +95,10 @@ pub trait ReplayBufferConfig: dyn_clone::DynClone + fmt::Debug + Send + Sync {
         Ok(())
     }
     /// A buffer for `capacity` transitions of the given dimensions; `seed` seeds sampling.
-    fn build(&self, capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Box<dyn ReplayBuffer>;
+    ///
+    /// # Errors
+    /// When its memory cannot be had: one line that says what to lower.
+    fn build(&self, capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> anyhow::Result<Box<dyn ReplayBuffer>>;
 }
 
 dyn_clone::clone_trait_object!(ReplayBufferConfig);

@@ -39,22 +39,39 @@ impl UniformReplayBuffer {
     /// An empty buffer for `capacity` transitions; `seed` seeds the sampling generator.
     ///
     /// # Panics
-    /// If `capacity` is zero.
+    /// If `capacity` is zero or the memory cannot be had (see [`UniformReplayBuffer::try_new`]).
     pub fn new(capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Self {
+        Self::try_new(capacity, obs_dim, act_dim, seed).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// [`UniformReplayBuffer::new`], with an allocation that fails (or a size that overflows)
+    /// as an error rather than an abort.
+    ///
+    /// # Panics
+    /// If `capacity` is zero.
+    pub fn try_new(capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> anyhow::Result<Self> {
         assert!(capacity > 0, "replay buffer capacity must be positive");
-        Self {
+        let zeros = |width: usize| -> anyhow::Result<Vec<f32>> {
+            let too_large = || anyhow::anyhow!("the replay buffer of {capacity} transitions does not fit in memory; lower agent.buffer_size");
+            let len = capacity.checked_mul(width).ok_or_else(too_large)?;
+            let mut column = Vec::new();
+            column.try_reserve_exact(len).map_err(|_| too_large())?;
+            column.resize(len, 0.0);
+            Ok(column)
+        };
+        Ok(Self {
             obs_dim,
             act_dim,
             capacity,
             len: 0,
             next: 0,
-            obs: vec![0.0; capacity * obs_dim],
-            action: vec![0.0; capacity * act_dim],
-            reward: vec![0.0; capacity],
-            next_obs: vec![0.0; capacity * obs_dim],
-            terminated: vec![0.0; capacity],
+            obs: zeros(obs_dim)?,
+            action: zeros(act_dim)?,
+            reward: zeros(1)?,
+            next_obs: zeros(obs_dim)?,
+            terminated: zeros(1)?,
             rng: Pcg64::seed_from_u64(seed),
-        }
+        })
     }
 }
 
@@ -180,8 +197,8 @@ impl ReplayBufferConfig for UniformReplayBufferConfig {
         "fixed-capacity ring buffer, uniform sampling with replacement (TD3 reference)"
     }
 
-    fn build(&self, capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> Box<dyn ReplayBuffer> {
-        Box::new(UniformReplayBuffer::new(capacity, obs_dim, act_dim, seed))
+    fn build(&self, capacity: usize, obs_dim: usize, act_dim: usize, seed: u64) -> anyhow::Result<Box<dyn ReplayBuffer>> {
+        Ok(Box::new(UniformReplayBuffer::try_new(capacity, obs_dim, act_dim, seed)?))
     }
 }
 
@@ -190,6 +207,16 @@ inventory::submit! { ReplayBufferPlugin::of::<UniformReplayBufferConfig>() }
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_buffer_too_large_for_memory_is_an_error_not_an_abort() {
+        let config = UniformReplayBufferConfig {};
+        let message = |capacity: usize| config.build(capacity, 11, 3, 0).err().expect("an error").to_string();
+        assert_eq!(message(usize::MAX / 4), format!("the replay buffer of {} transitions does not fit in memory; lower agent.buffer_size", usize::MAX / 4));
+        // Within usize, but more than any allocator gives (2^60 floats).
+        assert!(message(1 << 56).starts_with("the replay buffer of 72057594037927936 transitions does not fit"));
+        assert!(config.build(10, 11, 3, 0).is_ok());
+    }
 
     #[test]
     fn a_replay_buffer_is_a_name_or_a_table_and_bad_ones_are_named() {
@@ -202,7 +229,7 @@ mod tests {
         assert_eq!((uniform.name(), &uniform), ("uniform", &ReplayBufferChoice::default()));
         assert_eq!(parse("replay_buffer = { type = \"uniform\" }").unwrap(), uniform);
         assert_eq!(toml::to_string(&Agent { replay_buffer: uniform.clone() }).unwrap().trim(), "replay_buffer = \"uniform\"");
-        let buffer = uniform.0.build(7, 3, 2, 0);
+        let buffer = uniform.0.build(7, 3, 2, 0).unwrap();
         assert_eq!((buffer.capacity(), buffer.len()), (7, 0));
         let err = parse("replay_buffer = \"prioritized\"").unwrap_err();
         assert_eq!((err.path.as_str(), err.message.as_str()), ("replay_buffer", "unknown replay buffer `prioritized`; known: uniform"));

@@ -252,7 +252,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
     let agent = without_panics("building the agent's networks", || config.agent.build(&ctx).map_err(|e| anyhow::anyhow!("{}", e.under("agent"))))?;
     let replay = agent.replay_settings();
-    let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1));
+    let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1))?;
 
     let mut trainer = Trainer {
         run,
