@@ -375,6 +375,10 @@ impl AlgorithmConfig for Td3AutogradConfig {
         self.0.memory_needs(obs_dim, act_dim)
     }
 
+    fn bounds(&self) -> Vec<d2q_framework::config::Bound> {
+        self.0.bounds()
+    }
+
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
         Ok(Box::new(AutogradAgent::td3(ctx, self.0.clone())?))
     }
@@ -399,6 +403,10 @@ impl AlgorithmConfig for D2qAutogradConfig {
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
         self.0.memory_needs(obs_dim, act_dim)
+    }
+
+    fn bounds(&self) -> Vec<d2q_framework::config::Bound> {
+        self.0.bounds()
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

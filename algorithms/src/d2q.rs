@@ -31,14 +31,14 @@
 
 use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
-use d2q_framework::config::ensure;
+use d2q_framework::config::{check_bounds, to_table, Bound};
 use d2q_framework::critic::CriticOutput;
 use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
 use crate::actor_critic::{ActorCriticAgent, UpdateRule};
-use crate::hyperparameters::{non_negative, ActorCriticConfig, TwinDelayedConfig};
+use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, gaussian_tensor, ActorPass, CriticNetworks};
 use crate::td3::smoothed_target_action;
 
@@ -186,15 +186,15 @@ impl Default for D2qConfig {
 }
 
 impl D2qConfig {
+    /// The ranges of D2Q's own numeric keys (a `beta` given as a number: a fixed beta).
+    pub const BOUNDS: [Bound; 3] =
+        [Bound::non_negative("lambda"), Bound::interval("beta", 0.0, false, 1.0, false), Bound::interval("running_mean_rate", 0.0, true, 1.0, false)];
+
     /// Checks ranges and plugin names.
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.common.validate()?;
         self.twin_delayed.validate()?;
-        non_negative("lambda", self.lambda)?;
-        if let Beta::Fixed(b) = self.beta {
-            ensure((0.0..=1.0).contains(&b), "beta", format!("a fixed beta must be in [0, 1], got {b}"))?;
-        }
-        ensure(self.running_mean_rate > 0.0 && self.running_mean_rate <= 1.0, "running_mean_rate", format!("must be in (0, 1], got {}", self.running_mean_rate))
+        check_bounds(&to_table(self), &Self::BOUNDS)
     }
 }
 
@@ -508,6 +508,10 @@ impl AlgorithmConfig for D2qConfig {
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
         self.common.memory_needs(obs_dim, act_dim, 2)
+    }
+
+    fn bounds(&self) -> Vec<Bound> {
+        [&ActorCriticConfig::BOUNDS[..], &TwinDelayedConfig::BOUNDS, &Self::BOUNDS].concat()
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

@@ -13,6 +13,7 @@
 //! ```
 
 use d2q_framework::api::memory::MemoryNeed;
+use d2q_framework::config::Bound;
 use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
@@ -108,6 +109,10 @@ impl AlgorithmConfig for DdpgConfig {
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
         self.common.memory_needs(obs_dim, act_dim, 1)
+    }
+
+    fn bounds(&self) -> Vec<Bound> {
+        ActorCriticConfig::BOUNDS.to_vec()
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

@@ -5,7 +5,7 @@
 //! `parse_section` (what every plugin's parse goes through) puts both back.
 
 use d2q_framework::api::memory::{mlp_params, trained_network_bytes, MemoryNeed};
-use d2q_framework::config::ensure;
+use d2q_framework::config::{check_bounds, ensure, to_table, Bound};
 use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::replay_buffer::ReplayBufferChoice;
@@ -63,16 +63,22 @@ impl Default for ActorCriticConfig {
 }
 
 impl ActorCriticConfig {
+    /// The ranges of the numeric keys.
+    pub const BOUNDS: [Bound; 6] = [
+        Bound::positive("lr"),
+        Bound::at_least("batch_size", 1),
+        Bound::at_least("buffer_size", 1),
+        Bound::interval("gamma", 0.0, false, 1.0, true),
+        Bound::interval("tau", 0.0, true, 1.0, false),
+        Bound::non_negative("exploration_noise"),
+    ];
+
     /// Checks ranges (the plugins' names and options were checked as they were parsed); error
     /// paths are the key names (`tau`, `gamma`, ...).
     pub fn validate(&self) -> Result<(), ConfigError> {
         ensure(!self.hidden.is_empty() && self.hidden.iter().all(|&h| h > 0), "hidden", "must be a non-empty list of positive widths, like [400, 300]")?;
-        ensure(self.lr > 0.0 && self.lr.is_finite(), "lr", format!("must be a positive number, got {}", self.lr))?;
-        ensure(self.batch_size > 0, "batch_size", "must be at least 1")?;
-        ensure(self.buffer_size >= self.batch_size, "buffer_size", format!("must be at least batch_size ({})", self.batch_size))?;
-        ensure((0.0..1.0).contains(&self.gamma), "gamma", format!("must be in [0, 1), got {}", self.gamma))?;
-        ensure(self.tau > 0.0 && self.tau <= 1.0, "tau", format!("must be in (0, 1], got {}", self.tau))?;
-        non_negative("exploration_noise", self.exploration_noise)
+        check_bounds(&to_table(self), &Self::BOUNDS)?;
+        ensure(self.buffer_size >= self.batch_size, "buffer_size", format!("must be at least batch_size ({})", self.batch_size))
     }
 
     /// The replay buffer these settings ask for.
@@ -114,17 +120,13 @@ impl Default for TwinDelayedConfig {
 }
 
 impl TwinDelayedConfig {
+    /// The ranges of the numeric keys.
+    pub const BOUNDS: [Bound; 3] = [Bound::non_negative("policy_noise"), Bound::non_negative("noise_clip"), Bound::at_least("policy_delay", 1)];
+
     /// Checks ranges; error paths are the key names.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        non_negative("policy_noise", self.policy_noise)?;
-        non_negative("noise_clip", self.noise_clip)?;
-        ensure(self.policy_delay >= 1, "policy_delay", "must be at least 1")
+        check_bounds(&to_table(self), &Self::BOUNDS)
     }
-}
-
-/// `Ok` if `value` is a finite number >= 0.
-pub fn non_negative(key: &str, value: f64) -> Result<(), ConfigError> {
-    ensure(value >= 0.0 && value.is_finite(), key, format!("must be a non-negative number, got {value}"))
 }
 
 #[cfg(test)]

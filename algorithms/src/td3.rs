@@ -21,6 +21,7 @@
 //! `max_action`.
 
 use d2q_framework::api::memory::MemoryNeed;
+use d2q_framework::config::Bound;
 use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
@@ -136,6 +137,10 @@ impl AlgorithmConfig for Td3Config {
 
     fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
         self.common.memory_needs(obs_dim, act_dim, 2)
+    }
+
+    fn bounds(&self) -> Vec<Bound> {
+        [&ActorCriticConfig::BOUNDS[..], &TwinDelayedConfig::BOUNDS].concat()
     }
 
     fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {

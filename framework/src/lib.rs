@@ -14,6 +14,7 @@
 /// registrations, spaces, config errors, the registry and `d2q list`'s text.
 pub mod api {
     pub mod agent;
+    pub mod bounds;
     pub mod checkpoint;
     pub mod config_error;
     pub mod critic;

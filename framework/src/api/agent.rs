@@ -92,6 +92,11 @@ pub trait AlgorithmConfig: dyn_clone::DynClone + std::fmt::Debug + Send + Sync {
     fn memory_needs(&self, _obs_dim: usize, _act_dim: usize) -> Vec<crate::api::memory::MemoryNeed> {
         Vec::new()
     }
+    /// The ranges of the numeric keys, as `validate` checks them (the bad-input tests walk
+    /// them); empty when none are declared.
+    fn bounds(&self) -> Vec<crate::api::bounds::Bound> {
+        Vec::new()
+    }
 }
 
 dyn_clone::clone_trait_object!(AlgorithmConfig);

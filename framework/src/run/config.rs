@@ -19,6 +19,7 @@ use std::str::FromStr;
 use serde::{Deserialize, Serialize};
 
 use crate::api::agent::{agent_table, parse_agent, AlgorithmConfig};
+pub use crate::api::bounds::{check_bounds, Bound};
 pub use crate::api::config_error::{ensure, parse_section, parse_table, to_table, ConfigError};
 use crate::api::memory::{self, MemoryNeed};
 use crate::api::registry;
@@ -96,15 +97,18 @@ impl Default for RunConfig {
 impl RunConfig {
     /// Checks the values serde cannot: ranges and relations between keys.
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let positive = |key: &str, v: u64| if v == 0 { Err(ConfigError::new(key, "must be at least 1")) } else { Ok(()) };
-        positive("steps", self.steps)?;
-        positive("eval_every", self.eval_every)?;
-        positive("eval_episodes", self.eval_episodes)?;
-        positive("log_every", self.log_every)?;
-        positive("threads", self.threads as u64)?;
-        positive("keep_checkpoints", self.keep_checkpoints as u64)?;
-        Ok(())
+        check_bounds(&to_table(self), &Self::BOUNDS)
     }
+
+    /// The ranges of the run's numeric keys (the others take any non-negative integer).
+    pub const BOUNDS: [Bound; 6] = [
+        Bound::at_least("steps", 1),
+        Bound::at_least("eval_every", 1),
+        Bound::at_least("eval_episodes", 1),
+        Bound::at_least("log_every", 1),
+        Bound::at_least("threads", 1),
+        Bound::at_least("keep_checkpoints", 1),
+    ];
 
     /// Keys a resumed run may change: how long it trains and how it logs, evaluates,
     /// checkpoints and computes. Every other key shapes what is trained.
