@@ -11,7 +11,8 @@
 //!
 //! The first record carries `file_version = "brain.Event:2"`; every later one a summary of
 //! scalars at one step. The protobuf encoding is a handful of tags, varints and little-endian
-//! numbers, so no protobuf dependency is needed.
+//! numbers, so no protobuf dependency is needed (the crates that write event files bring one,
+//! with its code generation, for these four messages); the checksum is the `crc32c` crate's.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -119,30 +120,11 @@ fn put_bytes_field(out: &mut Vec<u8>, field: u64, bytes: &[u8]) {
     out.extend_from_slice(bytes);
 }
 
-/// CRC-32C (Castagnoli, reflected polynomial 0x82F63B78), the checksum of TFRecords.
-pub fn crc32c(data: &[u8]) -> u32 {
-    const TABLE: [u32; 256] = {
-        let mut table = [0u32; 256];
-        let mut i = 0;
-        while i < 256 {
-            let mut crc = i as u32;
-            let mut bit = 0;
-            while bit < 8 {
-                crc = if crc & 1 == 1 { (crc >> 1) ^ 0x82F6_3B78 } else { crc >> 1 };
-                bit += 1;
-            }
-            table[i] = crc;
-            i += 1;
-        }
-        table
-    };
-    !data.iter().fold(!0u32, |crc, &byte| (crc >> 8) ^ TABLE[((crc ^ byte as u32) & 0xff) as usize])
-}
-
 /// TFRecord's masked CRC: rotate right by 15 bits and add a constant, so that a CRC of data
 /// that itself holds CRCs stays well distributed.
+/// The CRC is CRC-32C (Castagnoli), TFRecords' checksum, from the `crc32c` crate.
 pub fn masked_crc32c(data: &[u8]) -> u32 {
-    crc32c(data).rotate_right(15).wrapping_add(0xa282_ead8)
+    crc32c::crc32c(data).rotate_right(15).wrapping_add(0xa282_ead8)
 }
 
 #[cfg(test)]
@@ -235,8 +217,8 @@ pub(crate) mod tests {
     #[test]
     fn crc32c_matches_the_standard_check_values() {
         // The CRC catalogue's check value for CRC-32C, and RFC 3720's 32 bytes of zeros.
-        assert_eq!(crc32c(b"123456789"), 0xE306_9283);
-        assert_eq!(crc32c(&[0u8; 32]), 0x8A91_36AA);
+        assert_eq!(crc32c::crc32c(b"123456789"), 0xE306_9283);
+        assert_eq!(crc32c::crc32c(&[0u8; 32]), 0x8A91_36AA);
         assert_eq!(masked_crc32c(b"123456789"), 0xE306_9283u32.rotate_right(15).wrapping_add(0xa282_ead8));
     }
 
