@@ -2,10 +2,11 @@
 //! first and is renamed into place only once all of them were written, so a failure leaves no
 //! partial output behind (and an earlier file of the same name untouched).
 
-use std::fs;
-use std::path::{Path, PathBuf};
+use std::io::Write;
+use std::path::PathBuf;
 
 use anyhow::Context;
+use d2q_framework::run::atomic_write::PendingFile;
 
 /// Writes every `(path, bytes)` pair, or none of them.
 pub fn write_all_or_nothing(files: &[(PathBuf, Vec<u8>)]) -> anyhow::Result<()> {
@@ -13,38 +14,24 @@ pub fn write_all_or_nothing(files: &[(PathBuf, Vec<u8>)]) -> anyhow::Result<()> 
     if let Some((folder, _)) = files.iter().find(|(path, _)| path.is_dir()) {
         anyhow::bail!("cannot write {}: it is a folder; choose another --out", folder.display());
     }
-    let mut written: Vec<(PathBuf, &Path)> = Vec::new();
-    let result = (|| {
-        for (path, bytes) in files {
-            let temporary = temporary_path(path);
-            if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-                fs::create_dir_all(parent).with_context(|| format!("cannot create the folder {}", parent.display()))?;
-            }
-            fs::write(&temporary, bytes).with_context(|| format!("cannot write {}", path.display()))?;
-            written.push((temporary, path));
+    let mut pending = Vec::new();
+    for (path, bytes) in files {
+        if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).with_context(|| format!("cannot create the folder {}", parent.display()))?;
         }
-        for (temporary, path) in &written {
-            fs::rename(temporary, path).with_context(|| format!("cannot write {}", path.display()))?;
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        for (temporary, _) in &written {
-            let _ = fs::remove_file(temporary);
-        }
+        pending.push((PendingFile::write(path, |out| out.write_all(bytes)).with_context(|| format!("cannot write {}", path.display()))?, path));
     }
-    result
-}
-
-/// `dir/.name.tmp-<pid>` beside `path`.
-fn temporary_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
+    // Dropped on an error, the files not yet in place remove their temporary copies.
+    for (file, path) in pending {
+        file.commit().with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::fs;
 
     #[test]
     fn writes_every_file_or_none() {

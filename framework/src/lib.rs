@@ -30,6 +30,7 @@ pub mod api {
 /// Running a run: the run configuration, the off-policy trainer, the run directory and its
 /// files.
 pub mod run {
+    pub mod atomic_write;
     pub mod config;
     pub mod run_dir;
     pub mod trainer;

@@ -25,6 +25,8 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
+use crate::run::atomic_write::{is_temporary_of, PendingFile};
+
 /// Version of the file layout and of the sections' meaning; bumped when either changes.
 pub const FORMAT_VERSION: u32 = 1;
 
@@ -191,15 +193,11 @@ impl State {
         })
     }
 
-    /// Writes the state to `path` atomically: into a temporary file beside it, fsynced, then
-    /// renamed over `path`, and the folder fsynced so the rename itself survives a crash.
+    /// Writes the state to `path` all or nothing ([`crate::run::atomic_write`]): a failed
+    /// write leaves the previous checkpoint of that name, if any, whole.
     pub fn write(&self, path: &Path) -> anyhow::Result<()> {
-        let folder = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-        let file_name = path.file_name().and_then(|n| n.to_str()).context("a checkpoint path needs a file name")?;
-        let temporary = folder.join(format!(".{file_name}.tmp"));
-        let write = || -> std::io::Result<()> {
-            let file = File::create(&temporary)?;
-            let mut out = ChecksumWriter { inner: BufWriter::with_capacity(1 << 20, file), crc: crc32fast::Hasher::new() };
+        let write = |file: &mut BufWriter<File>| -> std::io::Result<()> {
+            let mut out = ChecksumWriter { inner: file, crc: crc32fast::Hasher::new() };
             out.write_all(MAGIC)?;
             out.write_all(&FORMAT_VERSION.to_le_bytes())?;
             out.write_all(&(self.sections.len() as u32).to_le_bytes())?;
@@ -209,18 +207,10 @@ impl State {
                 out.write_all(&(data.len() as u64).to_le_bytes())?;
                 out.write_all(data)?;
             }
-            let crc = out.crc.clone().finalize();
-            let mut inner = out.inner;
-            inner.write_all(&crc.to_le_bytes())?;
-            let file = inner.into_inner().map_err(|e| e.into_error())?;
-            file.sync_all()?;
-            fs::rename(&temporary, path)?;
-            File::open(folder)?.sync_all()
+            let crc = out.crc.finalize();
+            out.inner.write_all(&crc.to_le_bytes())
         };
-        write().map_err(|err| {
-            let _ = fs::remove_file(&temporary);
-            anyhow::anyhow!("cannot write checkpoint {}: {err}", path.display())
-        })
+        PendingFile::write(path, write).and_then(PendingFile::commit).map_err(|err| anyhow::anyhow!("cannot write checkpoint {}: {err}", path.display()))
     }
 
     /// Reads and verifies a checkpoint written by [`State::write`].
@@ -389,7 +379,12 @@ impl Checkpoints {
     pub fn prune(&self, keep: usize) -> anyhow::Result<()> {
         if let Ok(entries) = fs::read_dir(&self.dir) {
             for path in entries.flatten().map(|e| e.path()) {
-                if path.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with(".step-") && n.ends_with(".ckpt.tmp")) {
+                // `.step-N.ckpt.tmp` is what versions before the shared atomic write left.
+                if path
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| is_temporary_of(n, "step-", ".ckpt") || (n.starts_with(".step-") && n.ends_with(".ckpt.tmp")))
+                {
                     let _ = fs::remove_file(path);
                 }
             }

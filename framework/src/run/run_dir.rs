@@ -24,6 +24,7 @@ use anyhow::Context;
 use serde::{Deserialize, Serialize};
 
 use crate::api::checkpoint::Checkpoints;
+use crate::run::atomic_write::write_atomically;
 use event_file::{EventFile, EVENT_FILE_PREFIX};
 
 /// Files a run writes; an existing directory holding any of them is refused unless forced.
@@ -109,10 +110,7 @@ impl RunDir {
                 file.display()
             );
         }
-        let temporary = path.join(".config.toml.tmp");
-        fs::write(&temporary, config_toml)
-            .and_then(|()| fs::rename(&temporary, path.join("config.toml")))
-            .with_context(|| format!("cannot write {}/config.toml", path.display()))?;
+        write_atomically(&path.join("config.toml"), config_toml.as_bytes()).with_context(|| format!("cannot write {}/config.toml", path.display()))?;
         let open = |name: &str, len: u64| -> anyhow::Result<File> {
             let file = path.join(name);
             let handle = File::options().append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
