@@ -10,6 +10,9 @@
 //! CRC-32 of every byte before it: u32 LE
 //! ```
 //!
+//! Tensor sections are safetensors buffers (the format of a run's final weights), with their
+//! tensors' order in the metadata; sections in the earlier layout of their own still read.
+//!
 //! Files are written atomically (a temporary file in the same folder, fsync, rename, fsync of
 //! the folder), so a crash leaves either the old set of checkpoints or the new one, never a
 //! half-written file under a checkpoint's name. A truncated or corrupted file fails its length
@@ -72,6 +75,62 @@ fn kind_of(name: &str) -> anyhow::Result<Kind> {
     })
 }
 
+/// The safetensors metadata key under which a tensor section keeps its tensors' order.
+const ORDER_KEY: &str = "d2q.order";
+
+/// A tensor's bytes, as safetensors serialises them.
+struct TensorBytes {
+    data: Vec<u8>,
+    shape: Vec<usize>,
+    dtype: safetensors::Dtype,
+}
+
+impl TensorBytes {
+    fn new(tensor: &Tensor) -> anyhow::Result<Self> {
+        let dtype = match kind_name(tensor.kind())? {
+            "f32" => safetensors::Dtype::F32,
+            "f64" => safetensors::Dtype::F64,
+            "i64" => safetensors::Dtype::I64,
+            _ => safetensors::Dtype::BF16,
+        };
+        let tensor = tensor.detach().to_device(Device::Cpu).contiguous();
+        let mut data = vec![0; tensor.numel() * tensor.kind().elt_size_in_bytes()];
+        tensor.copy_data_u8(&mut data, tensor.numel());
+        Ok(Self { data, shape: tensor.size().iter().map(|&d| d as usize).collect(), dtype })
+    }
+}
+
+impl safetensors::View for TensorBytes {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// Tensors of a section in the layout of the first checkpoints (a u64 header length, a JSON list
+/// of `{name, kind, shape}`, the data in that order), so those checkpoints still resume.
+fn legacy_tensors(bytes: &[u8]) -> Option<Vec<(String, Tensor)>> {
+    let header_len = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?) as usize;
+    let entries: Vec<TensorEntry> = serde_json::from_slice(bytes.get(8..8 + header_len)?).ok()?;
+    let mut offset = 8 + header_len;
+    let mut tensors = Vec::with_capacity(entries.len());
+    for entry in entries {
+        let kind = kind_of(&entry.kind).ok()?;
+        let len = entry.shape.iter().product::<i64>() as usize * kind.elt_size_in_bytes();
+        tensors.push((entry.name, Tensor::from_data_size(bytes.get(offset..offset + len)?, &entry.shape, kind)));
+        offset += len;
+    }
+    (offset == bytes.len()).then_some(tensors)
+}
+
 impl State {
     /// An empty state.
     pub fn new() -> Self {
@@ -114,25 +173,19 @@ impl State {
         serde_json::from_slice(self.get(name)?).with_context(|| format!("checkpoint section `{name}` does not parse"))
     }
 
-    /// Stores named tensors under `name`, bit for bit (each copied to the CPU first).
+    /// Stores named tensors under `name`, bit for bit (each copied to the CPU first), as a
+    /// safetensors buffer whose metadata keeps their order.
     ///
     /// # Errors
     /// If a tensor's kind is not one a checkpoint holds (f32, f64, i64, bf16).
     pub fn put_tensors<'a>(&mut self, name: impl Into<String>, tensors: impl IntoIterator<Item = (&'a str, &'a Tensor)>) -> anyhow::Result<()> {
-        let mut entries = Vec::new();
-        let mut data = Vec::new();
+        let mut views = Vec::new();
         for (tensor_name, tensor) in tensors {
-            let tensor = tensor.detach().to_device(Device::Cpu).contiguous();
-            entries.push(TensorEntry { name: tensor_name.to_owned(), kind: kind_name(tensor.kind())?.to_owned(), shape: tensor.size() });
-            let start = data.len();
-            data.resize(start + tensor.numel() * tensor.kind().elt_size_in_bytes(), 0);
-            tensor.copy_data_u8(&mut data[start..], tensor.numel());
+            views.push((tensor_name.to_owned(), TensorBytes::new(tensor)?));
         }
-        let header = serde_json::to_vec(&entries).expect("tensor headers serialise");
-        let mut bytes = Vec::with_capacity(8 + header.len() + data.len());
-        bytes.extend_from_slice(&(header.len() as u64).to_le_bytes());
-        bytes.extend_from_slice(&header);
-        bytes.extend_from_slice(&data);
+        let order = serde_json::to_string(&views.iter().map(|(n, _)| n).collect::<Vec<_>>()).expect("names serialise");
+        let metadata = Some(std::collections::HashMap::from([(ORDER_KEY.to_owned(), order)]));
+        let bytes = safetensors::serialize(views, &metadata).map_err(|e| anyhow::anyhow!("cannot store tensors: {e:?}"))?;
         self.put(name, bytes);
         Ok(())
     }
@@ -141,21 +194,28 @@ impl State {
     pub fn tensors(&self, name: &str) -> anyhow::Result<Vec<(String, Tensor)>> {
         let bytes = self.get(name)?;
         let bad = || anyhow::anyhow!("checkpoint section `{name}` is malformed");
-        let header_len = u64::from_le_bytes(bytes.get(..8).ok_or_else(bad)?.try_into()?) as usize;
-        let header = bytes.get(8..8 + header_len).ok_or_else(bad)?;
-        let entries: Vec<TensorEntry> = serde_json::from_slice(header).map_err(|_| bad())?;
-        let mut offset = 8 + header_len;
-        let mut tensors = Vec::with_capacity(entries.len());
-        for entry in entries {
-            let kind = kind_of(&entry.kind)?;
-            let numel: i64 = entry.shape.iter().product();
-            let len = numel as usize * kind.elt_size_in_bytes();
-            let data = bytes.get(offset..offset + len).ok_or_else(bad)?;
-            tensors.push((entry.name, Tensor::from_data_size(data, &entry.shape, kind)));
-            offset += len;
+        // A JSON list after the header length: the layout before safetensors (format 1 as first written).
+        if bytes.get(8) == Some(&b'[') {
+            return legacy_tensors(bytes).ok_or_else(bad);
         }
-        anyhow::ensure!(offset == bytes.len(), bad());
-        Ok(tensors)
+        let (_, metadata) = safetensors::SafeTensors::read_metadata(bytes).map_err(|_| bad())?;
+        let order: Vec<String> = metadata.metadata().as_ref().and_then(|m| serde_json::from_str(m.get(ORDER_KEY)?).ok()).ok_or_else(bad)?;
+        let tensors = safetensors::SafeTensors::deserialize(bytes).map_err(|_| bad())?;
+        order
+            .into_iter()
+            .map(|tensor_name| {
+                let view = tensors.tensor(&tensor_name).map_err(|_| bad())?;
+                let kind = match view.dtype() {
+                    safetensors::Dtype::F32 => Kind::Float,
+                    safetensors::Dtype::F64 => Kind::Double,
+                    safetensors::Dtype::I64 => Kind::Int64,
+                    safetensors::Dtype::BF16 => Kind::BFloat16,
+                    _ => return Err(bad()),
+                };
+                let shape: Vec<i64> = view.shape().iter().map(|&d| d as i64).collect();
+                Ok((tensor_name, Tensor::from_data_size(view.data(), &shape, kind)))
+            })
+            .collect()
     }
 
     /// Stores every variable of `vs` (sorted by name) as the tensor section `name`.
@@ -436,6 +496,30 @@ mod tests {
         state.put_tensors("agent/actor", [("w", &w), ("steps", &steps)]).unwrap();
         state.put("buffer", f32_bytes(&[0.25, 1.0 / 3.0]));
         state
+    }
+
+    #[test]
+    fn tensor_sections_are_safetensors_and_the_earlier_layout_still_reads() {
+        let state = sample_state();
+        let bytes = state.get("agent/actor").unwrap();
+        let parsed = safetensors::SafeTensors::deserialize(bytes).expect("a safetensors buffer");
+        let mut names = parsed.names();
+        names.sort();
+        assert_eq!(names, ["steps", "w"]);
+        assert_eq!(parsed.tensor("w").unwrap().shape(), [2, 2]);
+
+        // The first checkpoints' layout: u64 header length, JSON list of entries, the data.
+        let header = br#"[{"name":"b","kind":"f32","shape":[2]},{"name":"a","kind":"i64","shape":[1]}]"#;
+        let mut legacy = (header.len() as u64).to_le_bytes().to_vec();
+        legacy.extend_from_slice(header);
+        legacy.extend(f32_bytes(&[0.5, -2.0]));
+        legacy.extend(9i64.to_le_bytes());
+        let mut old = State::new();
+        old.put("agent/critic", legacy);
+        let tensors = old.tensors("agent/critic").unwrap();
+        assert_eq!(tensors.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>(), ["b", "a"], "in their stored order");
+        assert_eq!(Vec::<f32>::try_from(&tensors[0].1).unwrap(), [0.5, -2.0]);
+        assert_eq!(tensors[1].1.int64_value(&[0]), 9);
     }
 
     #[test]
