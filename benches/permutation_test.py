@@ -1,0 +1,56 @@
+"""Exact two-sided permutation test of two cells' final and max average returns.
+
+    python3 benches/permutation_test.py 'docs/results/mujoco-100k/d2q/runs/td3_Hopper-v5_seed*' \
+        'docs/results/mujoco-100k/d2q/runs/d2q_Hopper-v5_seed*'
+
+Each argument is a glob of run directories (each with its eval.csv). For the final return (the last
+evaluation) and the max average return (the highest mean of 10 consecutive evaluations, as
+`d2q report` computes it), prints each cell's mean ± population std and the p-value: the share of
+all ways to split the pooled runs into two groups of the same sizes whose difference of means is at
+least the observed one. Used for docs/results.md; needs only Python's standard library.
+"""
+import csv
+import glob
+import sys
+from itertools import combinations
+from statistics import mean, pstdev
+
+WINDOW = 10
+
+
+def returns(run_dir):
+    with open(f"{run_dir}/eval.csv") as f:
+        return [float(row["return_mean"]) for row in csv.DictReader(f)]
+
+
+def max_average(values):
+    window = min(WINDOW, len(values))
+    return max(mean(values[i:i + window]) for i in range(len(values) - window + 1))
+
+
+def p_value(a, b):
+    pooled, observed = a + b, abs(mean(a) - mean(b))
+    splits = hits = 0
+    for chosen in combinations(range(len(pooled)), len(a)):
+        left = [pooled[i] for i in chosen]
+        right = [pooled[i] for i in range(len(pooled)) if i not in chosen]
+        splits += 1
+        hits += abs(mean(left) - mean(right)) >= observed - 1e-9
+    return hits / splits
+
+
+def main():
+    if len(sys.argv) != 3:
+        sys.exit("usage: python3 benches/permutation_test.py 'RUN_DIR_GLOB_A' 'RUN_DIR_GLOB_B'")
+    cells = [sorted(glob.glob(pattern)) for pattern in sys.argv[1:]]
+    for pattern, runs in zip(sys.argv[1:], cells):
+        if len(runs) < 2:
+            sys.exit(f"error: {pattern} matches {len(runs)} run directories; a cell needs at least 2")
+    curves = [[returns(run) for run in runs] for runs in cells]
+    for name, metric in [("final return", lambda r: r[-1]), ("max average return", max_average)]:
+        a, b = ([metric(c) for c in cell] for cell in curves)
+        print(f"{name}: {mean(a):.0f} ± {pstdev(a):.0f} (n={len(a)}) against {mean(b):.0f} ± {pstdev(b):.0f} (n={len(b)}): two-sided p = {p_value(a, b):.3f}")
+
+
+if __name__ == "__main__":
+    main()
