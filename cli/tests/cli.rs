@@ -32,6 +32,7 @@ fn non_finite_and_out_of_range_env_options_name_their_key() {
         ("Pendulum-v1", "env_options.g=nan", "must be finite, got NaN"),
         ("Hopper-v5", "env_options.healthy_z_range=[2.0, 0.7]", "its low end must not exceed its high end"),
         ("HalfCheetah-v5", "env_options.reset_noise_scale=-0.1", "must be a non-negative number"),
+        ("InvertedPendulum-v5", "env_options.reset_noise_scale=-1", "must be a non-negative number, got -1"),
     ] {
         let out = d2q(&["train", "--env", env, "--set", setting], dir.path());
         assert_one_line_error(&out, &[&format!("--set {setting}: "), message]);

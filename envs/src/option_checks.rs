@@ -12,10 +12,14 @@ use d2q_framework::ConfigError;
 /// A non-finite number, a range whose low end exceeds its high end, or a negative `*_scale`.
 pub fn check_options(options: &toml::Table) -> Result<(), ConfigError> {
     for (key, value) in options {
+        // An integer is a number too (`reset_noise_scale = -1`, `healthy_z_range = [1, 0]`).
+        let number = |v: &toml::Value| v.as_float().or_else(|| v.as_integer().map(|i| i as f64));
         let numbers: Vec<f64> = match value {
-            toml::Value::Float(x) => vec![*x],
-            toml::Value::Array(items) => items.iter().filter_map(toml::Value::as_float).collect(),
-            _ => continue,
+            toml::Value::Array(items) => items.iter().filter_map(number).collect(),
+            other => match number(other) {
+                Some(x) => vec![x],
+                None => continue,
+            },
         };
         let is_range = key.ends_with("_range");
         if let Some(bad) = numbers.iter().find(|x| x.is_nan() || (!is_range && x.is_infinite())) {
@@ -56,5 +60,12 @@ mod tests {
         assert_eq!(path(options(9.81, (0.2, f64::NAN), 0.1)), "`healthy_z_range`: must be numbers, got NaN");
         assert!(check_options(&options(9.81, (0.7, f64::INFINITY), 0.1)).is_ok(), "an open range");
         assert_eq!(path(options(9.81, (0.2, 1.0), -0.1)), "`reset_noise_scale`: must be a non-negative number, got -0.1");
+        // Integers written where numbers go are checked too.
+        let integers: toml::Table = toml::from_str("reset_noise_scale = -1\nhealthy_z_range = [2, 1]").unwrap();
+        assert_eq!(path(integers.clone()), "`healthy_z_range`: is [2, 1]: its low end must not exceed its high end");
+        assert_eq!(
+            path(toml::Table::from_iter(integers.into_iter().filter(|(k, _)| k == "reset_noise_scale"))),
+            "`reset_noise_scale`: must be a non-negative number, got -1"
+        );
     }
 }
