@@ -5,6 +5,7 @@
 //! `sweep_file.rs`, `sweep_plan.rs` and `manifest.rs`), `report.rs` and `plot.rs`, which read runs
 //! through `run_set.rs` and `run_record.rs` and compute with `statistics.rs`.
 
+pub mod eval;
 pub mod manifest;
 pub mod output_file;
 pub mod plot;
@@ -47,6 +48,8 @@ pub enum Command {
     Report(report::ReportArgs),
     /// Learning curves and lambda ablations from run and sweep directories, PNG and SVG.
     Plot(plot::PlotArgs),
+    /// Evaluate a trained policy: mean ± std of the return over N episodes, one CSV row per episode.
+    Eval(eval::EvalArgs),
 }
 
 /// Arguments of `d2q train`. Flags override the config file; `--set` overrides both.
@@ -177,6 +180,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sweep(args) => sweep::sweep(&args),
         Command::Report(args) => report::report(&args),
         Command::Plot(args) => plot::plot(&args),
+        Command::Eval(args) => eval::eval(&args),
     }
 }
 

@@ -32,6 +32,7 @@ pub mod api {
 pub mod run {
     pub mod atomic_write;
     pub mod config;
+    pub mod policy_evaluation;
     pub mod run_dir;
     pub mod trainer;
 }
@@ -57,7 +58,7 @@ pub mod plugins {
 // The modules at their earlier, flat paths (`d2q_framework::critic`), which plugin crates use.
 pub use api::{agent, checkpoint, critic, env, plugin_config, registry, replay_buffer, space};
 pub use nn::{backprop, layers, mkl, optimizer, target_network};
-pub use run::{config, run_dir, trainer};
+pub use run::{config, policy_evaluation, run_dir, trainer};
 
 pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Metrics, ReplaySettings};
 pub use api::config_error::ConfigError;

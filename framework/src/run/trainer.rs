@@ -150,7 +150,20 @@ impl MetricsWindow {
     }
 }
 
-fn to_f32(values: &[f64]) -> Vec<f32> {
+/// The agent of `config` for a task of these dimensions, its networks initialised from the
+/// run's seed on the run's device (a warning when that device falls back to the CPU).
+pub fn build_agent(config: &ResolvedConfig, obs_dim: usize, act_dim: usize) -> anyhow::Result<Box<dyn Agent>> {
+    let run = &config.run;
+    let (device, warning) = run.device.resolve();
+    if let Some(warning) = warning {
+        eprintln!("warning: {warning}");
+    }
+    tch::manual_seed(run.seed as i64);
+    let ctx = AgentContext { obs_dim, act_dim, seed: run.seed, device };
+    without_panics("building the agent's networks", || config.agent.build(&ctx).map_err(|e| anyhow::anyhow!("{}", e.under("agent"))))
+}
+
+pub(crate) fn to_f32(values: &[f64]) -> Vec<f32> {
     values.iter().map(|&v| v as f32).collect()
 }
 
@@ -244,13 +257,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     let obs_dim = env.observation_space().dim();
     let act_space = env.action_space().clone();
     anyhow::ensure!(act_space.is_bounded(), "{}: the action space must be bounded to train a deterministic policy", run.env);
-    let (device, warning) = run.device.resolve();
-    if let Some(warning) = warning {
-        eprintln!("warning: {warning}");
-    }
-    tch::manual_seed(run.seed as i64);
-    let ctx = AgentContext { obs_dim, act_dim: act_space.dim(), seed: run.seed, device };
-    let agent = without_panics("building the agent's networks", || config.agent.build(&ctx).map_err(|e| anyhow::anyhow!("{}", e.under("agent"))))?;
+    let agent = build_agent(config, obs_dim, act_space.dim())?;
     let replay = agent.replay_settings();
     let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1))?;
 

@@ -1,0 +1,92 @@
+//! `d2q eval RUN_DIR`: evaluate a trained policy under your own protocol, on the run's env or a
+//! changed one, and write one row per episode.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use d2q_framework::config::{self, Override, RunConfig};
+use d2q_framework::policy_evaluation::{evaluate_policy, EvalOptions, Evaluation};
+
+use crate::output_file::write_all_or_nothing;
+use crate::parse_override;
+
+/// `d2q eval`'s arguments.
+#[derive(Debug, clap::Args)]
+pub struct EvalArgs {
+    /// Run directory of an earlier `d2q train` (its config.toml and final weights, or its newest checkpoint when unfinished)
+    pub run_dir: PathBuf,
+    /// Episodes to run
+    #[arg(long, default_value_t = 10)]
+    pub episodes: u64,
+    /// Seed of the first reset [default: the run's evaluation seed, so that the run's own settings give its final evaluation]
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Take the weights from this checkpoint file instead
+    #[arg(long, value_name = "FILE")]
+    pub checkpoint: Option<PathBuf>,
+    /// Evaluate on another env (with the same observation and action shapes)
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Change an env option, for example --set env_options.xml_file=./heavy_hopper.xml (repeatable; only env keys)
+    #[arg(long = "set", value_name = "KEY=VALUE", value_parser = parse_override)]
+    pub overrides: Vec<Override>,
+    /// Act with the training's exploration noise instead of deterministically
+    #[arg(long)]
+    pub explore: bool,
+    /// Write one row per episode (return, length, the env's info summed over the episode) to this CSV file
+    #[arg(long, value_name = "FILE.csv")]
+    pub out: Option<PathBuf>,
+    /// No progress bar
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Runs `d2q eval`.
+pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let saved = args.run_dir.join("config.toml");
+    anyhow::ensure!(saved.is_file(), "{}: no run there (no config.toml); give the directory of an earlier `d2q train`", args.run_dir.display());
+    if let Some(bad) = args.overrides.iter().find(|o| o.key != "env" && !o.key.starts_with("env_options.")) {
+        anyhow::bail!("--set {}: d2q eval changes only the env (env, env_options.KEY); the agent is the trained one", bad.key);
+    }
+    let trained: RunConfig = config::load(Some(&saved), &[]).with_context(|| format!("{}", saved.display()))?.run;
+    let mut overrides = Vec::new();
+    if let Some(env) = &args.env {
+        overrides.push(Override::new("env", toml::Value::String(env.clone()), format!("--env {env}")));
+        if env != &trained.env {
+            // The trained env's options belong to it, not to another env.
+            overrides.push(Override::new("env_options", toml::Value::Table(toml::Table::new()), format!("--env {env}")));
+        }
+    }
+    overrides.extend(args.overrides.iter().cloned());
+    anyhow::ensure!(args.episodes >= 1, "--episodes 0: evaluate at least one episode");
+    let resolved = config::load(Some(&saved), &overrides)?;
+    let options = EvalOptions { episodes: args.episodes, seed: args.seed, checkpoint: args.checkpoint.clone(), explore: args.explore, progress: !args.quiet };
+    let evaluation = evaluate_policy(&resolved, &trained, &args.run_dir, &options)?;
+    if let Some(out) = &args.out {
+        write_all_or_nothing(&[(out.clone(), episodes_csv(&evaluation).into_bytes())])?;
+    }
+    let (ret, ret_std) = evaluation.mean_std(|e| e.ret);
+    let (len, len_std) = evaluation.mean_std(|e| e.length as f64);
+    println!(
+        "{} on {}: return {ret:.1} ± {ret_std:.1}, length {len:.1} ± {len_std:.1} over {} episodes from seed {} ({}{})",
+        resolved.run.algo,
+        resolved.run.env,
+        evaluation.episodes.len(),
+        evaluation.seed,
+        evaluation.weights,
+        if args.explore { ", with exploration noise" } else { "" }
+    );
+    Ok(())
+}
+
+/// `episode,return,length,<info names>`, one row per episode.
+fn episodes_csv(evaluation: &Evaluation) -> String {
+    let names: Vec<&str> = evaluation.episodes.first().map(|e| e.info.iter().map(|(n, _)| n.as_str()).collect()).unwrap_or_default();
+    let mut csv = std::iter::once("episode,return,length").chain(names.iter().copied()).collect::<Vec<_>>().join(",") + "\n";
+    for (index, episode) in evaluation.episodes.iter().enumerate() {
+        let info = names.iter().map(|name| episode.info.iter().find(|(n, _)| n == name).map_or(String::new(), |(_, v)| v.to_string()));
+        let row: Vec<String> = [index.to_string(), episode.ret.to_string(), episode.length.to_string()].into_iter().chain(info).collect();
+        csv += &(row.join(",") + "\n");
+    }
+    csv
+}

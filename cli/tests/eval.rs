@@ -1,0 +1,79 @@
+//! `d2q eval`: a trained run's policy evaluated again, on its own env or a changed one.
+
+mod common;
+
+use std::fs;
+use std::path::Path;
+
+use common::{assert_one_line_error, d2q, words};
+
+/// A short InvertedPendulum-v5 run (its final checkpoint kept), trained into `dir/run`.
+fn trained(dir: &Path) {
+    let out = d2q(
+        &words("train --algo td3 --env InvertedPendulum-v5 --steps 2000 --run-dir run --quiet --set start_steps=1000 --set eval_every=1000 --set agent.hidden=[32,32]"),
+        dir,
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// The returns of `--out`'s rows.
+fn returns(csv: &str) -> Vec<f64> {
+    csv.lines().skip(1).map(|line| line.split(',').nth(1).unwrap().parse().unwrap()).collect()
+}
+
+#[test]
+fn the_runs_own_settings_give_its_final_evaluation_and_the_weights_can_come_from_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    trained(dir.path());
+    let eval_csv = fs::read_to_string(dir.path().join("run/eval.csv")).unwrap();
+    let final_mean: f64 = eval_csv.lines().last().unwrap().split(',').nth(1).unwrap().parse().unwrap();
+
+    let out = d2q(&words("eval run --quiet --out episodes.csv"), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("over 10 episodes from seed 100 (final weights in run)"), "{stdout}");
+    let csv = fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
+    assert_eq!(csv.lines().next().unwrap(), "episode,return,length,reward_survive");
+    let got = returns(&csv);
+    assert_eq!(got.len(), 10);
+    let mean = got.iter().sum::<f64>() / 10.0;
+    assert!((mean - final_mean).abs() < 1e-9, "eval's mean {mean} against the run's final evaluation {final_mean}");
+
+    // The final checkpoint holds the same agent; without the final weights it is the fallback.
+    let checkpoint = "run/checkpoints/step-000000002000.ckpt";
+    let out = d2q(&["eval", "run", "--quiet", "--out", "from_checkpoint.csv", "--checkpoint", checkpoint], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(returns(&fs::read_to_string(dir.path().join("from_checkpoint.csv")).unwrap()), got);
+    for file in ["actor", "critic", "actor_target", "critic_target"] {
+        fs::remove_file(dir.path().join(format!("run/{file}.safetensors"))).unwrap();
+    }
+    let out = d2q(&words("eval run --quiet --episodes 2 --seed 5"), dir.path());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout.contains("over 2 episodes from seed 5 (checkpoint of step 2000"), "{stdout}");
+}
+
+#[test]
+fn changed_envs_noise_and_bad_requests() {
+    let dir = tempfile::tempdir().unwrap();
+    trained(dir.path());
+    let out = d2q(&words("eval run --quiet --episodes 3 --explore --set env_options.reset_noise_scale=0.1 --out noisy.csv"), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("with exploration noise"));
+    assert_eq!(returns(&fs::read_to_string(dir.path().join("noisy.csv")).unwrap()).len(), 3);
+
+    let cases: [(&str, &[&str]); 5] = [
+        (
+            "eval run --env Hopper-v5",
+            &["Hopper-v5 has 11-dim observations and 3-dim actions", "trained on InvertedPendulum-v5 with 4-dim observations and 1-dim actions"],
+        ),
+        ("eval run --set agent.lr=1", &["--set agent.lr", "changes only the env"]),
+        ("eval run --set env_options.reset_noise_scale=-1", &["--set env_options.reset_noise_scale=-1", "must be a non-negative number"]),
+        ("eval run --episodes 0", &["--episodes 0"]),
+        ("eval nowhere", &["nowhere: no run there"]),
+    ];
+    for (line, needles) in cases {
+        assert_one_line_error(&d2q(&words(line), dir.path()), needles);
+    }
+    let out = d2q(&words("eval run --checkpoint run/config.toml"), dir.path());
+    assert_one_line_error(&out, &["run/config.toml"]);
+}

@@ -1,0 +1,149 @@
+//! Evaluating a trained policy outside training (`d2q eval`): the run's agent with its final
+//! weights (or a checkpoint's), on the run's env or a changed one, for any number of episodes.
+//!
+//! Episodes run as the trainer's evaluations do: the first reset seeded, the later ones
+//! continuing the env's stream, the deterministic policy unless asked to explore. With the
+//! run's own env, episode count and the default seed, the mean return is the run's final
+//! evaluation.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+
+use crate::api::agent::{ActMode, Agent};
+use crate::api::checkpoint::{Checkpoints, State};
+use crate::run::config::{ResolvedConfig, RunConfig};
+use crate::run::trainer::{build_agent, build_env, to_f32, EVAL_SEED_OFFSET};
+
+/// What to evaluate and how.
+#[derive(Clone, Debug, Default)]
+pub struct EvalOptions {
+    /// Episodes to run.
+    pub episodes: u64,
+    /// Seed of the first reset; `None`: the run's evaluation seed (its `seed` + 100).
+    pub seed: Option<u64>,
+    /// A checkpoint file to take the weights from instead of the final weights.
+    pub checkpoint: Option<PathBuf>,
+    /// Act with the training noise instead of deterministically.
+    pub explore: bool,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+/// One evaluated episode.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    /// Undiscounted return.
+    pub ret: f64,
+    /// Steps.
+    pub length: u64,
+    /// The env's numeric info entries, each summed over the episode.
+    pub info: Vec<(String, f64)>,
+}
+
+/// The episodes of one evaluation, and what was evaluated.
+#[derive(Clone, Debug)]
+pub struct Evaluation {
+    /// Where the weights came from ("final weights", "checkpoint PATH").
+    pub weights: String,
+    /// The seed of the first reset.
+    pub seed: u64,
+    /// The episodes, in order.
+    pub episodes: Vec<Episode>,
+}
+
+impl Evaluation {
+    /// Mean and population std of `value` over the episodes.
+    pub fn mean_std(&self, value: impl Fn(&Episode) -> f64) -> (f64, f64) {
+        let values: Vec<f64> = self.episodes.iter().map(value).collect();
+        let n = values.len().max(1) as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        (mean, (values.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n).sqrt())
+    }
+}
+
+/// Evaluates the policy of the run in `run_dir`, trained under `trained`, with `config` (the
+/// run's config, perhaps with another env or env options).
+///
+/// # Errors
+/// One line when the env's spaces differ from the run's, when the run has neither final weights
+/// nor a checkpoint (or `options.checkpoint` does not read or fit), or when the env fails.
+pub fn evaluate_policy(config: &ResolvedConfig, trained: &RunConfig, run_dir: &Path, options: &EvalOptions) -> anyhow::Result<Evaluation> {
+    let run = &config.run;
+    let mut env = build_env(&run.env, &run.env_options)?;
+    let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
+    if run.env != trained.env || run.env_options != trained.env_options {
+        let original = build_env(&trained.env, &trained.env_options)?;
+        let shape = (original.observation_space().dim(), original.action_space().dim());
+        anyhow::ensure!(
+            shape == (obs_dim, act_dim),
+            "{} has {obs_dim}-dim observations and {act_dim}-dim actions, but the policy was trained on {} with {}-dim observations and {}-dim actions; evaluate it on an env of the same shapes",
+            run.env,
+            trained.env,
+            shape.0,
+            shape.1
+        );
+    }
+    let mut agent = build_agent(config, obs_dim, act_dim)?;
+    let weights = load_weights(agent.as_mut(), run_dir, run, options.checkpoint.as_deref())?;
+
+    let seed = options.seed.unwrap_or(run.seed.wrapping_add(EVAL_SEED_OFFSET));
+    let mode = if options.explore { ActMode::Explore } else { ActMode::Deterministic };
+    let bar = progress_bar(options.episodes, options.progress);
+    let mut episodes = Vec::with_capacity(options.episodes as usize);
+    for index in 0..options.episodes {
+        let mut obs = env.reset(if index == 0 { Some(seed) } else { None })?;
+        let mut episode = Episode { ret: 0.0, length: 0, info: Vec::new() };
+        loop {
+            let action = agent.act(&to_f32(&obs), mode);
+            let step = env.step(&env.action_space().from_unit(&action))?;
+            episode.ret += step.reward;
+            episode.length += 1;
+            for (name, value) in step.info {
+                match episode.info.iter_mut().find(|(n, _)| *n == name) {
+                    Some((_, sum)) => *sum += value,
+                    None => episode.info.push((name, value)),
+                }
+            }
+            obs = step.obs;
+            if step.terminated || step.truncated {
+                break;
+            }
+        }
+        bar.set_message(format!("last return {:.1}", episode.ret));
+        bar.inc(1);
+        episodes.push(episode);
+    }
+    bar.finish_and_clear();
+    Ok(Evaluation { weights, seed, episodes })
+}
+
+/// Loads `checkpoint`'s agent, else the run's final weights, else its newest good checkpoint;
+/// says which.
+fn load_weights(agent: &mut dyn Agent, run_dir: &Path, run: &RunConfig, checkpoint: Option<&Path>) -> anyhow::Result<String> {
+    let restore = |agent: &mut dyn Agent, state: &State, path: &Path| {
+        agent.restore(state).with_context(|| format!("checkpoint {} does not fit this run's agent", path.display()))
+    };
+    if let Some(path) = checkpoint {
+        restore(agent, &State::read(path)?, path)?;
+        return Ok(format!("checkpoint {}", path.display()));
+    }
+    if run_dir.join("actor.safetensors").is_file() {
+        agent.load(run_dir)?;
+        return Ok(format!("final weights in {}", run_dir.display()));
+    }
+    let (step, path, state) = Checkpoints::new(run_dir, run.keep_checkpoints)
+        .latest_good()
+        .with_context(|| format!("{} has no final weights (the run is unfinished) and no usable checkpoint", run_dir.display()))?;
+    restore(agent, &state, &path)?;
+    Ok(format!("checkpoint of step {step} ({}; the run is unfinished)", path.display()))
+}
+
+fn progress_bar(episodes: u64, show: bool) -> ProgressBar {
+    let bar = ProgressBar::with_draw_target(Some(episodes), if show { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30.cyan/blue} {pos}/{len} episodes  ETA {eta}  {msg}").expect("the template is valid").progress_chars("=> "),
+    );
+    bar
+}
