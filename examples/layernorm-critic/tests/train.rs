@@ -34,6 +34,15 @@ fn d2q_trains_a_few_hundred_steps_with_the_plugin_critic() {
     assert!(header.contains("q1.norm.0.weight") && header.contains("q2.norm.1.bias"), "the saved critics are layer-normalised");
     let metrics = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap();
     assert!(metrics.lines().any(|l| l.contains("\"decorrelation_loss\"")), "D2Q updated with the plugin critic");
+
+    // `eval` builds the plugin critic again from the run's config and loads its weights: the
+    // run's own settings give its final evaluation.
+    let out = run(bin, &["eval", "run", "--episodes", "1", "--quiet"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let eval = std::fs::read_to_string(run_dir.join("eval.csv")).unwrap();
+    let last: f64 = eval.lines().last().unwrap().split(',').nth(1).unwrap().parse().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains(&format!("return {last:.1} ± 0.0")), "{stdout} against eval.csv's {last}");
 }
 
 /// A bad option is a one-line error that names it, and leaves no run behind.
