@@ -13,6 +13,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::api::agent::{ActMode, Agent};
 use crate::api::checkpoint::{Checkpoints, State};
+use crate::api::env::Env;
 use crate::run::config::{ResolvedConfig, RunConfig};
 use crate::run::trainer::{build_agent, build_env, to_f32, EVAL_SEED_OFFSET};
 
@@ -96,30 +97,36 @@ pub fn evaluate_policy(config: &ResolvedConfig, trained: &RunConfig, run_dir: &P
     let bar = progress_bar(options.episodes, options.progress);
     let mut episodes = Vec::with_capacity(options.episodes as usize);
     for index in 0..options.episodes {
-        let mut obs = env.reset(if index == 0 { Some(seed) } else { None })?;
-        let mut episode = Episode { ret: 0.0, length: 0, info: Vec::new() };
-        loop {
-            let action = agent.act(&to_f32(&obs), mode);
-            let step = env.step(&env.action_space().from_unit(&action))?;
-            episode.ret += step.reward;
-            episode.length += 1;
-            for (name, value) in step.info {
-                match episode.info.iter_mut().find(|(n, _)| *n == name) {
-                    Some((_, sum)) => *sum += value,
-                    None => episode.info.push((name, value)),
-                }
-            }
-            obs = step.obs;
-            if step.terminated || step.truncated {
-                break;
-            }
-        }
+        let episode = run_episode(agent.as_mut(), env.as_mut(), if index == 0 { Some(seed) } else { None }, mode)?;
         bar.set_message(format!("last return {:.1}", episode.ret));
         bar.inc(1);
         episodes.push(episode);
     }
     bar.finish_and_clear();
     Ok(Evaluation { weights, seed, episodes })
+}
+
+/// One episode of `agent` on `env` (reseeded with `seed` when given, else continuing its stream),
+/// acting in `mode`: what both the trainer's evaluations and `d2q eval` run.
+pub fn run_episode(agent: &mut dyn Agent, env: &mut dyn Env, seed: Option<u64>, mode: ActMode) -> anyhow::Result<Episode> {
+    let mut obs = env.reset(seed)?;
+    let mut episode = Episode { ret: 0.0, length: 0, info: Vec::new() };
+    loop {
+        let action = agent.act(&to_f32(&obs), mode);
+        let step = env.step(&env.action_space().from_unit(&action))?;
+        episode.ret += step.reward;
+        episode.length += 1;
+        for (name, value) in step.info {
+            match episode.info.iter_mut().find(|(n, _)| *n == name) {
+                Some((_, sum)) => *sum += value,
+                None => episode.info.push((name, value)),
+            }
+        }
+        obs = step.obs;
+        if step.terminated || step.truncated {
+            return Ok(episode);
+        }
+    }
 }
 
 /// Loads `checkpoint`'s agent, else the run's final weights, else its newest good checkpoint;

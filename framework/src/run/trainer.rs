@@ -40,6 +40,7 @@ use crate::api::registry;
 use crate::api::replay_buffer::{ReplayBuffer, Transition};
 use crate::api::space::BoxSpace;
 use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
+use crate::run::policy_evaluation::run_episode;
 use crate::run::run_dir::{EvalResult, LogLengths, RunDir};
 
 /// Offset of the evaluation env's seed from the run seed (the TD3 reference's `seed + 100`).
@@ -171,22 +172,12 @@ pub(crate) fn to_f32(values: &[f64]) -> Vec<f32> {
 pub fn evaluate(agent: &mut dyn Agent, env: &mut dyn Env, episodes: u64, seed: u64, step: u64) -> anyhow::Result<EvalResult> {
     let mut returns = Vec::with_capacity(episodes as usize);
     let mut lengths = Vec::with_capacity(episodes as usize);
-    for episode in 0..episodes {
-        let mut obs = env.reset(if episode == 0 { Some(seed) } else { None })?;
-        let (mut ret, mut len) = (0.0, 0u64);
-        loop {
-            let action = agent.act(&to_f32(&obs), ActMode::Deterministic);
-            let step = env.step(&env.action_space().from_unit(&action))?;
-            ret += step.reward;
-            len += 1;
-            obs = step.obs;
-            if step.terminated || step.truncated {
-                break;
-            }
-        }
-        returns.push(ret);
-        lengths.push(len as f64);
+    for index in 0..episodes {
+        let episode = run_episode(agent, env, if index == 0 { Some(seed) } else { None }, ActMode::Deterministic)?;
+        returns.push(episode.ret);
+        lengths.push(episode.length as f64);
     }
+
     let n = episodes as f64;
     let mean = returns.iter().sum::<f64>() / n;
     let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
