@@ -13,51 +13,31 @@
 use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
-use super::native::{Native, Scored, Task};
-use super::parse_options;
-use super::sim::{clip, model_path, MujocoSim, VelocityNoise};
+use super::native::{Scored, Task};
+use super::shared_options::SimOptions;
+use super::sim::{clip, MujocoSim, VelocityNoise};
 
-/// Options of InvertedDoublePendulum-v5 (`[env_options]`), Gymnasium's keyword arguments and
-/// defaults.
+/// The InvertedDoublePendulum-v5 task; its fields are its `[env_options]` beside [`SimOptions`].
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct InvertedDoublePendulumOptions {
-    /// Model file. Default `inverted_double_pendulum.xml`.
-    pub xml_file: String,
-    /// Default 5.
-    pub frame_skip: usize,
-    /// Default 1000.
-    pub max_episode_steps: u32,
-    /// Default 10.
+pub struct InvertedDoublePendulum {
+    /// Reward of every step that does not end the episode.
     pub healthy_reward: f64,
-    /// Default 0.1.
+    /// Scale of the initial state's noise (uniform on positions, normal on velocities).
     pub reset_noise_scale: f64,
 }
 
-impl Default for InvertedDoublePendulumOptions {
-    fn default() -> Self {
-        Self { xml_file: "inverted_double_pendulum.xml".into(), frame_skip: 5, max_episode_steps: 1000, healthy_reward: 10.0, reset_noise_scale: 0.1 }
+impl Task for InvertedDoublePendulum {
+    fn defaults(_id: &str) -> (SimOptions, Self) {
+        (SimOptions::new("inverted_double_pendulum.xml", 5, 1000), Self { healthy_reward: 10.0, reset_noise_scale: 0.1 })
     }
-}
 
-/// The InvertedDoublePendulum-v5 task.
-pub struct InvertedDoublePendulum {
-    options: InvertedDoublePendulumOptions,
-}
-
-impl InvertedDoublePendulum {
-    /// Builds the env from `[env_options]`.
-    pub fn env(options: &toml::Table) -> Result<Native<Self>, ConfigError> {
-        let options = parse_options(InvertedDoublePendulumOptions::default(), options)?;
-        let sim = MujocoSim::load("InvertedDoublePendulum-v5", &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
+    fn attach(&mut self, sim: &MujocoSim) -> Result<(), ConfigError> {
         if sim.data().site_xpos().is_empty() || sim.init_qvel().len() < 3 {
             return Err(ConfigError::new("xml_file", "InvertedDoublePendulum needs a model with a tip site and three joints"));
         }
-        Ok(Native::new(Self { options }, sim))
+        Ok(())
     }
-}
 
-impl Task for InvertedDoublePendulum {
     fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
         let data = sim.data();
         let qpos = data.qpos();
@@ -70,7 +50,7 @@ impl Task for InvertedDoublePendulum {
     }
 
     fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>) {
-        sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Normal)
+        sim.perturbed_init_state(self.reset_noise_scale, VelocityNoise::Normal)
     }
 
     fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {
@@ -81,7 +61,7 @@ impl Task for InvertedDoublePendulum {
         let (v1, v2) = (qvel[1], qvel[2]);
         let dist_penalty = 0.01 * x * x + (y - 2.0) * (y - 2.0);
         let vel_penalty = 1e-3 * v1 * v1 + 5e-3 * v2 * v2;
-        let alive = if terminated { 0.0 } else { self.options.healthy_reward };
+        let alive = if terminated { 0.0 } else { self.healthy_reward };
         Ok(Scored {
             reward: alive - dist_penalty - vel_penalty,
             terminated,

@@ -8,55 +8,32 @@
 //!
 //! Reset: `qpos0`, `qvel0` plus uniform noise in `±reset_noise_scale`.
 
-use d2q_framework::{ConfigError, EnvError};
+use d2q_framework::EnvError;
 use serde::{Deserialize, Serialize};
 
-use super::native::{Native, Scored, Task};
-use super::parse_options;
-use super::sim::{model_path, MujocoSim, VelocityNoise};
+use super::native::{Scored, Task};
+use super::shared_options::SimOptions;
+use super::sim::{MujocoSim, VelocityNoise};
 
-/// Options of InvertedPendulum-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.
+/// The InvertedPendulum-v5 task; its fields are its `[env_options]` beside [`SimOptions`].
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct InvertedPendulumOptions {
-    /// Model file. Default `inverted_pendulum.xml`.
-    pub xml_file: String,
-    /// Default 2.
-    pub frame_skip: usize,
-    /// Default 1000.
-    pub max_episode_steps: u32,
-    /// Default 0.01.
+pub struct InvertedPendulum {
+    /// Scale of the uniform noise on the initial state.
     pub reset_noise_scale: f64,
 }
 
-impl Default for InvertedPendulumOptions {
-    fn default() -> Self {
-        Self { xml_file: "inverted_pendulum.xml".into(), frame_skip: 2, max_episode_steps: 1000, reset_noise_scale: 0.01 }
-    }
-}
-
-/// The InvertedPendulum-v5 task.
-pub struct InvertedPendulum {
-    options: InvertedPendulumOptions,
-}
-
-impl InvertedPendulum {
-    /// Builds the env from `[env_options]`.
-    pub fn env(options: &toml::Table) -> Result<Native<Self>, ConfigError> {
-        let options = parse_options(InvertedPendulumOptions::default(), options)?;
-        let sim = MujocoSim::load("InvertedPendulum-v5", &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
-        Ok(Native::new(Self { options }, sim))
-    }
-}
-
 impl Task for InvertedPendulum {
+    fn defaults(_id: &str) -> (SimOptions, Self) {
+        (SimOptions::new("inverted_pendulum.xml", 2, 1000), Self { reset_noise_scale: 0.01 })
+    }
+
     fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
         let data = sim.data();
         data.qpos().iter().chain(data.qvel()).copied().collect()
     }
 
     fn initial_state(&self, sim: &mut MujocoSim) -> (Vec<f64>, Vec<f64>) {
-        sim.perturbed_init_state(self.options.reset_noise_scale, VelocityNoise::Uniform)
+        sim.perturbed_init_state(self.reset_noise_scale, VelocityNoise::Uniform)
     }
 
     fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {

@@ -14,9 +14,10 @@ pub mod inverted_pendulum;
 pub mod native;
 pub mod planar_walker;
 pub mod reacher;
+pub mod shared_options;
 pub mod sim;
 
-use d2q_framework::config::parse_table;
+use d2q_framework::config::parse_over;
 use d2q_framework::{ConfigError, Env, EnvPlugin};
 use serde::de::DeserializeOwned;
 use serde::Serialize;
@@ -38,29 +39,24 @@ pub const TASKS: [&str; 7] = ["Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Inverted
 
 /// Builds a native MuJoCo task by name, as a [`MujocoTask`].
 pub fn make(name: &str, options: &toml::Table) -> Result<Box<dyn MujocoTask>, ConfigError> {
-    use planar_walker::{PlanarWalker, Walker};
     Ok(match name {
-        "Hopper-v5" => Box::new(PlanarWalker::env(Walker::Hopper, options)?),
-        "Walker2d-v5" => Box::new(PlanarWalker::env(Walker::Walker2d, options)?),
-        "HalfCheetah-v5" => Box::new(half_cheetah::HalfCheetah::env(options)?),
-        "Ant-v5" => Box::new(ant::Ant::env(options)?),
-        "Reacher-v5" => Box::new(reacher::Reacher::env(options)?),
-        "InvertedPendulum-v5" => Box::new(inverted_pendulum::InvertedPendulum::env(options)?),
-        "InvertedDoublePendulum-v5" => Box::new(inverted_double_pendulum::InvertedDoublePendulum::env(options)?),
+        "Hopper-v5" => Box::new(Native::<planar_walker::PlanarWalker>::build("Hopper-v5", options)?),
+        "Walker2d-v5" => Box::new(Native::<planar_walker::PlanarWalker>::build("Walker2d-v5", options)?),
+        "HalfCheetah-v5" => Box::new(Native::<half_cheetah::HalfCheetah>::build("HalfCheetah-v5", options)?),
+        "Ant-v5" => Box::new(Native::<ant::Ant>::build("Ant-v5", options)?),
+        "Reacher-v5" => Box::new(Native::<reacher::Reacher>::build("Reacher-v5", options)?),
+        "InvertedPendulum-v5" => Box::new(Native::<inverted_pendulum::InvertedPendulum>::build("InvertedPendulum-v5", options)?),
+        "InvertedDoublePendulum-v5" => Box::new(Native::<inverted_double_pendulum::InvertedDoublePendulum>::build("InvertedDoublePendulum-v5", options)?),
         other => return Err(ConfigError::new("env", format!("`{other}` is not a native MuJoCo task; known: {}", TASKS.join(", ")))),
     })
 }
 
 /// The task's options: its `defaults` with the user's `[env_options]` on top; unknown keys,
 /// wrong types and bad numbers ([`crate::option_checks`]) are errors naming the key. `xml` is accepted as a short name for `xml_file`.
-fn parse_options<T: Serialize + DeserializeOwned>(defaults: T, options: &toml::Table) -> Result<T, ConfigError> {
-    let mut merged = toml::Table::try_from(defaults).expect("task options serialise to a table");
-    for (key, value) in options {
-        let key = if key == "xml" { "xml_file" } else { key.as_str() };
-        merged.insert(key.to_owned(), value.clone());
-    }
-    let parsed = parse_table(&merged)?;
-    crate::option_checks::check_options(&merged)?;
+fn parse_options<T: Serialize + DeserializeOwned>(defaults: &T, options: &toml::Table) -> Result<T, ConfigError> {
+    let options: toml::Table = options.iter().map(|(key, value)| (if key == "xml" { "xml_file" } else { key.as_str() }.to_owned(), value.clone())).collect();
+    let parsed = parse_over(defaults, &options)?;
+    crate::option_checks::check_options(&d2q_framework::config::to_table(&parsed))?;
     Ok(parsed)
 }
 

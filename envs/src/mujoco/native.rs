@@ -3,13 +3,25 @@
 //! observation, the reset state, the reward and termination), as Gymnasium's per-task files do
 //! on top of its `MujocoEnv`.
 
-use d2q_framework::{BoxSpace, Env, EnvError, Step};
+use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
 
+use super::shared_options::SimOptions;
 use super::sim::MujocoSim;
-use super::MujocoTask;
+use super::{parse_options, MujocoTask};
 
-/// What one MuJoCo task adds to the shared simulation.
-pub trait Task {
+/// What one MuJoCo task adds to the shared simulation. A task is its own `[env_options]` (its
+/// serde fields are Gymnasium's keyword arguments) plus what it reads from the model.
+pub trait Task: Serialize + DeserializeOwned {
+    /// Gymnasium's defaults of the task `id` (one type may serve two tasks, as the walkers do):
+    /// the simulation's options and the task's own.
+    fn defaults(id: &str) -> (SimOptions, Self);
+    /// Reads what the task needs from the loaded model (body ids, say), after its options are
+    /// parsed; an error naming the key if the model lacks it. By default it needs nothing.
+    fn attach(&mut self, _sim: &MujocoSim) -> Result<(), ConfigError> {
+        Ok(())
+    }
     /// The observation of the simulation's current state.
     fn observation(&self, sim: &MujocoSim) -> Vec<f64>;
     /// The `(qpos, qvel)` an episode starts from, drawn from `sim`'s generator (already reseeded
@@ -29,6 +41,15 @@ pub struct Scored {
     pub info: Vec<(String, f64)>,
 }
 
+/// A task's `[env_options]`: the simulation's and the task's own keys in one table.
+#[derive(Serialize, Deserialize)]
+struct Options<T> {
+    #[serde(flatten)]
+    sim: SimOptions,
+    #[serde(flatten)]
+    task: T,
+}
+
 /// A native MuJoCo env: a [`Task`] over its [`MujocoSim`].
 pub struct Native<T> {
     task: T,
@@ -37,6 +58,16 @@ pub struct Native<T> {
 }
 
 impl<T: Task> Native<T> {
+    /// Builds the task `id` from the user's `[env_options]` over its defaults: parses them, loads
+    /// the model and builds the task.
+    pub fn build(id: &'static str, options: &toml::Table) -> Result<Self, ConfigError> {
+        let (sim, task) = T::defaults(id);
+        let Options { sim, mut task } = parse_options(&Options { sim, task }, options)?;
+        let sim = MujocoSim::load(id, &sim)?;
+        task.attach(&sim)?;
+        Ok(Self::new(task, sim))
+    }
+
     /// The env of `task` on `sim`; the observation space is unbounded, of the task's observation's length.
     pub fn new(task: T, sim: MujocoSim) -> Self {
         let obs_dim = task.observation(&sim).len();

@@ -13,51 +13,25 @@
 use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
-use super::native::{Native, Scored, Task};
-use super::parse_options;
-use super::sim::{model_path, squared_norm, MujocoSim};
+use super::native::{Scored, Task};
+use super::shared_options::SimOptions;
+use super::sim::{squared_norm, MujocoSim};
 
-/// Options of Reacher-v5 (`[env_options]`), Gymnasium's keyword arguments and defaults.
+/// The Reacher-v5 task; its fields are its `[env_options]` beside [`SimOptions`].
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ReacherOptions {
-    /// Model file. Default `reacher.xml`.
-    pub xml_file: String,
-    /// Default 2.
-    pub frame_skip: usize,
-    /// Default 50.
-    pub max_episode_steps: u32,
-    /// Default 1.
-    pub reward_dist_weight: f64,
-    /// Default 1.
-    pub reward_control_weight: f64,
-}
-
-impl Default for ReacherOptions {
-    fn default() -> Self {
-        Self { xml_file: "reacher.xml".into(), frame_skip: 2, max_episode_steps: 50, reward_dist_weight: 1.0, reward_control_weight: 1.0 }
-    }
-}
-
-/// The Reacher-v5 task.
 pub struct Reacher {
-    options: ReacherOptions,
+    /// Weight of the fingertip's distance to the target in the cost.
+    pub reward_dist_weight: f64,
+    /// Weight of `|a|^2` in the cost.
+    pub reward_control_weight: f64,
+    /// Body ids, read from the model.
+    #[serde(skip)]
     fingertip: usize,
+    #[serde(skip)]
     target: usize,
 }
 
 impl Reacher {
-    /// Builds the env from `[env_options]`.
-    pub fn env(options: &toml::Table) -> Result<Native<Self>, ConfigError> {
-        let options = parse_options(ReacherOptions::default(), options)?;
-        let sim = MujocoSim::load("Reacher-v5", &model_path(&options.xml_file)?, options.frame_skip, options.max_episode_steps)?;
-        let (fingertip, target) = (sim.body_id("fingertip")?, sim.body_id("target")?);
-        if sim.init_qpos().len() < 4 || sim.init_qvel().len() < 2 {
-            return Err(ConfigError::new("xml_file", "Reacher needs a model with two arm joints and two target joints"));
-        }
-        Ok(Native::new(Self { options, fingertip, target }, sim))
-    }
-
     /// `fingertip - target`, from the bodies' frames.
     fn to_target(&self, sim: &MujocoSim) -> [f64; 3] {
         let xpos = sim.data().xpos();
@@ -67,6 +41,18 @@ impl Reacher {
 }
 
 impl Task for Reacher {
+    fn defaults(_id: &str) -> (SimOptions, Self) {
+        (SimOptions::new("reacher.xml", 2, 50), Self { reward_dist_weight: 1.0, reward_control_weight: 1.0, fingertip: 0, target: 0 })
+    }
+
+    fn attach(&mut self, sim: &MujocoSim) -> Result<(), ConfigError> {
+        (self.fingertip, self.target) = (sim.body_id("fingertip")?, sim.body_id("target")?);
+        if sim.init_qpos().len() < 4 || sim.init_qvel().len() < 2 {
+            return Err(ConfigError::new("xml_file", "Reacher needs a model with two arm joints and two target joints"));
+        }
+        Ok(())
+    }
+
     fn observation(&self, sim: &MujocoSim) -> Vec<f64> {
         let (qpos, qvel) = (sim.data().qpos(), sim.data().qvel());
         let v = self.to_target(sim);
@@ -95,8 +81,8 @@ impl Task for Reacher {
     fn step(&self, sim: &mut MujocoSim, action: &[f64]) -> Result<Scored, EnvError> {
         sim.do_simulation(action)?;
         let v = self.to_target(sim);
-        let reward_dist = -(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() * self.options.reward_dist_weight;
-        let reward_ctrl = -squared_norm(action) * self.options.reward_control_weight;
+        let reward_dist = -(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() * self.reward_dist_weight;
+        let reward_ctrl = -squared_norm(action) * self.reward_control_weight;
         Ok(Scored {
             reward: reward_dist + reward_ctrl,
             terminated: false,

@@ -1,7 +1,7 @@
 //! What every native MuJoCo task shares: Gymnasium's `MujocoEnv` (`mujoco_env.py`) and its
 //! `TimeLimit` wrapper.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use d2q_framework::env::check_action;
 use d2q_framework::{BoxSpace, ConfigError, EnvError};
@@ -10,6 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr::StandardNormal;
 use rand_pcg::Pcg64;
 
+use super::shared_options::SimOptions;
 use crate::venv::gymnasium_mujoco_assets;
 
 /// A MuJoCo model and its data, stepped as Gymnasium's `MujocoEnv` steps them.
@@ -53,17 +54,20 @@ pub fn model_path(xml_file: &str) -> Result<PathBuf, ConfigError> {
 }
 
 impl MujocoSim {
-    /// Loads the model at `xml` for the task `id`.
-    pub fn load(id: &'static str, xml: &Path, frame_skip: usize, max_episode_steps: u32) -> Result<Self, ConfigError> {
+    /// Loads the model of `options` for the task `id`.
+    pub fn load(id: &'static str, options: &SimOptions) -> Result<Self, ConfigError> {
+        let SimOptions { xml_file, frame_skip, max_episode_steps } = options;
+        let (frame_skip, max_episode_steps) = (*frame_skip, *max_episode_steps);
         if frame_skip == 0 {
             return Err(ConfigError::new("frame_skip", "must be at least 1"));
         }
         if max_episode_steps == 0 {
             return Err(ConfigError::new("max_episode_steps", "must be at least 1"));
         }
+        let xml = model_path(xml_file)?;
         route_warnings_to_stderr();
         let model =
-            MjModel::from_xml(xml).map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
+            MjModel::from_xml(&xml).map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
         let ranges = model.actuator_ctrlrange();
         // Gymnasium's Box is float32: round the bounds as it does.
         let action_space = BoxSpace::new(ranges.iter().map(|r| f64::from(r[0] as f32)).collect(), ranges.iter().map(|r| f64::from(r[1] as f32)).collect());
@@ -170,6 +174,15 @@ impl MujocoSim {
         self.data.rne_post_constraint();
         self.elapsed += 1;
         Ok(())
+    }
+
+    /// [`Self::do_simulation`] for the tasks rewarded for moving along x: returns the x position
+    /// `qpos[0]` after the step and the velocity `dx / dt` over it, as Gymnasium measures them.
+    pub fn advance_along_x(&mut self, action: &[f64]) -> Result<(f64, f64), EnvError> {
+        let x_before = self.data.qpos()[0];
+        self.do_simulation(action)?;
+        let x_after = self.data.qpos()[0];
+        Ok((x_after, (x_after - x_before) / self.dt()))
     }
 
     /// Whether the time limit is reached (Gymnasium's `TimeLimit`: `elapsed >= max_episode_steps`).

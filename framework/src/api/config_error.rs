@@ -71,12 +71,27 @@ pub fn parse_table<T: DeserializeOwned>(table: &toml::Table) -> Result<T, Config
 /// is reported as unknown (with the keys `T` knows), and an error without a key is placed by
 /// parsing the keys one at a time.
 pub fn parse_section<T: DeserializeOwned + Serialize + Default>(table: &toml::Table) -> Result<T, ConfigError> {
-    let parsed: T = parse_table(table).map_err(|error| if error.path.is_empty() { locate_error::<T>(table).unwrap_or(error) } else { error })?;
+    parse_checked(&toml::Table::new(), table, &to_table(&T::default()))
+}
+
+/// Parses `overrides` on top of `defaults` (every key of `defaults` written out, those of
+/// `overrides` replacing them) with the checks of [`parse_section`]: for sections whose defaults
+/// depend on something else (a MuJoCo task's options depend on the task), so `T` has no `Default`.
+pub fn parse_over<T: DeserializeOwned + Serialize>(defaults: &T, overrides: &toml::Table) -> Result<T, ConfigError> {
+    let base = to_table(defaults);
+    parse_checked(&base, overrides, &base)
+}
+
+/// `table` on top of `base`, parsed; a key of `table` that `T` does not write back is unknown,
+/// listed beside the keys of `known` and those `T` wrote.
+fn parse_checked<T: DeserializeOwned + Serialize>(base: &toml::Table, table: &toml::Table, known: &toml::Table) -> Result<T, ConfigError> {
+    let parsed: T =
+        parse_table(&layered(base, table)).map_err(|error| if error.path.is_empty() { locate_error::<T>(base, table).unwrap_or(error) } else { error })?;
     let written = to_table(&parsed);
     match table.keys().find(|key| !written.contains_key(*key)) {
         None => Ok(parsed),
         Some(key) => {
-            let mut known: Vec<String> = to_table(&T::default()).keys().chain(written.keys()).map(|k| format!("`{k}`")).collect();
+            let mut known: Vec<String> = known.keys().chain(written.keys()).map(|k| format!("`{k}`")).collect();
             known.sort();
             known.dedup();
             let expected = match known.len() {
@@ -89,10 +104,18 @@ pub fn parse_section<T: DeserializeOwned + Serialize + Default>(table: &toml::Ta
     }
 }
 
-/// The error of the first key of `table` that `T` cannot parse on its own, with that key as its path.
-fn locate_error<T: DeserializeOwned>(table: &toml::Table) -> Option<ConfigError> {
+/// `base` with the keys of `top` replacing its own.
+fn layered(base: &toml::Table, top: &toml::Table) -> toml::Table {
+    let mut merged = base.clone();
+    merged.extend(top.iter().map(|(key, value)| (key.clone(), value.clone())));
+    merged
+}
+
+/// The error of the first key of `table` that `T` cannot parse on its own (over `base`), with
+/// that key as its path.
+fn locate_error<T: DeserializeOwned>(base: &toml::Table, table: &toml::Table) -> Option<ConfigError> {
     table.iter().find_map(|(key, value)| {
-        let alone = toml::Table::from_iter([(key.clone(), value.clone())]);
+        let alone = layered(base, &toml::Table::from_iter([(key.clone(), value.clone())]));
         parse_table::<T>(&alone).err().map(|error| if error.path.is_empty() { ConfigError { path: key.clone(), ..error } } else { error })
     })
 }

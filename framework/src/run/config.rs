@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::api::agent::{agent_table, parse_agent, AlgorithmConfig};
 pub use crate::api::bounds::{check_bounds, Bound};
-pub use crate::api::config_error::{ensure, parse_section, parse_table, to_table, ConfigError};
+pub use crate::api::config_error::{ensure, parse_over, parse_section, parse_table, to_table, ConfigError};
 use crate::api::memory::{self, MemoryNeed};
 use crate::api::registry;
 
