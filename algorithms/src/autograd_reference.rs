@@ -26,17 +26,17 @@
 
 use std::path::Path;
 
-use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::layers::{linear, Dense, Precision};
-use d2q_framework::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module, OptimizerConfig, VarStore};
 use tch::{Device, Kind, Reduction, Tensor};
 
+use crate::algorithm_plugin::algorithm_plugin;
 use crate::d2q::{ActorObjective, Beta, CorrFeatures, D2qConfig, Expectation, TargetMin};
 use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, NOISE_SEED};
@@ -125,15 +125,17 @@ pub struct AutogradAgent {
 
 impl AutogradAgent {
     /// TD3 (seed torch's generator first, as for [`crate::td3::Td3::new`]).
-    pub fn td3(ctx: &AgentContext, config: Td3Config) -> Result<Self, ConfigError> {
-        check_td3(&config)?;
+    pub fn td3(ctx: &AgentContext, config: Td3AutogradConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let Autograd(config) = config;
         let common = Common::new(&config.common, &config.twin_delayed);
         Self::build(ctx, &config.common.hidden, common, Algorithm::Td3)
     }
 
     /// D2Q (seed torch's generator first, as for [`crate::d2q::D2q::new`]).
-    pub fn d2q(ctx: &AgentContext, config: D2qConfig) -> Result<Self, ConfigError> {
-        check_d2q(&config)?;
+    pub fn d2q(ctx: &AgentContext, config: D2qAutogradConfig) -> Result<Self, ConfigError> {
+        config.validate()?;
+        let Autograd(config) = config;
         let common = Common::new(&config.common, &config.twin_delayed);
         let hidden = config.common.hidden.clone();
         Self::build(ctx, &hidden, common, Algorithm::D2q(config))
@@ -340,81 +342,66 @@ impl Agent for AutogradAgent {
     }
 }
 
-/// What the references implement of TD3's config: everything but other critics and bf16.
-fn check_td3(config: &Td3Config) -> Result<(), ConfigError> {
-    config.validate()?;
-    ensure(config.common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
-    ensure(config.common.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")
-}
-
-/// What the references implement of D2Q's config.
-fn check_d2q(config: &D2qConfig) -> Result<(), ConfigError> {
-    config.validate()?;
-    ensure(config.common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
-    ensure(config.common.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")?;
-    ensure(config.expectation != Expectation::RunningMean, "expectation", "the autograd reference implements \"target\" and \"batch-mean\" only")?;
-    ensure(config.corr_features == CorrFeatures::LastHidden, "corr_features", "the autograd reference implements \"last-hidden\" only")
-}
-
-/// `td3-autograd`: TD3's `[agent]` keys, trained by [`AutogradAgent`].
+/// A reference's config: the `[agent]` keys of the algorithm it implements (`C`), trained by
+/// [`AutogradAgent`]. It reads through to `C`'s hyperparameters.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(transparent)]
-pub struct Td3AutogradConfig(pub Td3Config);
+pub struct Autograd<C>(pub C);
 
-#[typetag::serde(name = "td3-autograd")]
-impl AlgorithmConfig for Td3AutogradConfig {
-    fn description(&self) -> &'static str {
-        "TD3 on plain autograd and libtorch's Adam: the slow reference `td3` is checked against (same [agent] keys)"
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        check_td3(&self.0)
-    }
-
-    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.0.memory_needs(obs_dim, act_dim)
-    }
-
-    fn bounds(&self) -> Vec<d2q_framework::config::Bound> {
-        self.0.bounds()
-    }
-
-    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
-        Ok(Box::new(AutogradAgent::td3(ctx, self.0.clone())?))
+impl<C> std::ops::Deref for Autograd<C> {
+    type Target = C;
+    fn deref(&self) -> &C {
+        &self.0
     }
 }
 
-d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3AutogradConfig>() }
+/// `td3-autograd`: TD3's `[agent]` keys.
+pub type Td3AutogradConfig = Autograd<Td3Config>;
 
-/// `d2q-autograd`: D2Q's `[agent]` keys, trained by [`AutogradAgent`].
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(transparent)]
-pub struct D2qAutogradConfig(pub D2qConfig);
+/// `d2q-autograd`: D2Q's `[agent]` keys.
+pub type D2qAutogradConfig = Autograd<D2qConfig>;
 
-#[typetag::serde(name = "d2q-autograd")]
-impl AlgorithmConfig for D2qAutogradConfig {
-    fn description(&self) -> &'static str {
-        "D2Q on plain autograd and libtorch's Adam: the slow reference `d2q` is checked against (same [agent] keys)"
-    }
+/// What every reference implements: the `mlp` critic in float32.
+fn check_mlp_f32(common: &ActorCriticConfig) -> Result<(), ConfigError> {
+    ensure(common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
+    ensure(common.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")
+}
 
-    fn validate(&self) -> Result<(), ConfigError> {
-        check_d2q(&self.0)
-    }
-
-    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.0.memory_needs(obs_dim, act_dim)
-    }
-
-    fn bounds(&self) -> Vec<d2q_framework::config::Bound> {
-        self.0.bounds()
-    }
-
-    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
-        Ok(Box::new(AutogradAgent::d2q(ctx, self.0.clone())?))
+impl Td3AutogradConfig {
+    /// TD3's checks, and what the reference implements of TD3: everything but other critics and bf16.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.0.validate()?;
+        check_mlp_f32(&self.common)
     }
 }
 
-d2q_framework::inventory::submit! { AlgorithmPlugin::of::<D2qAutogradConfig>() }
+impl D2qAutogradConfig {
+    /// D2Q's checks, and what the reference implements of D2Q.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.0.validate()?;
+        check_mlp_f32(&self.common)?;
+        ensure(self.expectation != Expectation::RunningMean, "expectation", "the autograd reference implements \"target\" and \"batch-mean\" only")?;
+        ensure(self.corr_features == CorrFeatures::LastHidden, "corr_features", "the autograd reference implements \"last-hidden\" only")
+    }
+}
+
+algorithm_plugin!(
+    "td3-autograd",
+    Td3AutogradConfig,
+    "TD3 on plain autograd and libtorch's Adam: the slow reference `td3` is checked against (same [agent] keys)",
+    critics: 2,
+    bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS],
+    build: AutogradAgent::td3,
+);
+
+algorithm_plugin!(
+    "d2q-autograd",
+    D2qAutogradConfig,
+    "D2Q on plain autograd and libtorch's Adam: the slow reference `d2q` is checked against (same [agent] keys)",
+    critics: 2,
+    bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS, D2qConfig::BOUNDS],
+    build: AutogradAgent::d2q,
+);
 
 #[cfg(test)]
 mod tests {
@@ -602,11 +589,21 @@ mod tests {
     }
 
     fn td3_lockstep(config: Td3Config, updates: u64) -> f64 {
-        from_the_same_start(Td3::new(&ctx(), config.clone()).unwrap(), |a| (a.actor(), a.critics()), AutogradAgent::td3(&ctx(), config).unwrap(), updates)
+        from_the_same_start(
+            Td3::new(&ctx(), config.clone()).unwrap(),
+            |a| (a.actor(), a.critics()),
+            AutogradAgent::td3(&ctx(), Autograd(config)).unwrap(),
+            updates,
+        )
     }
 
     fn d2q_lockstep(config: D2qConfig, updates: u64) -> f64 {
-        from_the_same_start(D2q::new(&ctx(), config.clone()).unwrap(), |a| (a.actor(), a.critics()), AutogradAgent::d2q(&ctx(), config).unwrap(), updates)
+        from_the_same_start(
+            D2q::new(&ctx(), config.clone()).unwrap(),
+            |a| (a.actor(), a.critics()),
+            AutogradAgent::d2q(&ctx(), Autograd(config)).unwrap(),
+            updates,
+        )
     }
 
     /// The paper's TD3: 24 updates, 12 critic-only and 12 with the actor and the targets.

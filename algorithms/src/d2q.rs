@@ -29,15 +29,15 @@
 //! Every choice the ablations need is a config field ([`D2qConfig`]); with `lambda = 0`,
 //! `beta = "zero"`, `target_min = "q1-q2"` and `actor_objective = "q1"` D2Q is TD3 exactly.
 
-use d2q_framework::api::memory::MemoryNeed;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{check_bounds, to_table, Bound};
 use d2q_framework::critic::CriticOutput;
-use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
+use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
 use crate::actor_critic::{ActorCriticAgent, UpdateRule};
+use crate::algorithm_plugin::algorithm_plugin;
 use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, gaussian_tensor, ActorPass, CriticNetworks};
 use crate::td3::smoothed_target_action;
@@ -354,11 +354,6 @@ impl D2q {
         config.validate()?;
         ActorCriticAgent::build(ctx, D2qUpdate { config, running_q2: None }, 2)
     }
-
-    /// The hyperparameters.
-    pub fn config(&self) -> &D2qConfig {
-        &self.rule.config
-    }
 }
 
 impl D2qUpdate {
@@ -496,30 +491,14 @@ impl UpdateRule for D2qUpdate {
     }
 }
 
-#[typetag::serde(name = "d2q")]
-impl AlgorithmConfig for D2qConfig {
-    fn description(&self) -> &'static str {
-        "D2Q (Decorrelated Double Q-learning): control-variate Q and decorrelated twin critics"
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        D2qConfig::validate(self)
-    }
-
-    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.common.memory_needs(obs_dim, act_dim, 2)
-    }
-
-    fn bounds(&self) -> Vec<Bound> {
-        [&ActorCriticConfig::BOUNDS[..], &TwinDelayedConfig::BOUNDS, &Self::BOUNDS].concat()
-    }
-
-    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
-        Ok(Box::new(D2q::new(ctx, self.clone())?))
-    }
-}
-
-d2q_framework::inventory::submit! { AlgorithmPlugin::of::<D2qConfig>() }
+algorithm_plugin!(
+    "d2q",
+    D2qConfig,
+    "D2Q (Decorrelated Double Q-learning): control-variate Q and decorrelated twin critics",
+    critics: 2,
+    bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS, D2qConfig::BOUNDS],
+    build: D2q::new,
+);
 
 #[cfg(test)]
 mod tests {
@@ -531,6 +510,7 @@ mod tests {
     use d2q_framework::critic::{Critic, CriticSpec};
     use d2q_framework::layers::Precision;
     use d2q_framework::ActMode;
+    use d2q_framework::Agent;
     use d2q_framework::MlpCritic;
     use rand::SeedableRng;
     use rand_pcg::Pcg64;
@@ -574,7 +554,9 @@ mod tests {
     ///   f1 = (1,0) (0,1) (1,1) (2,1);  f2 = (1,1) (0,1) (1,2) (2,3)
     ///   q1 = 1, 1, 2, 3;               q2 = 3, 1, 4, 7
     ///   cosine = 1/sqrt2, 1, 3/sqrt10, 7/sqrt65 = 0.707107, 1, 0.948683, 0.868243
-    fn hand_outputs(q1: &MlpCritic, q2: &MlpCritic) -> (CriticOutput, CriticOutput) {
+    /// The hand-set critics' outputs on the hand batch (`vs` holds their weights).
+    fn hand_outputs(vs: &VarStore) -> (CriticOutput, CriticOutput) {
+        let (q1, q2) = hand_set_critics(vs);
         let s = column(&[1.0, 0.0, 1.0, 2.0]);
         let a = column(&[0.0, 1.0, 1.0, 1.0]);
         (q1.forward(&s, &a), q2.forward(&s, &a))
@@ -583,8 +565,7 @@ mod tests {
     #[test]
     fn hand_set_critics_give_the_hand_computed_values() {
         let vs = VarStore::new(Device::Cpu);
-        let (q1, q2) = hand_set_critics(&vs);
-        let (out1, out2) = hand_outputs(&q1, &q2);
+        let (out1, out2) = hand_outputs(&vs);
         close_all(&out1.q, &[1.0, 1.0, 2.0, 3.0]);
         close_all(&out2.q, &[3.0, 1.0, 4.0, 7.0]);
         close_all(&out2.features, &[1.0, 1.0, 0.0, 1.0, 1.0, 2.0, 2.0, 3.0]);
@@ -593,8 +574,7 @@ mod tests {
     #[test]
     fn correlation_and_beta_by_hand() {
         let vs = VarStore::new(Device::Cpu);
-        let (q1, q2) = hand_set_critics(&vs);
-        let (out1, out2) = hand_outputs(&q1, &q2);
+        let (out1, out2) = hand_outputs(&vs);
         // mean cosine = (0.707107 + 1 + 0.948683 + 0.868243) / 4 = 0.881008
         let corr = correlation(CorrFeatures::LastHidden, &out1, &out2);
         close(corr.double_value(&[]), 0.881_008);
@@ -616,8 +596,7 @@ mod tests {
     #[test]
     fn loss_terms_by_hand() {
         let vs = VarStore::new(Device::Cpu);
-        let (q1, q2) = hand_set_critics(&vs);
-        let (out1, out2) = hand_outputs(&q1, &q2);
+        let (out1, out2) = hand_outputs(&vs);
         let corr = correlation(CorrFeatures::LastHidden, &out1, &out2);
         let y = column(&[2.0, 0.0, 2.0, 4.0]);
         let loss = CriticLoss::new(&out1.q, &out2.q, &y, &corr, 2.0);
@@ -632,8 +611,7 @@ mod tests {
     #[test]
     fn decorrelation_gradient_reaches_both_critics_hidden_layers() {
         let vs = VarStore::new(Device::Cpu);
-        let (q1, q2) = hand_set_critics(&vs);
-        let (out1, out2) = hand_outputs(&q1, &q2);
+        let (out1, out2) = hand_outputs(&vs);
         let corr = correlation(CorrFeatures::LastHidden, &out1, &out2);
         let loss = CriticLoss::new(&out1.q, &out2.q, &column(&[0.0; 4]), &corr, 2.0);
         loss.decorrelation.backward();

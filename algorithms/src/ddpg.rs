@@ -12,13 +12,12 @@
 //! theta' <- tau theta + (1 - tau) theta'         actor and critic, every update
 //! ```
 
-use d2q_framework::api::memory::MemoryNeed;
-use d2q_framework::config::Bound;
-use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
+use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
 use crate::actor_critic::{ActorCriticAgent, UpdateRule};
+use crate::algorithm_plugin::algorithm_plugin;
 use crate::hyperparameters::ActorCriticConfig;
 use crate::networks;
 
@@ -30,6 +29,13 @@ pub struct DdpgConfig {
     /// `gamma`, `tau`, `exploration_noise` (Gaussian, as the TD3 paper's DDPG).
     #[serde(flatten)]
     pub common: ActorCriticConfig,
+}
+
+impl DdpgConfig {
+    /// Checks ranges and plugin names: DDPG has no keys beyond the shared ones.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.common.validate()
+    }
 }
 
 /// The one-step TD target `y = r + gamma (1 - terminated) q'(s', pi'(s'))`.
@@ -50,13 +56,8 @@ impl Ddpg {
     /// Builds the networks (initialised from torch's global generator: seed it first with
     /// `tch::manual_seed`) and copies them into the targets.
     pub fn new(ctx: &AgentContext, config: DdpgConfig) -> Result<Self, ConfigError> {
-        config.common.validate()?;
+        config.validate()?;
         ActorCriticAgent::build(ctx, DdpgUpdate { config }, 1)
-    }
-
-    /// The hyperparameters.
-    pub fn config(&self) -> &DdpgConfig {
-        &self.rule.config
     }
 }
 
@@ -97,36 +98,21 @@ impl UpdateRule for DdpgUpdate {
     }
 }
 
-#[typetag::serde(name = "ddpg")]
-impl AlgorithmConfig for DdpgConfig {
-    fn description(&self) -> &'static str {
-        "DDPG (Lillicrap et al. 2015) as the TD3 paper's \"our DDPG\": one critic, actor updated every step"
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        self.common.validate()
-    }
-
-    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.common.memory_needs(obs_dim, act_dim, 1)
-    }
-
-    fn bounds(&self) -> Vec<Bound> {
-        ActorCriticConfig::BOUNDS.to_vec()
-    }
-
-    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
-        Ok(Box::new(Ddpg::new(ctx, self.clone())?))
-    }
-}
-
-d2q_framework::inventory::submit! { AlgorithmPlugin::of::<DdpgConfig>() }
+algorithm_plugin!(
+    "ddpg",
+    DdpgConfig,
+    "DDPG (Lillicrap et al. 2015) as the TD3 paper's \"our DDPG\": one critic, actor updated every step",
+    critics: 1,
+    bounds: [ActorCriticConfig::BOUNDS],
+    build: Ddpg::new,
+);
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
     use d2q_framework::config::parse_section;
+    use d2q_framework::Agent;
 
     #[test]
     fn td_target_by_hand() {

@@ -6,6 +6,7 @@
 
 pub mod actor;
 pub mod actor_critic;
+mod algorithm_plugin;
 pub mod autograd_reference;
 pub mod d2q;
 pub mod ddpg;

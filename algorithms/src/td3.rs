@@ -20,13 +20,12 @@
 //! `noise_clip`) are fractions of the action range, exactly as the reference multiplies them by
 //! `max_action`.
 
-use d2q_framework::api::memory::MemoryNeed;
-use d2q_framework::config::Bound;
-use d2q_framework::{Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Batch, ConfigError, Metrics};
+use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
 use crate::actor_critic::{ActorCriticAgent, UpdateRule};
+use crate::algorithm_plugin::algorithm_plugin;
 use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
 use crate::networks::{self, gaussian_tensor};
 
@@ -77,11 +76,6 @@ impl Td3 {
         config.validate()?;
         ActorCriticAgent::build(ctx, Td3Update { config }, 2)
     }
-
-    /// The hyperparameters.
-    pub fn config(&self) -> &Td3Config {
-        &self.rule.config
-    }
 }
 
 impl UpdateRule for Td3Update {
@@ -125,30 +119,14 @@ impl UpdateRule for Td3Update {
     }
 }
 
-#[typetag::serde(name = "td3")]
-impl AlgorithmConfig for Td3Config {
-    fn description(&self) -> &'static str {
-        "TD3 (Fujimoto et al. 2018): twin critics, clipped double Q, delayed policy updates"
-    }
-
-    fn validate(&self) -> Result<(), ConfigError> {
-        Td3Config::validate(self)
-    }
-
-    fn memory_needs(&self, obs_dim: usize, act_dim: usize) -> Vec<MemoryNeed> {
-        self.common.memory_needs(obs_dim, act_dim, 2)
-    }
-
-    fn bounds(&self) -> Vec<Bound> {
-        [&ActorCriticConfig::BOUNDS[..], &TwinDelayedConfig::BOUNDS].concat()
-    }
-
-    fn build(&self, ctx: &AgentContext) -> Result<Box<dyn Agent>, ConfigError> {
-        Ok(Box::new(Td3::new(ctx, self.clone())?))
-    }
-}
-
-d2q_framework::inventory::submit! { AlgorithmPlugin::of::<Td3Config>() }
+algorithm_plugin!(
+    "td3",
+    Td3Config,
+    "TD3 (Fujimoto et al. 2018): twin critics, clipped double Q, delayed policy updates",
+    critics: 2,
+    bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS],
+    build: Td3::new,
+);
 
 #[cfg(test)]
 mod tests {
@@ -157,6 +135,7 @@ mod tests {
     use crate::test_support::{changed, column, config, snapshot, tiny_batch, values};
     use d2q_framework::config::parse_section;
     use d2q_framework::ActMode;
+    use d2q_framework::Agent;
     use rand::SeedableRng;
     use rand_pcg::Pcg64;
 

@@ -2,11 +2,9 @@
 
 use std::path::Path;
 
-use serde::de::DeserializeOwned;
-
 use crate::api::checkpoint::State;
 use crate::api::config_error::ConfigError;
-use crate::api::plugin_config::{options_without_type, parse_options, parse_plugin, PluginConfig, Registration};
+use crate::api::plugin_config::{options_without_type, parse_plugin, plugin_kind, Registration};
 use crate::api::replay_buffer::{Batch, ReplayBufferChoice};
 
 /// Named scalar diagnostics of one update (`critic_loss`, `q1_mean`, ...), in a stable order.
@@ -101,31 +99,11 @@ pub trait AlgorithmConfig: dyn_clone::DynClone + std::fmt::Debug + Send + Sync {
 
 dyn_clone::clone_trait_object!(AlgorithmConfig);
 
-impl PluginConfig for dyn AlgorithmConfig {
-    const KIND: &'static str = "algorithm";
-    fn name(&self) -> &'static str {
-        self.typetag_name()
-    }
-    fn description(&self) -> &'static str {
-        AlgorithmConfig::description(self)
-    }
-    fn validate(&self) -> Result<(), ConfigError> {
-        AlgorithmConfig::validate(self)
-    }
-}
+plugin_kind!(AlgorithmConfig, "algorithm");
 
 /// Registration of an algorithm; submit `AlgorithmPlugin::of::<YourConfig>()` with
 /// `inventory::submit!`.
 pub type AlgorithmPlugin = Registration<dyn AlgorithmConfig>;
-
-impl AlgorithmPlugin {
-    /// The registration of the algorithm whose config is `C`.
-    pub const fn of<C: AlgorithmConfig + Default + DeserializeOwned + serde::Serialize + 'static>() -> Self {
-        Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
-    }
-}
-
-inventory::collect!(AlgorithmPlugin);
 
 /// The `[agent]` table parsed, once, by the algorithm `algo`: typed and validated.
 ///

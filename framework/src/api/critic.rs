@@ -10,11 +10,10 @@
 use std::fmt;
 use std::ops::Range;
 
-use serde::de::DeserializeOwned;
 use tch::{nn, Tensor};
 
 use crate::api::config_error::ConfigError;
-use crate::api::plugin_config::{parse_options, Choice, PluginConfig, Registration};
+use crate::api::plugin_config::{plugin_kind, Choice, Registration};
 use crate::nn::backprop::{Gradients, Tape};
 use crate::nn::layers::Precision;
 
@@ -148,31 +147,11 @@ pub trait CriticConfig: dyn_clone::DynClone + fmt::Debug + Send + Sync {
 
 dyn_clone::clone_trait_object!(CriticConfig);
 
-impl PluginConfig for dyn CriticConfig {
-    const KIND: &'static str = "critic";
-    fn name(&self) -> &'static str {
-        self.typetag_name()
-    }
-    fn description(&self) -> &'static str {
-        CriticConfig::description(self)
-    }
-    fn validate(&self) -> Result<(), ConfigError> {
-        CriticConfig::validate(self)
-    }
-}
+plugin_kind!(CriticConfig, "critic");
 
 /// Registration of a critic plugin, for `d2q list` and for errors that name the wrong option;
 /// submit `CriticPlugin::of::<YourOptions>()` with `inventory::submit!`.
 pub type CriticPlugin = Registration<dyn CriticConfig>;
-
-impl CriticPlugin {
-    /// The registration of the critic plugin whose options are `C`.
-    pub const fn of<C: CriticConfig + Default + DeserializeOwned + serde::Serialize + 'static>() -> Self {
-        Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
-    }
-}
-
-inventory::collect!(CriticPlugin);
 
 /// The value of `agent.critic`: a critic plugin with its options (see [`Choice`]). Its default,
 /// `"mlp"`, is implemented beside that plugin ([`crate::plugins::mlp_critic`]).

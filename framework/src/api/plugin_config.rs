@@ -27,6 +27,37 @@ pub trait PluginConfig {
     fn validate(&self) -> Result<(), ConfigError>;
 }
 
+/// Makes `dyn $config` a plugin kind named `$kind` in messages: implements [`PluginConfig`] for
+/// it from the kind trait's own methods and typetag's name, gives its [`Registration`] the
+/// constructor `of::<Options>()`, and collects its registrations. A macro because each kind is a
+/// different trait object: no function or generic impl can unsize an `Options` into each of them.
+macro_rules! plugin_kind {
+    ($config:ident, $kind:literal) => {
+        impl $crate::api::plugin_config::PluginConfig for dyn $config {
+            const KIND: &'static str = $kind;
+            fn name(&self) -> &'static str {
+                self.typetag_name()
+            }
+            fn description(&self) -> &'static str {
+                $config::description(self)
+            }
+            fn validate(&self) -> Result<(), $crate::api::config_error::ConfigError> {
+                $config::validate(self)
+            }
+        }
+
+        impl $crate::api::plugin_config::Registration<dyn $config> {
+            #[doc = concat!("The registration of the ", $kind, " whose options are `C`.")]
+            pub const fn of<C: $config + Default + serde::de::DeserializeOwned + serde::Serialize + 'static>() -> Self {
+                Self { defaults: || Box::new(C::default()), parse: |options| $crate::api::plugin_config::parse_options(options, |c: C| Box::new(c)) }
+            }
+        }
+
+        inventory::collect!($crate::api::plugin_config::Registration<dyn $config>);
+    };
+}
+pub(crate) use plugin_kind;
+
 /// A plugin's parse of its options (a table without `type`); error paths are option names.
 pub type ParseOptions<T> = fn(&toml::Table) -> Result<Box<T>, ConfigError>;
 

@@ -2,12 +2,11 @@
 
 use std::fmt;
 
-use serde::de::DeserializeOwned;
 use tch::Tensor;
 
 use crate::api::checkpoint::State;
 use crate::api::config_error::ConfigError;
-use crate::api::plugin_config::{parse_options, Choice, PluginConfig, Registration};
+use crate::api::plugin_config::{plugin_kind, Choice, Registration};
 
 /// One transition `(s, a, r, s', terminated)` as the trainer pushes it.
 ///
@@ -103,31 +102,11 @@ pub trait ReplayBufferConfig: dyn_clone::DynClone + fmt::Debug + Send + Sync {
 
 dyn_clone::clone_trait_object!(ReplayBufferConfig);
 
-impl PluginConfig for dyn ReplayBufferConfig {
-    const KIND: &'static str = "replay buffer";
-    fn name(&self) -> &'static str {
-        self.typetag_name()
-    }
-    fn description(&self) -> &'static str {
-        ReplayBufferConfig::description(self)
-    }
-    fn validate(&self) -> Result<(), ConfigError> {
-        ReplayBufferConfig::validate(self)
-    }
-}
+plugin_kind!(ReplayBufferConfig, "replay buffer");
 
 /// Registration of a replay buffer plugin; submit `ReplayBufferPlugin::of::<YourOptions>()`
 /// with `inventory::submit!`.
 pub type ReplayBufferPlugin = Registration<dyn ReplayBufferConfig>;
-
-impl ReplayBufferPlugin {
-    /// The registration of the replay buffer plugin whose options are `C`.
-    pub const fn of<C: ReplayBufferConfig + Default + DeserializeOwned + serde::Serialize + 'static>() -> Self {
-        Self { defaults: || Box::new(C::default()), parse: |options| parse_options(options, |c: C| Box::new(c)) }
-    }
-}
-
-inventory::collect!(ReplayBufferPlugin);
 
 /// The value of `agent.replay_buffer`: a replay buffer plugin with its options.
 pub type ReplayBufferChoice = Choice<dyn ReplayBufferConfig>;
