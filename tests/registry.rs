@@ -6,12 +6,12 @@ use d2q_framework::{AlgorithmPlugin, CriticPlugin, EnvPlugin, ReplayBufferPlugin
 #[test]
 fn registry_holds_every_expected_plugin() {
     d2q_cli::link_plugins();
-    assert_eq!(names::<AlgorithmPlugin>(), ["d2q", "d2q-autograd", "ddpg", "td3", "td3-autograd"]);
+    assert_eq!(names::<AlgorithmPlugin>(), ["d2q", "d2q-autograd", "ddpg", "sac", "td3", "td3-autograd"]);
     assert!(names::<CriticPlugin>().contains(&"mlp"));
     assert!(names::<ReplayBufferPlugin>().contains(&"uniform"));
     assert!(names::<EnvPlugin>().contains(&"Pendulum-v1"));
     let listing = d2q_framework::api::listing::listing();
-    for name in ["td3", "d2q", "ddpg", "mlp", "uniform", "Pendulum-v1"] {
+    for name in ["td3", "d2q", "ddpg", "sac", "mlp", "uniform", "Pendulum-v1"] {
         assert!(listing.lines().any(|l| l.trim_start().starts_with(name)), "`d2q list` shows {name}:\n{listing}");
     }
 }
@@ -23,7 +23,8 @@ fn unknown_names_list_the_known_ones() {
     assert!(err.starts_with("unknown algorithm `td4`; known: ") && err.contains("td3"), "{err}");
 }
 
-/// Every run config in `configs/` resolves, and the paper-task configs also run the baselines.
+/// Every run config in `configs/` resolves; the paper-task configs (`d2q-*-v5.toml`, and SAC's
+/// `sac-*-v5.toml`) keep the paper's protocol, and D2Q's also run the baselines.
 /// (Sweep files, with a `[sweep]` table, are planned by `every_shipped_sweep_file_plans` in
 /// cli/tests/experiments.rs.)
 #[test]
@@ -45,9 +46,12 @@ fn every_shipped_config_resolves() {
             continue;
         }
         let resolved = d2q_framework::config::load(Some(&file), &[]).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
-        if file.file_name().unwrap().to_string_lossy().ends_with("-v5.toml") {
+        let name = file.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with("sac-") && name.ends_with("-v5.toml") {
+            assert_eq!((resolved.run.algo.as_str(), resolved.run.steps, resolved.run.eval_every), ("sac", 1_000_000, 5000), "{}", file.display());
+        } else if name.ends_with("-v5.toml") {
             assert_eq!((resolved.run.algo.as_str(), resolved.run.steps, resolved.run.eval_every), ("d2q", 1_000_000, 5000), "{}", file.display());
-            for algo in ["td3", "ddpg"] {
+            for algo in ["td3", "ddpg", "sac"] {
                 let set: d2q_framework::Override = format!("algo={algo}").parse().unwrap();
                 d2q_framework::config::load(Some(&file), &[set]).unwrap_or_else(|e| panic!("{} with {algo}: {e}", file.display()));
             }

@@ -41,12 +41,20 @@ fn train(config: &config::ResolvedConfig, dir: &Path, options: TrainOptions) -> 
     trainer::train(config, dir, &options)
 }
 
-/// The files two runs must agree on byte for byte.
-const COMPARED: [&str; 6] = ["metrics.jsonl", "eval.csv", "actor.safetensors", "critic.safetensors", "actor_target.safetensors", "critic_target.safetensors"];
+/// The files two runs must agree on byte for byte: the logs and every network the agent saved
+/// (SAC has no target actor but an entropy coefficient).
+fn compared(run: &Path) -> Vec<String> {
+    let mut files: Vec<String> =
+        fs::read_dir(run).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).filter(|n| n.ends_with(".safetensors")).collect();
+    assert!(files.len() >= 3, "{}: the agent saved {files:?}", run.display());
+    files.sort();
+    files.extend(["metrics.jsonl".to_owned(), "eval.csv".to_owned()]);
+    files
+}
 
 fn assert_same_files(a: &Path, b: &Path, what: &str) {
-    for file in COMPARED {
-        let (x, y) = (fs::read(a.join(file)).unwrap(), fs::read(b.join(file)).unwrap());
+    for file in compared(a) {
+        let (x, y) = (fs::read(a.join(&file)).unwrap(), fs::read(b.join(&file)).unwrap());
         assert!(x == y, "{what}: {file} differs");
     }
 }
@@ -87,6 +95,11 @@ fn d2q_with_a_running_mean_resumes_bit_for_bit() {
 #[test]
 fn ddpg_resumes_bit_for_bit() {
     assert_resumes_exactly("ddpg", &[], 250);
+}
+
+#[test]
+fn sac_resumes_bit_for_bit() {
+    assert_resumes_exactly("sac", &[], 333);
 }
 
 #[test]

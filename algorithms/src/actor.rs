@@ -1,11 +1,13 @@
-//! The deterministic policy network shared by TD3, D2Q and DDPG.
+//! The policy network: the deterministic actor of TD3, D2Q and DDPG, and SAC's Gaussian policy
+//! (`gaussian_actor.rs`), which is the same network with a linear output layer.
 
 use d2q_framework::backprop::{Gradients, Mlp, OutputActivation, Tape};
 use d2q_framework::layers::{linear, linear_stack, Precision};
 use tch::{nn, Tensor};
 
 /// `pi(s)`: ReLU hidden layers, then `tanh`, so actions lie in `[-1, 1]^act_dim` (the trainer
-/// scales them to the env's bounds, as the TD3 reference multiplies by `max_action`).
+/// scales them to the env's bounds, as the TD3 reference multiplies by `max_action`); or, built
+/// [`Actor::with_output`] a linear output layer, the parameters of SAC's Gaussian.
 ///
 /// Its forward and backward passes are written out ([`d2q_framework::backprop`]).
 #[derive(Debug)]
@@ -20,12 +22,22 @@ impl Actor {
     /// # Panics
     /// If `hidden` is empty (configs validate this first).
     pub fn new(path: &nn::Path, obs_dim: i64, act_dim: i64, hidden: &[i64], precision: Precision) -> Self {
-        let last = *hidden.last().expect("an actor needs at least one hidden layer");
-        let (hidden, out) = (linear_stack(&(path / "hidden"), obs_dim, hidden, precision), linear(&(path / "out"), last, act_dim));
-        Self { mlp: Mlp::dense(&hidden, &out, OutputActivation::Tanh) }
+        Self::with_output(path, obs_dim, act_dim, hidden, precision, OutputActivation::Tanh)
     }
 
-    /// Actions for a batch of observations `[batch, obs_dim]`, in `[-1, 1]`.
+    /// The same network with `out_dim` outputs after `activation` (SAC's Gaussian policy:
+    /// linear, `2 act_dim` outputs).
+    ///
+    /// # Panics
+    /// If `hidden` is empty.
+    pub fn with_output(path: &nn::Path, obs_dim: i64, out_dim: i64, hidden: &[i64], precision: Precision, activation: OutputActivation) -> Self {
+        let last = *hidden.last().expect("an actor needs at least one hidden layer");
+        let (hidden, out) = (linear_stack(&(path / "hidden"), obs_dim, hidden, precision), linear(&(path / "out"), last, out_dim));
+        Self { mlp: Mlp::dense(&hidden, &out, activation) }
+    }
+
+    /// The outputs for a batch of observations `[batch, obs_dim]`: actions in `[-1, 1]`, or the
+    /// Gaussian's parameters.
     pub fn forward(&self, obs: &Tensor) -> Tensor {
         self.mlp.forward(&obs.unsqueeze(0), false).0.y.squeeze_dim(0)
     }
@@ -42,7 +54,7 @@ impl Actor {
         (out.y.squeeze_dim(0), tape.expect("a recorded pass"))
     }
 
-    /// The gradients of every parameter, given `dL/daction` `[batch, act_dim]` of a recorded pass.
+    /// The gradients of every parameter, given `dL/doutput` `[batch, out_dim]` of a recorded pass.
     pub fn backward(&self, tape: &Tape, grad_action: &Tensor) -> Gradients {
         tch::no_grad(|| self.mlp.backward(tape, &grad_action.unsqueeze(0), None, true, false))
     }

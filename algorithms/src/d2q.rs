@@ -38,7 +38,7 @@ use tch::{Kind, Reduction, Tensor};
 
 use crate::actor_critic::{ActorCriticAgent, UpdateRule};
 use crate::algorithm_plugin::algorithm_plugin;
-use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
+use crate::hyperparameters::{ActorCriticConfig, NameOrNumber, TwinDelayedConfig};
 use crate::networks::{self, gaussian_tensor, ActorPass, CriticNetworks};
 use crate::td3::smoothed_target_action;
 
@@ -69,23 +69,15 @@ impl Serialize for Beta {
 
 impl<'de> Deserialize<'de> for Beta {
     fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
-        #[derive(Deserialize)]
-        #[serde(untagged)]
-        enum Raw {
-            Number(f64),
-            Integer(i64),
-            Name(String),
-        }
         let expected = "\"corr\", \"cov\", \"zero\" or a number in [0, 1]";
-        match Raw::deserialize(deserializer).map_err(|_| serde::de::Error::custom(format!("expected {expected}")))? {
-            Raw::Name(name) => match name.as_str() {
+        match NameOrNumber::deserialize(deserializer, expected)? {
+            NameOrNumber::Name(name) => match name.as_str() {
                 "corr" => Ok(Beta::Corr),
                 "cov" => Ok(Beta::Cov),
                 "zero" => Ok(Beta::Zero),
                 other => Err(serde::de::Error::custom(format!("unknown beta `{other}`, expected {expected}"))),
             },
-            Raw::Number(value) => Ok(Beta::Fixed(value)),
-            Raw::Integer(value) => Ok(Beta::Fixed(value as f64)),
+            NameOrNumber::Number(value) => Ok(Beta::Fixed(value)),
         }
     }
 }

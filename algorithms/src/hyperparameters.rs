@@ -10,7 +10,7 @@ use d2q_framework::critic::CriticChoice;
 use d2q_framework::layers::Precision;
 use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ConfigError, ReplaySettings};
-use serde::{Deserialize, Serialize};
+use serde::{Deserialize, Deserializer, Serialize};
 
 /// What every actor-critic algorithm reads from `[agent]`, with the D2Q paper's settings
 /// (Section 4, which are the TD3 paper's) as defaults.
@@ -97,6 +97,34 @@ impl ActorCriticConfig {
             MemoryNeed { what: "the replay buffer", bytes: row.saturating_mul(self.buffer_size as u64), key: "agent.buffer_size" },
             MemoryNeed { what: "the networks, their targets and Adam's moments", bytes: trained_network_bytes(params), key: "agent.hidden" },
         ]
+    }
+}
+
+/// A key that takes a name or a number (`beta = "corr"` or `beta = 0.5`, `ent_coef = "auto"`
+/// or `ent_coef = 0.2`), read for the key's own type to interpret.
+#[derive(Clone, Debug, PartialEq)]
+pub enum NameOrNumber {
+    /// A string.
+    Name(String),
+    /// A number (a TOML integer too).
+    Number(f64),
+}
+
+impl NameOrNumber {
+    /// Reads a string or a number; anything else is an error saying `expected {expected}`.
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D, expected: &str) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            Number(f64),
+            Integer(i64),
+            Name(String),
+        }
+        Ok(match Raw::deserialize(deserializer).map_err(|_| serde::de::Error::custom(format!("expected {expected}")))? {
+            Raw::Number(value) => Self::Number(value),
+            Raw::Integer(value) => Self::Number(value as f64),
+            Raw::Name(name) => Self::Name(name),
+        })
     }
 }
 

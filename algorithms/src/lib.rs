@@ -10,8 +10,10 @@ mod algorithm_plugin;
 pub mod autograd_reference;
 pub mod d2q;
 pub mod ddpg;
+pub mod gaussian_actor;
 pub mod hyperparameters;
 pub mod networks;
+pub mod sac;
 pub mod td3;
 
 #[cfg(test)]

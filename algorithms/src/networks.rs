@@ -81,29 +81,29 @@ impl<'a> NetworkSpec<'a> {
 /// `tch::manual_seed`) and copies them into their targets.
 pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks, CriticNetworks), ConfigError> {
     let (obs_dim, act_dim) = (ctx.obs_dim as i64, ctx.act_dim as i64);
-    let critic_spec = CriticSpec { obs_dim, act_dim, hidden: spec.hidden.to_vec(), precision: spec.precision };
-    let critics = |vs: &VarStore| build_ensemble(spec.critic, &vs.root(), &critic_spec, spec.critics);
-    let adam = |vs: &VarStore| Adam::new(vs, spec.lr);
-
     // Online networks first, actor then critics as in the reference, so the initial weights
     // draw from torch's generator in its order; the targets are overwritten with copies.
     let actor_vs = VarStore::new(ctx.device);
     let actor = Actor::new(&actor_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
-    let critic_vs = VarStore::new(ctx.device);
-    let online_critics = critics(&critic_vs);
+    let critics = build_critics(ctx, spec);
+    let mut target_vs = VarStore::new(ctx.device);
+    let target = Actor::new(&target_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
+    hard_update(&mut target_vs, &actor_vs);
+    target_vs.freeze();
+    Ok((ActorNetworks { opt: Adam::new(&actor_vs, spec.lr), vs: actor_vs, target_vs, online: actor, target }, critics))
+}
 
-    let mut actor_target_vs = VarStore::new(ctx.device);
-    let actor_target = Actor::new(&actor_target_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
-    let mut critic_target_vs = VarStore::new(ctx.device);
-    let target_critics = critics(&critic_target_vs);
-    hard_update(&mut actor_target_vs, &actor_vs);
-    hard_update(&mut critic_target_vs, &critic_vs);
-    actor_target_vs.freeze();
-    critic_target_vs.freeze();
-
-    let actor = ActorNetworks { opt: adam(&actor_vs), vs: actor_vs, target_vs: actor_target_vs, online: actor, target: actor_target };
-    let critics = CriticNetworks { opt: adam(&critic_vs), vs: critic_vs, target_vs: critic_target_vs, online: online_critics, target: target_critics };
-    Ok((actor, critics))
+/// Builds the critics of `spec` from torch's global generator and copies them into their
+/// targets: for [`build`], and for algorithms with an actor of their own (SAC).
+pub fn build_critics(ctx: &AgentContext, spec: NetworkSpec<'_>) -> CriticNetworks {
+    let critic_spec = CriticSpec { obs_dim: ctx.obs_dim as i64, act_dim: ctx.act_dim as i64, hidden: spec.hidden.to_vec(), precision: spec.precision };
+    let vs = VarStore::new(ctx.device);
+    let online = build_ensemble(spec.critic, &vs.root(), &critic_spec, spec.critics);
+    let mut target_vs = VarStore::new(ctx.device);
+    let target = build_ensemble(spec.critic, &target_vs.root(), &critic_spec, spec.critics);
+    hard_update(&mut target_vs, &vs);
+    target_vs.freeze();
+    CriticNetworks { opt: Adam::new(&vs, spec.lr), vs, target_vs, online, target }
 }
 
 impl ActorNetworks {
@@ -298,6 +298,32 @@ impl<'a> ActorPass<'a> {
         };
         self.tracked.push(Some(out.q.shallow_clone()));
         out
+    }
+}
+
+/// For actors other than [`ActorNetworks`] (SAC's Gaussian policy): `objective(q)` of every
+/// online critic's `q` `[members, batch, 1]` at `(obs, action)`, and its gradient with respect to
+/// `action` `[batch, act_dim]`, through the critics' own backward pass where they have one, else
+/// autograd. The critics' parameters get no gradient, and `action`'s graph is not followed: the
+/// caller chains the gradient into its actor.
+pub fn critics_action_gradient(critics: &dyn CriticEnsemble, obs: &Tensor, action: &Tensor, objective: impl Fn(&Tensor) -> Tensor) -> (Tensor, Tensor) {
+    let action = action.detach();
+    match critics.explicit() {
+        Some(critic) => {
+            let members = 0..critics.members();
+            let (out, tape) = critic.forward_recorded(members.clone(), obs, &action);
+            let q = out.q.set_requires_grad(true);
+            let value = objective(&q);
+            let grad_q = Tensor::run_backward(&[&value], &[&q], false, false).remove(0);
+            let grad = critic.backward(members, &tape, &grad_q, None, false, true).input.expect("the action's gradient");
+            (value.detach(), grad)
+        }
+        None => {
+            let action = action.set_requires_grad(true);
+            let value = objective(&critics.forward(obs, &action).q);
+            let grad = Tensor::run_backward(&[&value], &[&action], false, false).remove(0);
+            (value.detach(), grad)
+        }
     }
 }
 

@@ -36,7 +36,7 @@ fn cases() -> Vec<(Option<&'static str>, String)> {
             cases.push((None, format!("{key}={bad}")));
         }
     }
-    for name in ["td3", "d2q", "ddpg"] {
+    for name in ["td3", "d2q", "ddpg", "sac"] {
         let plugin = d2q_framework::inventory::iter::<AlgorithmPlugin>.into_iter().find(|p| (p.defaults)().typetag_name() == name).expect("registered");
         let defaults = (plugin.defaults)();
         let bounds = defaults.bounds();

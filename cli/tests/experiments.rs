@@ -276,12 +276,12 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
 }
 
 #[test]
-fn the_paper_sweep_file_plans_seven_tasks_three_algorithms_five_seeds() {
+fn the_paper_sweep_file_plans_seven_tasks_four_algorithms_five_seeds() {
     let dir = tempfile::tempdir().unwrap();
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-table1.toml");
     let printed = stdout(&d2q(&["sweep", config, "--dry-run"], dir.path()));
-    assert!(printed.contains("105 runs in sweeps/paper-table1: 105 to train, 0 finished"), "{printed}");
-    for run in ["d2q_HalfCheetah-v5_seed0", "td3_Walker2d-v5_seed4", "ddpg_InvertedDoublePendulum-v5_seed2", "d2q_Reacher-v5_seed1"] {
+    assert!(printed.contains("140 runs in sweeps/paper-table1: 140 to train, 0 finished"), "{printed}");
+    for run in ["d2q_HalfCheetah-v5_seed0", "td3_Walker2d-v5_seed4", "ddpg_InvertedDoublePendulum-v5_seed2", "d2q_Reacher-v5_seed1", "sac_Ant-v5_seed3"] {
         assert!(printed.lines().any(|l| l.starts_with(&format!("{run}  train"))), "{run} in:\n{printed}");
     }
     // Not even libmujoco's MUJOCO_LOG.TXT: its warnings go to stderr.

@@ -1,5 +1,6 @@
-//! Each algorithm learns, as a user runs it: `d2q train` on Pendulum-v1 and on the native MuJoCo
-//! tasks InvertedPendulum-v5 and InvertedDoublePendulum-v5, fixed seeds, small budgets.
+//! Each algorithm learns, as a user runs it: `d2q train` on Pendulum-v1 (TD3, D2Q, DDPG and SAC)
+//! and on the native MuJoCo tasks InvertedPendulum-v5 and InvertedDoublePendulum-v5 (TD3, D2Q and
+//! DDPG), fixed seeds, small budgets.
 //!
 //! Each test is one `d2q train` process per seed with one torch thread, so the test harness's
 //! threads (one per core) train that many runs at once. A run's outcome is its **best**
@@ -113,6 +114,14 @@ fn d2q_learns_pendulum() {
 #[test]
 fn ddpg_learns_pendulum() {
     assert_every_seed_learns("ddpg on Pendulum-v1", &pendulum("ddpg", "f32"), -900.0, -300.0);
+}
+
+/// SAC with its own defaults (Stable-Baselines3's: 256-256 networks, batch 256, Adam 3e-4, a
+/// learned entropy coefficient) on the same schedule. Measured with seed 0: -178 at 4000 steps
+/// (the first evaluation above -300), best -152 (7000).
+#[test]
+fn sac_learns_pendulum() {
+    assert_every_seed_learns("sac on Pendulum-v1", &curves("sac", "Pendulum-v1", &[0], 8000, &PENDULUM), -900.0, -300.0);
 }
 
 /// bfloat16 products (`agent.precision = "bf16"`) learn to the same thresholds.

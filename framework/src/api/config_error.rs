@@ -69,9 +69,10 @@ pub fn parse_table<T: DeserializeOwned>(table: &toml::Table) -> Result<T, Config
 /// serde's `flatten` lets such a type down twice: it takes unknown keys without a word, and an
 /// error inside a flattened part loses its key. So a key the parsed value does not write back
 /// is reported as unknown (with the keys `T` knows), and an error without a key is placed by
-/// parsing the keys one at a time.
+/// parsing the keys one at a time. An absent key takes its value from `T::default()`, flattened
+/// parts included (SAC's defaults for the keys it shares with TD3 are SAC's, not TD3's).
 pub fn parse_section<T: DeserializeOwned + Serialize + Default>(table: &toml::Table) -> Result<T, ConfigError> {
-    parse_checked(&toml::Table::new(), table, &to_table(&T::default()))
+    parse_over(&T::default(), table)
 }
 
 /// Parses `overrides` on top of `defaults` (every key of `defaults` written out, those of
