@@ -36,8 +36,8 @@ use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
-use crate::algorithm_plugin::algorithm_plugin;
 use crate::actor::Actor;
+use crate::algorithm_plugin::algorithm_plugin;
 use crate::gaussian_actor::{gaussian_actor, mean_action, squashed_sample};
 use crate::hyperparameters::{ActorCriticConfig, NameOrNumber};
 use crate::networks::{self, gaussian, gaussian_tensor, CriticNetworks, NetworkSpec, NOISE_SEED};

@@ -5,8 +5,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use d2q_framework::config::{self, Override, RunConfig};
-use d2q_framework::policy_evaluation::{evaluate_policy, EvalOptions, Evaluation};
+use d2q_framework::policy_evaluation::{evaluate_policy, EvalOptions, Evaluation, Film};
 
+use crate::gif_video::GifVideo;
 use crate::output_file::write_all_or_nothing;
 use crate::parse_override;
 
@@ -36,6 +37,24 @@ pub struct EvalArgs {
     /// Write one row per episode (return, length, the env's info summed over the episode) to this CSV file
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
+    /// Film the first episodes into this animated GIF (offscreen MuJoCo rendering on EGL; a gym: env renders through Gymnasium)
+    #[arg(long, value_name = "FILE.gif")]
+    pub video: Option<PathBuf>,
+    /// Frame width in pixels
+    #[arg(long, default_value_t = 480, requires = "video")]
+    pub width: u32,
+    /// Frame height in pixels
+    #[arg(long, default_value_t = 480, requires = "video")]
+    pub height: u32,
+    /// Playback rate: env steps per second of video [default: the env's real time, 1/dt, as Gymnasium's render_fps]
+    #[arg(long, requires = "video")]
+    pub fps: Option<f64>,
+    /// Episodes to film, from the first
+    #[arg(long, default_value_t = 1, requires = "video")]
+    pub video_episodes: u64,
+    /// Film from this camera of the model (for example `track`, which follows the body) [default: Gymnasium's view of the task]
+    #[arg(long, requires = "video")]
+    pub camera: Option<String>,
     /// No progress bar
     #[arg(long, short)]
     pub quiet: bool,
@@ -59,9 +78,18 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     overrides.extend(args.overrides.iter().cloned());
     anyhow::ensure!(args.episodes >= 1, "--episodes 0: evaluate at least one episode");
+    anyhow::ensure!(args.video_episodes >= 1, "--video-episodes 0: film at least one episode, or leave out --video");
+    let mut video = args.video.as_deref().map(|path| GifVideo::new(path, args.fps)).transpose()?;
     let resolved = config::load(Some(&saved), &overrides)?;
     let options = EvalOptions { episodes: args.episodes, seed: args.seed, checkpoint: args.checkpoint.clone(), explore: args.explore, progress: !args.quiet };
-    let evaluation = evaluate_policy(&resolved, &trained, &args.run_dir, &options)?;
+    let film = video.as_mut().map(|sink| Film {
+        width: args.width,
+        height: args.height,
+        camera: args.camera.clone(),
+        episodes: args.video_episodes.min(args.episodes),
+        sink,
+    });
+    let evaluation = evaluate_policy(&resolved, &trained, &args.run_dir, &options, film)?;
     if let Some(out) = &args.out {
         write_all_or_nothing(&[(out.clone(), episodes_csv(&evaluation).into_bytes())])?;
     }
@@ -76,6 +104,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         evaluation.weights,
         if args.explore { ", with exploration noise" } else { "" }
     );
+    if let (Some(video), Some(path)) = (video, &args.video) {
+        if let Some(why) = &evaluation.not_filmed {
+            anyhow::bail!("no video written to {}: {why}", path.display());
+        }
+        let (frames, (width, height), fps) = (video.frames(), video.size(), video.playback_fps());
+        video.finish()?;
+        println!("{}: {frames} frames of {width}x{height} at {fps:.1} frames per second", path.display());
+    }
     Ok(())
 }
 

@@ -6,6 +6,7 @@
 //! through `run_set.rs` and `run_record.rs` and compute with `statistics.rs`.
 
 pub mod eval;
+pub mod gif_video;
 pub mod manifest;
 pub mod output_file;
 pub mod plot;

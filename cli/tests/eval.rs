@@ -77,3 +77,62 @@ fn changed_envs_noise_and_bad_requests() {
     let out = d2q(&words("eval run --checkpoint run/config.toml"), dir.path());
     assert_one_line_error(&out, &["run/config.toml"]);
 }
+
+/// The frames of a GIF file: (width, height, RGBA pixels) each.
+fn gif_frames(path: &Path) -> Vec<(u16, u16, Vec<u8>)> {
+    let mut options = gif::DecodeOptions::new();
+    options.set_color_output(gif::ColorOutput::RGBA);
+    let mut decoder = options.read_info(fs::File::open(path).unwrap()).unwrap();
+    let mut frames = Vec::new();
+    while let Some(frame) = decoder.read_next_frame().unwrap() {
+        frames.push((frame.width, frame.height, frame.buffer.to_vec()));
+    }
+    frames
+}
+
+#[test]
+fn a_video_films_the_policy_and_bad_video_requests_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    trained(dir.path());
+    let out = d2q(&words("eval run --quiet --episodes 2 --out episodes.csv --video film.gif --width 64 --height 48"), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    if stderr.contains("no EGL context") {
+        eprintln!("skipped, this machine has no EGL: {stderr}");
+        return;
+    }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    // InvertedPendulum-v5 runs at 25 steps per second: every move filmed, 4/100 s each.
+    assert!(stdout.contains("film.gif") && stdout.contains("64x48 at 25.0 frames per second"), "{stdout}");
+    let rows = fs::read_to_string(dir.path().join("episodes.csv")).unwrap();
+    let first_length: usize = rows.lines().nth(1).unwrap().split(',').nth(2).unwrap().parse().unwrap();
+    let frames = gif_frames(&dir.path().join("film.gif"));
+    assert_eq!(frames.len(), first_length + 1, "the reset and every step of the first episode only");
+    assert!(frames.iter().all(|(w, h, _)| (*w, *h) == (64, 48)));
+    assert!(frames.first().unwrap().2 != frames.last().unwrap().2, "the pole and cart move");
+    // Gymnasium's own env films through Gymnasium's renderer: the same frames, within rendering noise.
+    let gym = d2q(&words("eval run --quiet --episodes 1 --env gym:InvertedPendulum-v5 --video gym.gif --width 64 --height 48"), dir.path());
+    assert!(gym.status.success(), "{}", String::from_utf8_lossy(&gym.stderr));
+    let gym_frames = gif_frames(&dir.path().join("gym.gif"));
+    assert_eq!(gym_frames.len(), frames.len());
+    let (ours, theirs) = (&frames.last().unwrap().2, &gym_frames.last().unwrap().2);
+    let mean = ours.iter().zip(theirs).map(|(a, b)| f64::from(a.abs_diff(*b))).sum::<f64>() / ours.len() as f64;
+    assert!(mean < 2.0, "native and Gymnasium frames differ by {mean:.2} per byte");
+    // The evaluation is the same with and without filming.
+    let plain = d2q(&words("eval run --quiet --episodes 2"), dir.path());
+    assert!(stdout.starts_with(String::from_utf8_lossy(&plain.stdout).trim_end()), "{stdout}");
+
+    fs::write(dir.path().join("film.gif"), "earlier").unwrap();
+    let cases: [(&str, &[&str]); 5] = [
+        ("eval run --video film.mp4", &["--video film.mp4", "GIF videos only"]),
+        ("eval run --video no/such/film.gif", &["the folder no/such does not exist"]),
+        ("eval run --video film.gif --video-episodes 0", &["--video-episodes 0"]),
+        ("eval run --video film.gif --camera top", &["no camera `top`"]),
+        ("eval run --video film.gif --fps=-3", &["--fps -3"]),
+    ];
+    for (line, needles) in cases {
+        assert_one_line_error(&d2q(&words(line), dir.path()), needles);
+    }
+    assert_eq!(fs::read_to_string(dir.path().join("film.gif")).unwrap(), "earlier", "a refused request leaves the earlier file");
+    assert!(!dir.path().join("film.mp4").exists());
+}

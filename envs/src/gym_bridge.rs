@@ -21,9 +21,9 @@
 use std::ffi::CStr;
 
 use d2q_framework::env::check_action;
-use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, EnvPlugin, Step};
+use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, EnvPlugin, Frame, Step};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList};
+use pyo3::types::{PyBytes, PyDict, PyList};
 use pyo3::IntoPyObjectExt;
 
 /// Points the embedded interpreter at a venv, as `<venv>/bin/python` starts: `site` (not run at
@@ -44,6 +44,7 @@ def use_venv(venv):
 /// half converts nothing but lists of floats.
 const GLUE: &CStr = cr#"
 import numbers
+import os
 import traceback
 
 import gymnasium
@@ -97,6 +98,46 @@ class Bridge:
         action = np.asarray(action, dtype=self.action_dtype).reshape(self.action_shape)
         obs, reward, terminated, truncated, info = self.env.step(action)
         return flat(obs), float(reward), bool(terminated), bool(truncated), numeric_info(info)
+
+    def start_rendering(self, gym_id, kwargs, width, height, camera):
+        """Makes the env again with render_mode="rgb_array" (Gymnasium fixes the mode at make);
+        a MuJoCo env also gets the frame size and the camera. Returns its render_fps."""
+        if "DISPLAY" not in os.environ:
+            # No X server: Gymnasium would try GLFW first, which needs one.
+            os.environ.setdefault("MUJOCO_GL", "egl")
+        kwargs = dict(kwargs, render_mode="rgb_array")
+        env = gymnasium.make(gym_id, **kwargs)
+        if is_mujoco(env):
+            env.close()
+            kwargs.update(width=width, height=height)
+            if camera is not None:
+                kwargs["camera_name"] = camera
+            env = gymnasium.make(gym_id, **kwargs)
+            if camera is not None and env.unwrapped.mujoco_renderer.camera_id == -1:
+                env.close()
+                raise ValueError(f"the model has no camera `{camera}`")
+        elif camera is not None:
+            env.close()
+            raise ValueError("only MuJoCo envs have named cameras; leave out the camera")
+        self.env.close()
+        self.env = env
+        fps = env.metadata.get("render_fps")
+        return None if fps is None else float(fps)
+
+    def render(self):
+        """The current frame as (width, height, RGB bytes)."""
+        frame = np.ascontiguousarray(self.env.render(), dtype=np.uint8)
+        if frame.ndim != 3 or frame.shape[2] != 3:
+            raise ValueError(f"render() returned an array of shape {frame.shape}, not an RGB image")
+        return frame.shape[1], frame.shape[0], frame.tobytes()
+
+
+def is_mujoco(env):
+    try:
+        from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
+    except ImportError:
+        return False
+    return isinstance(env.unwrapped, MujocoEnv)
 "#;
 
 /// The venv the embedded Python takes its packages from, and where that choice came from.
@@ -227,6 +268,11 @@ fn to_kwargs<'py>(py: Python<'py>, table: &toml::Table) -> PyResult<Bound<'py, P
 pub struct GymEnv {
     /// `gym:<id>`, as configs name it.
     name: String,
+    /// `gymnasium.make`'s id and keyword arguments, to make the env again for rendering.
+    gym_id: String,
+    kwargs: toml::Table,
+    /// Gymnasium's `render_fps`, once rendering started.
+    render_fps: Option<f64>,
     /// The Python `Bridge` object around the Gymnasium env.
     bridge: Py<PyAny>,
     /// The bridge's Python module (for describing exceptions).
@@ -245,6 +291,7 @@ impl GymEnv {
     /// raises (an unknown id, a bad keyword argument: Gymnasium's own message), or when a space is
     /// not a `Box`.
     pub fn new(gym_id: &str, kwargs: &toml::Table) -> Result<Self, ConfigError> {
+        let kwargs_table = kwargs;
         let name = format!("gym:{gym_id}");
         let error = |message: String| ConfigError::new("", format!("{name}: {message}"));
         let module = bridge_module().map_err(|message| ConfigError::new("", message))?;
@@ -268,7 +315,17 @@ impl GymEnv {
                 }
             };
             let bridge = glue.call_method1("Bridge", (&env,)).map_err(|err| error(describe(py, glue, &err)))?;
-            Ok(Self { name: name.clone(), bridge: bridge.unbind(), module: module.clone_ref(py), observation_space, action_space, in_episode: false })
+            Ok(Self {
+                name: name.clone(),
+                gym_id: gym_id.to_owned(),
+                kwargs: kwargs_table.clone(),
+                render_fps: None,
+                bridge: bridge.unbind(),
+                module: module.clone_ref(py),
+                observation_space,
+                action_space,
+                in_episode: false,
+            })
         })
     }
 
@@ -333,6 +390,31 @@ impl Env for GymEnv {
         })?;
         self.in_episode = !(terminated || truncated);
         Ok(Step { obs, reward, terminated, truncated, info })
+    }
+
+    fn start_rendering(&mut self, width: u32, height: u32, camera: Option<&str>) -> Result<(), EnvError> {
+        self.render_fps = Python::attach(|py| {
+            let kwargs = to_kwargs(py, &self.kwargs).map_err(|err| self.python_error(py, "start_rendering", &err))?;
+            let fps = self.bridge.bind(py).call_method1("start_rendering", (&self.gym_id, kwargs, width, height, camera)).and_then(|fps| fps.extract());
+            fps.map_err(|err| self.python_error(py, "gymnasium.make(render_mode=\"rgb_array\")", &err))
+        })?;
+        self.in_episode = false;
+        Ok(())
+    }
+
+    fn render(&mut self) -> Result<Frame, EnvError> {
+        let (width, height, rgb) = Python::attach(|py| {
+            let frame = self.bridge.bind(py).call_method0("render").and_then(|frame| {
+                let (width, height, rgb) = frame.extract::<(u32, u32, Bound<'_, PyBytes>)>()?;
+                Ok((width, height, rgb.as_bytes().to_vec()))
+            });
+            frame.map_err(|err| self.python_error(py, "render", &err))
+        })?;
+        Ok(Frame { width, height, rgb })
+    }
+
+    fn render_fps(&self) -> Option<f64> {
+        self.render_fps
     }
 }
 

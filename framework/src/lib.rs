@@ -64,7 +64,7 @@ pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, 
 pub use api::config_error::ConfigError;
 pub use config::{Override, RunConfig};
 pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec};
-pub use env::{Env, EnvError, EnvPlugin, Step};
+pub use env::{Env, EnvError, EnvPlugin, Frame, Step};
 pub use plugins::mlp_critic::{MlpCritic, MlpCriticConfig};
 pub use plugins::uniform_replay_buffer::{UniformReplayBuffer, UniformReplayBufferConfig};
 pub use replay_buffer::{Batch, ReplayBuffer, ReplayBufferChoice, ReplayBufferConfig, ReplayBufferPlugin, Transition};

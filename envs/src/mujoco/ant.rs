@@ -17,6 +17,7 @@ use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
 use super::native::{Scored, Task};
+use super::render::DefaultCamera;
 use super::shared_options::{HealthOptions, LocomotionOptions, SimOptions};
 use super::sim::{MujocoSim, VelocityNoise};
 
@@ -71,6 +72,10 @@ impl Ant {
 }
 
 impl Task for Ant {
+    fn default_camera(_id: &str) -> DefaultCamera {
+        DefaultCamera { distance: Some(4.0), ..DefaultCamera::default() }
+    }
+
     fn defaults(_id: &str) -> (SimOptions, Self) {
         let ant = Self {
             locomotion: LocomotionOptions { forward_reward_weight: 1.0, ctrl_cost_weight: 0.5, reset_noise_scale: 0.1 },

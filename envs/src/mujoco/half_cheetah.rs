@@ -12,6 +12,7 @@ use d2q_framework::EnvError;
 use serde::{Deserialize, Serialize};
 
 use super::native::{Scored, Task};
+use super::render::DefaultCamera;
 use super::shared_options::{LocomotionOptions, SimOptions};
 use super::sim::{MujocoSim, VelocityNoise};
 
@@ -24,6 +25,10 @@ pub struct HalfCheetah {
 }
 
 impl Task for HalfCheetah {
+    fn default_camera(_id: &str) -> DefaultCamera {
+        DefaultCamera { distance: Some(4.0), ..DefaultCamera::default() }
+    }
+
     fn defaults(_id: &str) -> (SimOptions, Self) {
         let locomotion = LocomotionOptions { forward_reward_weight: 1.0, ctrl_cost_weight: 0.1, reset_noise_scale: 0.1 };
         (SimOptions::new("half_cheetah.xml", 5, 1000), Self { locomotion })

@@ -14,6 +14,7 @@ use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
 use super::native::{Scored, Task};
+use super::render::DefaultCamera;
 use super::shared_options::SimOptions;
 use super::sim::{clip, MujocoSim, VelocityNoise};
 
@@ -27,6 +28,10 @@ pub struct InvertedDoublePendulum {
 }
 
 impl Task for InvertedDoublePendulum {
+    fn default_camera(_id: &str) -> DefaultCamera {
+        DefaultCamera { distance: Some(4.1225), lookat: Some([0.0, 0.0, 0.12250000000000005]), ..DefaultCamera::default() }
+    }
+
     fn defaults(_id: &str) -> (SimOptions, Self) {
         (SimOptions::new("inverted_double_pendulum.xml", 5, 1000), Self { healthy_reward: 10.0, reset_noise_scale: 0.1 })
     }

@@ -12,6 +12,7 @@ use d2q_framework::EnvError;
 use serde::{Deserialize, Serialize};
 
 use super::native::{Scored, Task};
+use super::render::DefaultCamera;
 use super::shared_options::SimOptions;
 use super::sim::{MujocoSim, VelocityNoise};
 
@@ -23,6 +24,10 @@ pub struct InvertedPendulum {
 }
 
 impl Task for InvertedPendulum {
+    fn default_camera(_id: &str) -> DefaultCamera {
+        DefaultCamera { distance: Some(2.04), ..DefaultCamera::default() }
+    }
+
     fn defaults(_id: &str) -> (SimOptions, Self) {
         (SimOptions::new("inverted_pendulum.xml", 2, 1000), Self { reset_noise_scale: 0.01 })
     }

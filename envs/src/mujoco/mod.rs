@@ -14,6 +14,7 @@ pub mod inverted_pendulum;
 pub mod native;
 pub mod planar_walker;
 pub mod reacher;
+pub mod render;
 pub mod shared_options;
 pub mod sim;
 

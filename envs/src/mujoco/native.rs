@@ -3,10 +3,11 @@
 //! observation, the reset state, the reward and termination), as Gymnasium's per-task files do
 //! on top of its `MujocoEnv`.
 
-use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Step};
+use d2q_framework::{BoxSpace, ConfigError, Env, EnvError, Frame, Step};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
+use super::render::{DefaultCamera, OffscreenView};
 use super::shared_options::SimOptions;
 use super::sim::MujocoSim;
 use super::{parse_options, MujocoTask};
@@ -17,6 +18,8 @@ pub trait Task: Serialize + DeserializeOwned {
     /// Gymnasium's defaults of the task `id` (one type may serve two tasks, as the walkers do):
     /// the simulation's options and the task's own.
     fn defaults(id: &str) -> (SimOptions, Self);
+    /// Gymnasium's default view of the task `id` (its `DEFAULT_CAMERA_CONFIG`), for videos.
+    fn default_camera(id: &str) -> DefaultCamera;
     /// Reads what the task needs from the loaded model (body ids, say), after its options are
     /// parsed; an error naming the key if the model lacks it. By default it needs nothing.
     fn attach(&mut self, _sim: &MujocoSim) -> Result<(), ConfigError> {
@@ -55,6 +58,8 @@ pub struct Native<T> {
     task: T,
     sim: MujocoSim,
     observation_space: BoxSpace,
+    /// The offscreen renderer, once rendering started.
+    view: Option<OffscreenView>,
 }
 
 impl<T: Task> Native<T> {
@@ -71,7 +76,7 @@ impl<T: Task> Native<T> {
     /// The env of `task` on `sim`; the observation space is unbounded, of the task's observation's length.
     pub fn new(task: T, sim: MujocoSim) -> Self {
         let obs_dim = task.observation(&sim).len();
-        Self { task, sim, observation_space: BoxSpace::uniform(obs_dim, f64::NEG_INFINITY, f64::INFINITY) }
+        Self { task, sim, observation_space: BoxSpace::uniform(obs_dim, f64::NEG_INFINITY, f64::INFINITY), view: None }
     }
 
     /// The task.
@@ -102,6 +107,22 @@ impl<T: Task> Env for Native<T> {
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError> {
         let Scored { reward, terminated, info } = self.task.step(&mut self.sim, action)?;
         Ok(Step { obs: self.task.observation(&self.sim), reward, terminated, truncated: self.sim.truncated(), info })
+    }
+
+    fn start_rendering(&mut self, width: u32, height: u32, camera: Option<&str>) -> Result<(), EnvError> {
+        self.view = Some(OffscreenView::new(&self.sim, width, height, camera, T::default_camera(self.sim.id()))?);
+        Ok(())
+    }
+
+    fn render(&mut self) -> Result<Frame, EnvError> {
+        let id = self.sim.id();
+        let view = self.view.as_mut().ok_or_else(|| EnvError::Other(format!("{id}: render called before start_rendering")))?;
+        view.render(&mut self.sim)
+    }
+
+    /// Gymnasium's `render_fps`: `round(1 / dt)`.
+    fn render_fps(&self) -> Option<f64> {
+        Some((1.0 / self.sim.dt()).round())
     }
 }
 

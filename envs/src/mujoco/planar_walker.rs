@@ -16,6 +16,7 @@ use d2q_framework::EnvError;
 use serde::{Deserialize, Serialize};
 
 use super::native::{Scored, Task};
+use super::render::DefaultCamera;
 use super::shared_options::{HealthOptions, LocomotionOptions, SimOptions};
 use super::sim::{clip, MujocoSim, VelocityNoise};
 
@@ -75,6 +76,10 @@ impl PlanarWalker {
 }
 
 impl Task for PlanarWalker {
+    fn default_camera(id: &str) -> DefaultCamera {
+        DefaultCamera { distance: Some(if Walker::of(id) == Walker::Hopper { 3.0 } else { 4.0 }), lookat: Some([0.0, 0.0, 1.15]), elevation: Some(-20.0) }
+    }
+
     fn defaults(id: &str) -> (SimOptions, Self) {
         let walker = Walker::of(id);
         let hopper = walker == Walker::Hopper;

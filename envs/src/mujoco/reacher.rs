@@ -14,6 +14,7 @@ use d2q_framework::{ConfigError, EnvError};
 use serde::{Deserialize, Serialize};
 
 use super::native::{Scored, Task};
+use super::render::DefaultCamera;
 use super::shared_options::SimOptions;
 use super::sim::{squared_norm, MujocoSim};
 
@@ -41,6 +42,10 @@ impl Reacher {
 }
 
 impl Task for Reacher {
+    fn default_camera(_id: &str) -> DefaultCamera {
+        DefaultCamera::default()
+    }
+
     fn defaults(_id: &str) -> (SimOptions, Self) {
         (SimOptions::new("reacher.xml", 2, 50), Self { reward_dist_weight: 1.0, reward_control_weight: 1.0, fingertip: 0, target: 0 })
     }

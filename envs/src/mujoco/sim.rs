@@ -86,6 +86,11 @@ impl MujocoSim {
         &self.data
     }
 
+    /// The simulation's data, mutable: for the offscreen renderer, which updates its scene from it.
+    pub(crate) fn data_mut(&mut self) -> &mut MjData<Box<MjModel>> {
+        &mut self.data
+    }
+
     /// The action space: the actuators' control ranges.
     pub fn action_space(&self) -> &BoxSpace {
         &self.action_space

@@ -53,6 +53,10 @@ pub enum EnvError {
         /// Env id.
         env: String,
     },
+    /// The env cannot render frames here: it does not draw, or the machine has no graphics
+    /// context (EGL) for it. Evaluations go on without frames.
+    #[error("{0}")]
+    CannotRender(String),
     /// Any other failure, with its message.
     #[error("{0}")]
     Other(String),
@@ -73,6 +77,33 @@ pub trait Env {
     fn reset(&mut self, seed: Option<u64>) -> Result<Vec<f64>, EnvError>;
     /// Applies an action of length `action_space().dim()`.
     fn step(&mut self, action: &[f64]) -> Result<Step, EnvError>;
+    /// Makes the env able to [`render`](Env::render) frames of `width` x `height` pixels from
+    /// `camera` (a camera of the env's model by name; `None`: the env's default view, as
+    /// Gymnasium's `render_mode="rgb_array"` shows it). Call it before the first reset of the
+    /// episodes to film. By default an env does not render ([`EnvError::CannotRender`]).
+    fn start_rendering(&mut self, _width: u32, _height: u32, _camera: Option<&str>) -> Result<(), EnvError> {
+        Err(EnvError::CannotRender(format!("{} does not render frames", self.id())))
+    }
+    /// The current state as an image, after [`start_rendering`](Env::start_rendering).
+    fn render(&mut self) -> Result<Frame, EnvError> {
+        Err(EnvError::CannotRender(format!("{} does not render frames", self.id())))
+    }
+    /// Frames per second that play the env in real time (Gymnasium's `render_fps`, `1 / dt`), if
+    /// the env knows it.
+    fn render_fps(&self) -> Option<f64> {
+        None
+    }
+}
+
+/// An RGB image: `height` rows of `width` pixels, three bytes each, the top row first.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Frame {
+    /// Pixels per row.
+    pub width: u32,
+    /// Rows.
+    pub height: u32,
+    /// `width * height * 3` bytes, row after row.
+    pub rgb: Vec<u8>,
 }
 
 /// Checks an action against the env's action space: right length and finite values.

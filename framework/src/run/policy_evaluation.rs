@@ -13,7 +13,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::api::agent::{ActMode, Agent};
 use crate::api::checkpoint::{Checkpoints, State};
-use crate::api::env::Env;
+use crate::api::env::{Env, EnvError, Frame};
 use crate::run::config::{ResolvedConfig, RunConfig};
 use crate::run::trainer::{build_agent, build_env, to_f32, EVAL_SEED_OFFSET};
 
@@ -30,6 +30,31 @@ pub struct EvalOptions {
     pub explore: bool,
     /// Show a progress bar on stderr.
     pub progress: bool,
+}
+
+/// Filming the first episodes of an evaluation (`d2q eval --video`): what to render, and where
+/// the frames go.
+pub struct Film<'a> {
+    /// Frame width in pixels.
+    pub width: u32,
+    /// Frame height in pixels.
+    pub height: u32,
+    /// A camera of the env's model by name; `None`: the env's default view.
+    pub camera: Option<String>,
+    /// How many of the first episodes to film.
+    pub episodes: u64,
+    /// Receives the frames.
+    pub sink: &'a mut dyn FrameSink,
+}
+
+/// Where filmed frames go (a video encoder).
+pub trait FrameSink {
+    /// Called once, before the first frame, with the env's real-time frame rate if it knows it;
+    /// returns how often to render: every `n`th move of the env (1: after the reset and after
+    /// every step).
+    fn start(&mut self, env_fps: Option<f64>) -> anyhow::Result<u64>;
+    /// One rendered frame of a filmed episode (`episode` counts from 0).
+    fn frame(&mut self, episode: u64, frame: Frame) -> anyhow::Result<()>;
 }
 
 /// One evaluated episode.
@@ -52,6 +77,8 @@ pub struct Evaluation {
     pub seed: u64,
     /// The episodes, in order.
     pub episodes: Vec<Episode>,
+    /// Why no frame was filmed although frames were asked for (the env cannot render).
+    pub not_filmed: Option<String>,
 }
 
 impl Evaluation {
@@ -69,8 +96,19 @@ impl Evaluation {
 ///
 /// # Errors
 /// One line when the env's spaces differ from the run's, when the run has neither final weights
-/// nor a checkpoint (or `options.checkpoint` does not read or fit), or when the env fails.
-pub fn evaluate_policy(config: &ResolvedConfig, trained: &RunConfig, run_dir: &Path, options: &EvalOptions) -> anyhow::Result<Evaluation> {
+/// nor a checkpoint (or `options.checkpoint` does not read or fit), when the env fails, or when
+/// filming fails.
+///
+/// With `film`, its first episodes are rendered into its sink; when the env cannot render
+/// ([`EnvError::CannotRender`]: no EGL, say) the episodes run unfilmed and
+/// [`Evaluation::not_filmed`] says why.
+pub fn evaluate_policy(
+    config: &ResolvedConfig,
+    trained: &RunConfig,
+    run_dir: &Path,
+    options: &EvalOptions,
+    mut film: Option<Film<'_>>,
+) -> anyhow::Result<Evaluation> {
     let run = &config.run;
     // The run's thread count: another one sums the products in another order, and a chaotic
     // task (Hopper) then drifts from the run's own evaluation.
@@ -94,26 +132,59 @@ pub fn evaluate_policy(config: &ResolvedConfig, trained: &RunConfig, run_dir: &P
 
     let seed = options.seed.unwrap_or(run.seed.wrapping_add(EVAL_SEED_OFFSET));
     let mode = if options.explore { ActMode::Explore } else { ActMode::Deterministic };
+    let mut every = 1;
+    let mut not_filmed = None;
+    if let Some(to_film) = &mut film {
+        // An env that cannot render (no EGL) is still evaluated: the numbers are worth having.
+        match env.start_rendering(to_film.width, to_film.height, to_film.camera.as_deref()) {
+            Ok(()) => every = to_film.sink.start(env.render_fps())?.max(1),
+            Err(EnvError::CannotRender(why)) => {
+                not_filmed = Some(why);
+                film = None;
+            }
+            Err(err) => return Err(err.into()),
+        }
+    }
+    let mut moves = 0_u64;
     let bar = progress_bar(options.episodes, options.progress);
     let mut episodes = Vec::with_capacity(options.episodes as usize);
     for index in 0..options.episodes {
-        let episode = run_episode(agent.as_mut(), env.as_mut(), if index == 0 { Some(seed) } else { None }, mode)?;
+        let seed = if index == 0 { Some(seed) } else { None };
+        let episode = match &mut film {
+            Some(film) if index < film.episodes => run_episode(agent.as_mut(), env.as_mut(), seed, mode, &mut |env: &mut dyn Env| {
+                moves += 1;
+                if (moves - 1).is_multiple_of(every) {
+                    film.sink.frame(index, env.render()?)?;
+                }
+                Ok(())
+            })?,
+            _ => run_episode(agent.as_mut(), env.as_mut(), seed, mode, &mut |_: &mut dyn Env| Ok(()))?,
+        };
         bar.set_message(format!("last return {:.1}", episode.ret));
         bar.inc(1);
         episodes.push(episode);
     }
     bar.finish_and_clear();
-    Ok(Evaluation { weights, seed, episodes })
+    Ok(Evaluation { weights, seed, episodes, not_filmed })
 }
 
 /// One episode of `agent` on `env` (reseeded with `seed` when given, else continuing its stream),
-/// acting in `mode`: what both the trainer's evaluations and `d2q eval` run.
-pub fn run_episode(agent: &mut dyn Agent, env: &mut dyn Env, seed: Option<u64>, mode: ActMode) -> anyhow::Result<Episode> {
+/// acting in `mode`: what both the trainer's evaluations and `d2q eval` run. `after_move` sees
+/// the env after the reset and after every step (to render it).
+pub fn run_episode(
+    agent: &mut dyn Agent,
+    env: &mut dyn Env,
+    seed: Option<u64>,
+    mode: ActMode,
+    after_move: &mut dyn FnMut(&mut dyn Env) -> anyhow::Result<()>,
+) -> anyhow::Result<Episode> {
     let mut obs = env.reset(seed)?;
+    after_move(env)?;
     let mut episode = Episode { ret: 0.0, length: 0, info: Vec::new() };
     loop {
         let action = agent.act(&to_f32(&obs), mode);
         let step = env.step(&env.action_space().from_unit(&action))?;
+        after_move(env)?;
         episode.ret += step.reward;
         episode.length += 1;
         for (name, value) in step.info {

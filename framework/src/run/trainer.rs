@@ -173,7 +173,7 @@ pub fn evaluate(agent: &mut dyn Agent, env: &mut dyn Env, episodes: u64, seed: u
     let mut returns = Vec::with_capacity(episodes as usize);
     let mut lengths = Vec::with_capacity(episodes as usize);
     for index in 0..episodes {
-        let episode = run_episode(agent, env, if index == 0 { Some(seed) } else { None }, ActMode::Deterministic)?;
+        let episode = run_episode(agent, env, if index == 0 { Some(seed) } else { None }, ActMode::Deterministic, &mut |_| Ok(()))?;
         returns.push(episode.ret);
         lengths.push(episode.length as f64);
     }
