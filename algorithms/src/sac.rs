@@ -418,6 +418,20 @@ mod tests {
     }
 
     #[test]
+    fn a_runs_agent_table_gets_sacs_defaults_not_td3s() {
+        // The path of `d2q train --algo sac`: the algorithm found by name from `[agent]`.
+        let resolved = |keys: &str| d2q_framework::agent::agent_table(&*d2q_framework::agent::parse_agent("sac", &toml::from_str(keys).unwrap()).unwrap());
+        let table = resolved("");
+        assert_eq!(table["hidden"], toml::Value::Array(vec![256.into(), 256.into()]));
+        assert_eq!((table["lr"].as_float(), table["batch_size"].as_integer(), table["exploration_noise"].as_float()), (Some(3e-4), Some(256), Some(0.0)));
+        let table = resolved("tau = 0.01\nhidden = [64]");
+        assert_eq!((table["lr"].as_float(), table["tau"].as_float(), table["hidden"].as_array().map(Vec::len)), (Some(3e-4), Some(0.01), Some(1)));
+        // TD3 keeps its own.
+        let td3 = d2q_framework::agent::agent_table(&*d2q_framework::agent::parse_agent("td3", &toml::Table::new()).unwrap());
+        assert_eq!((td3["lr"].as_float(), td3["batch_size"].as_integer()), (Some(1e-3), Some(100)));
+    }
+
+    #[test]
     fn defaults_are_sb3s_and_ent_coef_reads_as_sb3_writes_it() {
         let c = SacConfig::default();
         assert_eq!((c.common.hidden.clone(), c.common.lr, c.common.batch_size, c.common.buffer_size), (vec![256, 256], 3e-4, 256, 1_000_000));

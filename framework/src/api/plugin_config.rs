@@ -212,7 +212,11 @@ where
     let plugin = registry::find::<Registration<T>>(name).map_err(|e| ConfigError::new("type", e.to_string()))?;
     let mut options = table.clone();
     options.remove("type");
-    let config = <Box<T>>::deserialize(toml::Value::Table(table.clone())).map_err(|typetag_error| match (plugin.parse)(&options) {
+    // Absent options take the plugin's own defaults: serde would fill a flattened part from
+    // that part's `Default` (SAC's shared keys would get TD3's 400-300 networks and lr 1e-3).
+    let mut layered = plugin.default_options();
+    layered.extend(table.clone());
+    let config = <Box<T>>::deserialize(toml::Value::Table(layered)).map_err(|typetag_error| match (plugin.parse)(&options) {
         Err(error) => error,
         Ok(_) => ConfigError::new("", typetag_error.to_string()),
     })?;
