@@ -95,12 +95,14 @@ fn a_video_films_the_policy_and_bad_video_requests_write_nothing() {
     let dir = tempfile::tempdir().unwrap();
     trained(dir.path());
     let out = d2q(&words("eval run --quiet --episodes 2 --out episodes.csv --video film.gif --width 64 --height 48"), dir.path());
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stderr = String::from_utf8_lossy(&out.stderr);
     if stderr.contains("no EGL context") {
+        // Without EGL the numbers still come, then one line and exit 1.
+        assert!(String::from_utf8_lossy(&out.stdout).contains("return") && !out.status.success(), "{stderr}");
         eprintln!("skipped, this machine has no EGL: {stderr}");
         return;
     }
+    assert!(out.status.success(), "{stderr}");
     let stdout = String::from_utf8_lossy(&out.stdout);
     // InvertedPendulum-v5 runs at 25 steps per second: every move filmed, 4/100 s each.
     assert!(stdout.contains("film.gif") && stdout.contains("64x48 at 25.0 frames per second"), "{stdout}");
@@ -133,6 +135,15 @@ fn a_video_films_the_policy_and_bad_video_requests_write_nothing() {
     for (line, needles) in cases {
         assert_one_line_error(&d2q(&words(line), dir.path()), needles);
     }
+    // No EGL (glvnd pointed at no vendor library): the evaluation prints, then one line; no file.
+    let no_egl = std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
+        .args(words("eval run --quiet --episodes 1 --video film.gif"))
+        .current_dir(dir.path())
+        .env("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent/vendor.json")
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&no_egl.stdout).contains("return"), "{no_egl:?}");
+    assert_one_line_error(&no_egl, &["no video written to film.gif", "no EGL context", "libegl1"]);
     assert_eq!(fs::read_to_string(dir.path().join("film.gif")).unwrap(), "earlier", "a refused request leaves the earlier file");
     assert!(!dir.path().join("film.mp4").exists());
 }
