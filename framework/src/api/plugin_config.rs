@@ -194,38 +194,26 @@ where
     }
 }
 
-/// A plugin of `T`'s kind from a table of its `type` and options, validated. typetag
-/// deserialises it by `type`; when that fails, the plugin's own parse of its options says
-/// which option is wrong.
+/// A plugin of `T`'s kind from a table of its `type` and options, validated: the registered
+/// plugin of that `type` parses its options itself.
 ///
 /// # Errors
 /// About `type` (missing: path ""; unknown, with the registered ones: path `type`), or about
 /// an option (its path: `eps`, `critic.eps`).
-pub fn parse_plugin<T: ?Sized + PluginConfig + Serialize + 'static>(table: toml::Table) -> Result<Box<T>, ConfigError>
+pub fn parse_plugin<T: ?Sized + PluginConfig + Serialize + 'static>(mut table: toml::Table) -> Result<Box<T>, ConfigError>
 where
-    Box<T>: DeserializeOwned,
     Registration<T>: inventory::Collect,
 {
     let Some(name) = table.get("type").and_then(toml::Value::as_str) else {
         return Err(ConfigError::new("", format!("a {} table needs a `type`, one of: {}", T::KIND, registry::names::<Registration<T>>().join(", "))));
     };
     let plugin = registry::find::<Registration<T>>(name).map_err(|e| ConfigError::new("type", e.to_string()))?;
-    let mut options = table.clone();
-    options.remove("type");
-    // Absent options take the plugin's own defaults: serde would fill a flattened part from
-    // that part's `Default` (SAC's shared keys would get TD3's 400-300 networks and lr 1e-3).
-    let mut layered = plugin.default_options();
-    layered.extend(table.clone());
-    let config = <Box<T>>::deserialize(toml::Value::Table(layered)).map_err(|typetag_error| match (plugin.parse)(&options) {
-        Err(error) => error,
-        Ok(_) => ConfigError::new("", typetag_error.to_string()),
-    })?;
-    // A plugin made of flattened parts takes unknown keys silently; a key it does not write
-    // back is one it did not read, and its own parse names it.
-    let written = options_table(&*config);
-    if table.keys().any(|key| !written.contains_key(key)) {
-        (plugin.parse)(&options)?;
-    }
+    table.remove("type");
+    // Not typetag's deserialisation by `type`: serde fills a flattened part from that part's own
+    // `Default` (SAC's shared keys would get TD3's 400-300 networks and lr 1e-3) and takes
+    // unknown keys silently. The plugin's parse starts from the plugin's defaults and names an
+    // unknown or bad option.
+    let config = (plugin.parse)(&table)?;
     config.validate()?;
     Ok(config)
 }
