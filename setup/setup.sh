@@ -44,7 +44,7 @@ pip=("$venv/bin/python" -m pip install --disable-pip-version-check --no-input --
 "${pip[@]}" "${torch_flags[@]}" -r "$torch_requirements" >>"$log" 2>&1 \
   || fail "pip could not install libtorch from PyPI: is the registry reachable? (details in $log)"
 "${pip[@]}" -r "$root/setup/requirements.txt" >>"$log" 2>&1 \
-  || fail "pip could not install mujoco/gymnasium from PyPI: is the registry reachable? (details in $log)"
+  || fail "pip could not install mujoco, gymnasium and ray from PyPI: is the registry reachable? (details in $log)"
 
 site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
 [ -f "$site/torch/lib/libtorch_cpu.so" ] || fail "libtorch_cpu.so missing under $site/torch/lib after install"

@@ -2,7 +2,8 @@
 //! run it with their own plugins linked in.
 //!
 //! `train` and `list` live here; the experiment commands have a file each: `sweep.rs` (with
-//! `sweep_file.rs`, `sweep_plan.rs` and `manifest.rs`), `report.rs` and `plot.rs`, which read runs
+//! `sweep_file.rs`, `sweep_plan.rs`, `manifest.rs` and, for Ray clusters, `sweep_ray.rs`),
+//! `report.rs` and `plot.rs`, which read runs
 //! through `run_set.rs` and `run_record.rs` and compute with `statistics.rs`.
 
 pub mod eval;
@@ -17,6 +18,7 @@ pub mod statistics;
 pub mod sweep;
 pub mod sweep_file;
 pub mod sweep_plan;
+pub mod sweep_ray;
 
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -51,6 +53,10 @@ pub enum Command {
     Plot(plot::PlotArgs),
     /// Evaluate a trained policy: mean ± std of the return over N episodes, one CSV row per episode.
     Eval(eval::EvalArgs),
+    /// Train one run of a sweep directory, resuming it if it has a checkpoint (what each Ray
+    /// task of `d2q sweep --backend ray` runs on its node).
+    #[command(hide = true)]
+    SweepRun(sweep::SweepRunArgs),
 }
 
 /// Arguments of `d2q train`. Flags override the config file; `--set` overrides both.
@@ -182,6 +188,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Report(args) => report::report(&args),
         Command::Plot(args) => plot::plot(&args),
         Command::Eval(args) => eval::eval(&args),
+        Command::SweepRun(args) => sweep::sweep_run(&args),
     }
 }
 
@@ -232,6 +239,6 @@ fn usage_error(err: clap::Error) -> std::process::ExitCode {
 }
 
 /// Joins a multi-line message into one line.
-fn one_line(message: &str) -> String {
+pub(crate) fn one_line(message: &str) -> String {
     message.lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(" ")
 }

@@ -87,6 +87,10 @@ pub struct ManifestRun {
     /// The training process's error line, for a failed run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
+    /// The cluster node that trains or trained the run (`--backend ray`): its address and host
+    /// name, as the run's task reported them in its log.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub node: Option<String>,
 }
 
 impl Manifest {
@@ -159,6 +163,7 @@ mod tests {
             config: "configs/r.toml".into(),
             status: RunStatus::Pending,
             error: None,
+            node: None,
         }
     }
 

@@ -4,7 +4,8 @@
 //! The steps, in order: read the sweep file and the flags; resolve every run's config (so a bad
 //! grid key or value fails before anything is written); check what the sweep directory already
 //! holds; write the manifest and the runs' configs; train the runs that are not finished,
-//! `--jobs` at a time, with a live view of each and the sweep's ETA.
+//! `--jobs` at a time, with a live view of each and the sweep's ETA: as processes here, or as
+//! Ray tasks on a cluster (`sweep_ray.rs`), each of which runs `d2q sweep-run` (below) on its node.
 
 use std::collections::VecDeque;
 use std::fs::{self, File};
@@ -50,6 +51,34 @@ pub struct SweepArgs {
     /// No live view; one line per finished run instead.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Where the runs train: `local` (processes on this machine) or `ray` (Ray tasks on a
+    /// cluster; the sweep directory must be on a filesystem every node sees).
+    #[arg(long, value_enum, default_value_t = Backend::Local)]
+    pub backend: Backend,
+    /// The Ray cluster's address HOST:PORT (`ray start --head` prints it) [default: $RAY_ADDRESS].
+    #[arg(long, value_name = "HOST:PORT")]
+    pub ray_address: Option<String>,
+}
+
+/// Where the runs of a sweep train.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Backend {
+    /// `d2q train` processes on this machine, `--jobs` at a time.
+    Local,
+    /// One Ray task per run on a Ray cluster, each `d2q train` with one CPU (see sweep_ray.rs).
+    Ray,
+}
+
+/// Arguments of `d2q sweep-run`, what a Ray task runs on its node: train one run of a sweep
+/// directory, from scratch or from its newest checkpoint.
+#[derive(Debug, clap::Args)]
+pub struct SweepRunArgs {
+    /// The sweep directory (with its sweep.json).
+    #[arg(value_name = "SWEEP_DIR")]
+    pub sweep_dir: PathBuf,
+    /// The run's name in sweep.json.
+    #[arg(value_name = "RUN")]
+    pub run: String,
 }
 
 /// Builds the plan from the file and the flags: file < `threads = 1` < `--set` < grid < seed.
@@ -133,33 +162,47 @@ fn survey(dir: &Path, runs: &[PlannedRun]) -> anyhow::Result<Vec<Found>> {
         }
     }
     runs.iter()
-        .map(|planned| {
-            let run_dir = dir.join("runs").join(&planned.name);
-            if !is_run_dir(&run_dir) {
-                return Ok(Found::Nothing);
-            }
-            match RunRecord::read(&run_dir) {
-                Ok(record) if record.is_finished() && record.config != planned.config => Err(differ(&planned.name, "is finished", planned, &record.config)),
-                Ok(record) if record.is_finished() => Ok(Found::Finished),
-                // An interrupted run continues from its newest checkpoint; half-written files
-                // without one are trained again.
-                _ => {
-                    let newest = Checkpoints::new(&run_dir, 1).list()?.last().map(|(step, _)| *step);
-                    Ok(if newest.is_some_and(|step| step < planned.config.steps) { Found::Resumable } else { Found::Unfinished })
-                }
-            }
+        .map(|planned| match find(&dir.join("runs").join(&planned.name), &planned.config)? {
+            Ok(found) => Ok(found),
+            Err(finished_with) => Err(differ(&planned.name, "is finished", planned, &finished_with)),
         })
         .collect()
 }
 
+/// What `run_dir` holds for a run of `config`; `Err` with the config it finished with when that
+/// is another one.
+fn find(run_dir: &Path, config: &RunConfig) -> anyhow::Result<Result<Found, RunConfig>> {
+    if !is_run_dir(run_dir) {
+        return Ok(Ok(Found::Nothing));
+    }
+    Ok(match RunRecord::read(run_dir) {
+        Ok(record) if record.is_finished() && record.config != *config => Err(record.config),
+        Ok(record) if record.is_finished() => Ok(Found::Finished),
+        // An interrupted run continues from its newest checkpoint; half-written files without
+        // one are trained again.
+        _ => {
+            let newest = Checkpoints::new(run_dir, 1).list()?.last().map(|(step, _)| *step);
+            Ok(if newest.is_some_and(|step| step < config.steps) { Found::Resumable } else { Found::Unfinished })
+        }
+    })
+}
+
 /// Runs `d2q sweep`.
 pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
-    let jobs = args.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    anyhow::ensure!(jobs >= 1, "--jobs 0: at least one run must train at a time; give --jobs 1 or more");
+    anyhow::ensure!(args.jobs != Some(0), "--jobs 0: at least one run must train at a time; give --jobs 1 or more");
+    anyhow::ensure!(
+        args.ray_address.is_none() || args.backend == Backend::Ray,
+        "--ray-address is for --backend ray; add --backend ray to train on that cluster, or drop --ray-address"
+    );
     let (axes, seeds, runs) = plan(args)?;
     let dir = args.out.clone().unwrap_or_else(|| default_sweep_dir(&args.config));
     let found = survey(&dir, &runs)?;
     let to_train: Vec<usize> = (0..runs.len()).filter(|&i| found[i] != Found::Finished).collect();
+    // The cluster is checked before anything is written.
+    let cluster = match args.backend {
+        Backend::Ray if !args.dry_run && !to_train.is_empty() => Some(crate::sweep_ray::Cluster::find(args.ray_address.as_deref())?),
+        _ => None,
+    };
 
     if args.dry_run {
         for (run, found) in runs.iter().zip(&found) {
@@ -187,6 +230,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
             config: Path::new("configs").join(format!("{}.toml", run.name)),
             status: if *found == Found::Finished { RunStatus::Finished } else { RunStatus::Pending },
             error: None,
+            node: None,
         })
         .collect();
     let mut manifest = Manifest::new(Some(args.config.display().to_string()), grid, seeds.map(|s| s.seeds).unwrap_or_default(), manifest_runs);
@@ -201,7 +245,11 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     // Ctrl-C or SIGTERM: start no more runs, pass it on to the running ones (which checkpoint
     // and exit) and wait for them.
     let interrupt = crate::interrupt_flag()?;
-    let trained = train_all(&dir, &runs, &found, &to_train, &mut manifest, &Pool { jobs, quiet: args.quiet, interrupt: &interrupt })?;
+    let pool = Pool { jobs: args.jobs, quiet: args.quiet, interrupt: &interrupt };
+    let trained = match cluster {
+        Some(cluster) => crate::sweep_ray::train_on_ray(&dir, &runs, &to_train, &mut manifest, &cluster, &pool)?,
+        None => train_all(&dir, &runs, &found, &to_train, &mut manifest, &pool)?,
+    };
     if interrupt.load(Ordering::SeqCst) {
         let left = manifest.runs.iter().filter(|r| r.status == RunStatus::Pending).count();
         anyhow::bail!("sweep {} interrupted: {trained} runs trained now, {left} left; run the same command again to resume them", dir.display());
@@ -241,19 +289,20 @@ struct Job {
 }
 
 /// How the runs of a sweep are trained.
-struct Pool<'a> {
-    /// Processes at once.
-    jobs: usize,
+pub(crate) struct Pool<'a> {
+    /// Runs at once [default: the cores here, the CPUs of a Ray cluster].
+    pub jobs: Option<usize>,
     /// No live view.
-    quiet: bool,
+    pub quiet: bool,
     /// Set by Ctrl-C or SIGTERM: start no more runs.
-    interrupt: &'a AtomicBool,
+    pub interrupt: &'a AtomicBool,
 }
 
 /// Trains the runs `to_train` with at most `pool.jobs` processes at once; returns how many
 /// finished.
 fn train_all(dir: &Path, runs: &[PlannedRun], found: &[Found], to_train: &[usize], manifest: &mut Manifest, pool: &Pool<'_>) -> anyhow::Result<usize> {
     let Pool { jobs, quiet, interrupt } = *pool;
+    let jobs = jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let exe = std::env::current_exe().map_err(|e| anyhow::anyhow!("cannot find the d2q executable to start the runs: {e}"))?;
     let view = LiveView::new(quiet, to_train.iter().map(|&i| runs[i].config.steps).sum(), to_train.len());
     let mut queue: VecDeque<usize> = to_train.iter().copied().collect();
@@ -292,36 +341,17 @@ fn train_all(dir: &Path, runs: &[PlannedRun], found: &[Found], to_train: &[usize
             let entry = &mut manifest.runs[job.index];
             let run_dir = dir.join(&entry.run_dir);
             let Some(status) = job.child.try_wait()? else {
-                if let Some(progress) = read_progress(&run_dir) {
-                    job.bar.set_position(progress.step);
-                    if let Some(eval) = progress.last_eval {
-                        job.bar.set_message(format!("eval {eval:.1}"));
-                    }
-                }
+                show_progress(&job.bar, &run_dir, None);
                 still_running.push(job);
                 continue;
             };
-            let record = RunRecord::read(&run_dir).ok().filter(RunRecord::is_finished);
-            let elapsed = job.started.elapsed().as_secs_f64();
-            let line = match (&record, status.success()) {
-                _ if status.code() == Some(crate::EXIT_INTERRUPTED) => {
-                    entry.status = RunStatus::Pending;
-                    format!("stopped {} with a checkpoint; it resumes when the sweep runs again", entry.name)
-                }
-                (Some(record), true) => {
-                    entry.status = RunStatus::Finished;
-                    trained += 1;
-                    let last = record.curve.last().map_or(f64::NAN, |&(_, r)| r);
-                    format!("finished {} in {elapsed:.0} s: final return {last:.1}", entry.name)
-                }
-                _ => {
-                    let log = dir.join("logs").join(format!("{}.log", entry.name));
-                    let error = last_error_line(&log).unwrap_or_else(|| format!("the training process ended with {status}"));
-                    entry.status = RunStatus::Failed;
-                    entry.error = Some(error.clone());
-                    format!("FAILED {}: {error}", entry.name)
-                }
+            let ended = match status.code() {
+                Some(crate::EXIT_INTERRUPTED) => Ended::Interrupted,
+                Some(0) => Ended::Finished,
+                _ => Ended::Failed(format!("the training process ended with {status}")),
             };
+            let line = conclude(dir, entry, ended, job.started.elapsed().as_secs_f64());
+            trained += usize::from(entry.status == RunStatus::Finished);
             steps_done += runs[job.index].config.steps;
             view.finish_run(&job.bar, &line);
             manifest.write(dir)?;
@@ -333,6 +363,112 @@ fn train_all(dir: &Path, runs: &[PlannedRun], found: &[Found], to_train: &[usize
     Ok(trained)
 }
 
+/// How a training process of the sweep ended.
+pub(crate) enum Ended {
+    /// It exited normally (its evaluation curve is checked).
+    Finished,
+    /// It was stopped with a checkpoint.
+    Interrupted,
+    /// It failed; the error line of its log says why, else this.
+    Failed(String),
+    /// It did not train, for this reason (a Ray task's own check).
+    Refused(String),
+}
+
+/// Records how a run ended in its manifest entry; returns the line that says so.
+pub(crate) fn conclude(dir: &Path, entry: &mut ManifestRun, ended: Ended, elapsed_secs: f64) -> String {
+    let record = RunRecord::read(&dir.join(&entry.run_dir)).ok().filter(RunRecord::is_finished);
+    let on = entry.node.as_ref().map_or(String::new(), |node| format!(" on {node}"));
+    let logged_error = || last_error_line(&dir.join("logs").join(format!("{}.log", entry.name)));
+    let error = match (ended, &record) {
+        (Ended::Interrupted, _) => {
+            entry.status = RunStatus::Pending;
+            return format!("stopped {}{on} with a checkpoint; it resumes when the sweep runs again", entry.name);
+        }
+        (Ended::Finished, Some(record)) => {
+            entry.status = RunStatus::Finished;
+            entry.error = None;
+            let last = record.curve.last().map_or(f64::NAN, |&(_, r)| r);
+            return format!("finished {}{on} in {elapsed_secs:.0} s: final return {last:.1}", entry.name);
+        }
+        (Ended::Finished, None) => logged_error().unwrap_or_else(|| "the training process exited without finishing its evaluation curve".to_owned()),
+        (Ended::Failed(fallback), _) => logged_error().unwrap_or(fallback),
+        (Ended::Refused(reason), _) => reason,
+    };
+    entry.status = RunStatus::Failed;
+    entry.error = Some(error.clone());
+    format!("FAILED {}{on}: {error}", entry.name)
+}
+
+/// Moves a running run's bar to its newest step and shows its newest evaluation (and `node`).
+pub(crate) fn show_progress(bar: &ProgressBar, run_dir: &Path, node: Option<&str>) {
+    let Some(progress) = read_progress(run_dir) else { return };
+    bar.set_position(progress.step);
+    let eval = progress.last_eval.map(|eval| format!("eval {eval:.1}"));
+    bar.set_message([eval.as_deref(), node].into_iter().flatten().collect::<Vec<_>>().join("  "));
+}
+
+/// The `d2q train` arguments (after `d2q`) of one run of the sweep in `dir`, from what its run
+/// directory holds.
+fn train_args(dir: &Path, run: &ManifestRun, found: Found) -> Vec<std::ffi::OsString> {
+    let mut args: Vec<std::ffi::OsString> = vec!["train".into(), "--config".into(), dir.join(&run.config).into(), "--quiet".into()];
+    let run_dir = dir.join(&run.run_dir).into_os_string();
+    match found {
+        Found::Resumable => args.extend(["--resume".into(), run_dir]),
+        // Half-written files without a checkpoint: start over.
+        Found::Unfinished => args.extend(["--run-dir".into(), run_dir, "--force".into()]),
+        Found::Nothing | Found::Finished => args.extend(["--run-dir".into(), run_dir]),
+    }
+    args
+}
+
+/// Runs `d2q sweep-run`: trains one run of a sweep directory here, resuming it from its newest
+/// checkpoint if it has one, with the same `d2q train` arguments the local backend uses.
+pub fn sweep_run(args: &SweepRunArgs) -> anyhow::Result<()> {
+    exit_with_parent()?;
+    let dir = &args.sweep_dir;
+    let manifest =
+        Manifest::read(dir)?.ok_or_else(|| anyhow::anyhow!("{}: not a sweep directory (no sweep.json); give the directory `d2q sweep` made", dir.display()))?;
+    let run = manifest.runs.iter().find(|r| r.name == args.run);
+    let run = run.ok_or_else(|| anyhow::anyhow!("sweep directory {} has no run `{}`; its runs are listed in sweep.json", dir.display(), args.run))?;
+    let config_path = dir.join(&run.config);
+    let text = fs::read_to_string(&config_path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", config_path.display()))?;
+    let config: RunConfig = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {}", config_path.display(), crate::one_line(&e.to_string())))?;
+    // One trainer per run: a retry waits for an attempt still training on a node Ray lost track
+    // of (its raylet dead, its processes not yet), then continues from where that one stopped.
+    let lock_path = dir.join("logs").join(format!("{}.lock", run.name));
+    let lock = File::create(&lock_path).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", lock_path.display()))?;
+    if lock.try_lock().is_err() {
+        eprintln!("d2q sweep: waiting for another process that trains {} (an earlier attempt) to end", run.name);
+        lock.lock().map_err(|e| anyhow::anyhow!("cannot lock {}: {e}", lock_path.display()))?;
+    }
+    let found = match find(&dir.join(&run.run_dir), &config)? {
+        Ok(Found::Finished) => {
+            println!("{} is finished already", run.name);
+            return Ok(());
+        }
+        Ok(found) => found,
+        Err(_) => anyhow::bail!("run `{}` in {} is finished with another config than {}", run.name, dir.display(), config_path.display()),
+    };
+    let train_args = std::iter::once("d2q".into()).chain(train_args(dir, run, found));
+    match <crate::Cli as clap::Parser>::try_parse_from(train_args)?.command {
+        crate::Command::Train(train) => crate::train(&train),
+        _ => unreachable!("train_args starts with `train`"),
+    }
+}
+
+/// A run that a Ray task started must not outlive the task's worker process: when the worker
+/// dies (its node lost), Ray retries the task, and the retry must not share the run directory
+/// with an orphan still training. The task names itself in `D2Q_PARENT_PID`; the kernel sends
+/// SIGKILL when it dies after this call, and the check covers a death before it.
+fn exit_with_parent() -> anyhow::Result<()> {
+    let Some(expected) = std::env::var_os("D2Q_PARENT_PID") else { return Ok(()) };
+    nix::sys::prctl::set_pdeathsig(nix::sys::signal::Signal::SIGKILL).map_err(|e| anyhow::anyhow!("cannot tie the run to its Ray task: {e}"))?;
+    let parent = nix::unistd::getppid().as_raw().to_string();
+    anyhow::ensure!(expected.to_str() == Some(parent.as_str()), "the Ray task that started this run has ended; Ray retries it");
+    Ok(())
+}
+
 /// Starts `d2q train` on one run's config, its output going to `logs/<run>.log` (appended to
 /// when the run resumes).
 fn spawn(exe: &Path, dir: &Path, run: &ManifestRun, found: Found) -> anyhow::Result<Child> {
@@ -340,13 +476,7 @@ fn spawn(exe: &Path, dir: &Path, run: &ManifestRun, found: Found) -> anyhow::Res
     let log = File::options().create(true).write(true).append(found == Found::Resumable).truncate(found != Found::Resumable).open(&log_path);
     let log = log.map_err(|e| anyhow::anyhow!("cannot create {}: {e}", log_path.display()))?;
     let mut command = Command::new(exe);
-    command.arg("train").arg("--config").arg(dir.join(&run.config)).arg("--quiet");
-    match found {
-        Found::Resumable => command.arg("--resume").arg(dir.join(&run.run_dir)),
-        // Half-written files without a checkpoint: start over.
-        Found::Unfinished => command.arg("--run-dir").arg(dir.join(&run.run_dir)).arg("--force"),
-        Found::Nothing | Found::Finished => command.arg("--run-dir").arg(dir.join(&run.run_dir)),
-    };
+    command.args(train_args(dir, run, found));
     // In a process group of its own, so a Ctrl-C in the terminal reaches only the sweep, which
     // passes it on once (a second signal would end the run without a checkpoint).
     std::os::unix::process::CommandExt::process_group(&mut command, 0);
@@ -391,14 +521,14 @@ fn read_progress(run_dir: &Path) -> Option<Progress> {
 /// The live view: one bar per running run and one for the whole sweep (steps of all runs to
 /// train, with its ETA). Hidden when stderr is not a terminal or with `--quiet`, which print one
 /// line per finished run instead.
-struct LiveView {
+pub(crate) struct LiveView {
     multi: MultiProgress,
     total: ProgressBar,
     runs: usize,
 }
 
 impl LiveView {
-    fn new(quiet: bool, total_steps: u64, runs: usize) -> Self {
+    pub(crate) fn new(quiet: bool, total_steps: u64, runs: usize) -> Self {
         let target = if quiet { ProgressDrawTarget::hidden() } else { ProgressDrawTarget::stderr() };
         let multi = MultiProgress::with_draw_target(target);
         let total = multi.add(ProgressBar::new(total_steps));
@@ -411,7 +541,7 @@ impl LiveView {
         Self { multi, total, runs }
     }
 
-    fn add_run(&self, name: &str, steps: u64) -> ProgressBar {
+    pub(crate) fn add_run(&self, name: &str, steps: u64) -> ProgressBar {
         let bar = self.multi.add(ProgressBar::new(steps));
         bar.set_style(
             ProgressStyle::with_template("  {prefix:30} {bar:20.cyan/blue} {human_pos}/{human_len}  ETA {eta}  {msg}")
@@ -422,8 +552,13 @@ impl LiveView {
         bar
     }
 
-    fn finish_run(&self, bar: &ProgressBar, line: &str) {
+    pub(crate) fn finish_run(&self, bar: &ProgressBar, line: &str) {
         self.multi.remove(bar);
+        self.println(line);
+    }
+
+    /// Prints `line` above the bars (to stderr when there are none).
+    pub(crate) fn println(&self, line: &str) {
         if self.multi.is_hidden() {
             eprintln!("{line}");
         } else {
@@ -431,12 +566,12 @@ impl LiveView {
         }
     }
 
-    fn set_total(&self, steps: u64, finished: usize) {
+    pub(crate) fn set_total(&self, steps: u64, finished: usize) {
         self.total.set_position(steps);
         self.total.set_message(format!("{finished}/{} runs", self.runs));
     }
 
-    fn finish(&self) {
+    pub(crate) fn finish(&self) {
         self.total.finish_and_clear();
     }
 }
