@@ -8,8 +8,8 @@ ray[default], 720 MB), and a process of its own keeps Ray's threads, signal hand
 out of d2q.
 
 Protocol. argv[1] is a JSON object: address, sweep_dir (absolute), exe (the driver's d2q), jobs
-(the most tasks at once, or null: the cluster's CPUs), retries, runs (the names to train). On
-stdout, one JSON object per line:
+(the most tasks at once, or null: the cluster's CPUs), retries, node_local (see below), runs (the
+names to train). On stdout, one JSON object per line:
   {"event": "connected", "nodes": [...], "cpus": N}
   {"event": "started", "run": NAME}                      submitted to Ray
   {"event": "ended", "run": NAME, "outcome": "finished" | "failed" | "interrupted", "error": ...}
@@ -22,8 +22,14 @@ tasks.
 Each task runs `d2q sweep-run SWEEP_DIR RUN` on its node, which trains the run from scratch or
 resumes it from its newest checkpoint. A training process killed by a signal (SIGKILL, the OOM
 killer) or a node that dies makes Ray retry the task, and the retry resumes.
+
+With node_local (for clusters without a shared filesystem) a task instead trains the run's config
+(sent with the task) into a temp dir of its node and returns the finished run directory without
+its checkpoints, which this driver writes into the sweep directory; a run stopped or retried
+starts over.
 """
 
+import io
 import json
 import os
 import shutil
@@ -31,6 +37,8 @@ import signal
 import socket
 import subprocess
 import sys
+import tarfile
+import tempfile
 import threading
 import time
 
@@ -52,57 +60,122 @@ class RunKilled(Exception):
     """The run's training process died of a signal it was not sent by the sweep: Ray retries it."""
 
 
-def train_one(sweep_dir, name, exe):
-    """One Ray task: checks the node can see the sweep and run d2q, then trains `name` there."""
+def this_node():
+    """The node's address and its `node ADDRESS (HOST)` for messages."""
     import ray
 
     node = ray.util.get_node_ip_address()
-    where = f"node {node} ({socket.gethostname()})"
+    return node, f"node {node} ({socket.gethostname()})"
 
-    def failed(error):
-        return {"outcome": "failed", "node": node, "error": error}
 
-    if not os.path.isfile(os.path.join(sweep_dir, "sweep.json")):
-        return failed(
-            f"{where} cannot see the sweep directory {sweep_dir}: "
-            "put it on a filesystem every node mounts at the same path (NFS, Lustre)"
-        )
+def find_d2q(exe, where):
+    """The driver's d2q if this node has it at the same path, else d2q from PATH."""
     program = exe if os.access(exe, os.X_OK) else shutil.which("d2q")
     if program is None:
-        return failed(
+        raise NodeUnfit(
             f"{where} has no d2q executable at {exe} nor on its PATH: "
             "install the same d2q build at that path on every node (shared filesystem or one image), or put it on PATH"
         )
-    log_path = os.path.join(sweep_dir, "logs", f"{name}.log")
-    with open(log_path, "a") as log:
-        # d2q reads the node of a run from this line (and counts attempts by it).
-        log.write(f"d2q sweep: {name} started on {where}\n")
-        log.flush()
-        child = subprocess.Popen(
-            [program, "sweep-run", sweep_dir, name],
-            stdin=subprocess.DEVNULL,
-            stdout=log,
-            stderr=log,
-            # The run dies with this worker (it checks that its parent is this process).
-            env={**os.environ, "D2Q_PARENT_PID": str(os.getpid())},
-        )
+    return program
+
+
+class NodeUnfit(Exception):
+    """This node cannot train the run: the message says why and what to do."""
+
+
+def run_to_end(command, log, where):
+    """Runs a d2q process (output to `log`) to its end; returns "finished", "failed" or
+    "interrupted". Ray's cancel stops it with SIGTERM (it checkpoints); a death by any other
+    signal raises RunKilled, which Ray retries."""
+    log.flush()
+    child = subprocess.Popen(
+        command,
+        stdin=subprocess.DEVNULL,
+        stdout=log,
+        stderr=log,
+        # The run dies with this worker (it checks that its parent is this process).
+        env={**os.environ, "D2Q_PARENT_PID": str(os.getpid())},
+    )
     try:
         # Polled, not wait(): Ray's cancel raises KeyboardInterrupt only between Python steps.
         while child.poll() is None:
             time.sleep(0.2)
     except KeyboardInterrupt:
-        # ray.cancel: the sweep was stopped; the run checkpoints and exits.
         child.send_signal(signal.SIGTERM)
         child.wait()
-        return {"outcome": "interrupted", "node": node}
+        return "interrupted"
     code = child.returncode
     if code < 0:
         raise RunKilled(f"the training process on {where} was killed by signal {-code}")
-    if code == 0:
-        return {"outcome": "finished", "node": node}
-    if code == EXIT_INTERRUPTED:
-        return {"outcome": "interrupted", "node": node}
-    return {"outcome": "failed", "node": node}
+    return {0: "finished", EXIT_INTERRUPTED: "interrupted"}.get(code, "failed")
+
+
+def train_one(sweep_dir, name, exe):
+    """One Ray task: checks the node can see the sweep and run d2q, then trains `name` there."""
+    node, where = this_node()
+    try:
+        if not os.path.isfile(os.path.join(sweep_dir, "sweep.json")):
+            raise NodeUnfit(
+                f"{where} cannot see the sweep directory {sweep_dir}: put it on a filesystem every node "
+                "mounts at the same path (NFS, Lustre), or train with --node-local"
+            )
+        program = find_d2q(exe, where)
+    except NodeUnfit as unfit:
+        return {"outcome": "failed", "node": node, "error": str(unfit)}
+    with open(os.path.join(sweep_dir, "logs", f"{name}.log"), "a") as log:
+        # d2q reads the node of a run from this line (and counts attempts by it).
+        log.write(f"d2q sweep: {name} started on {where}\n")
+        return {"outcome": run_to_end([program, "sweep-run", sweep_dir, name], log, where), "node": node}
+
+
+def train_node_local(name, config, exe):
+    """One Ray task without a shared filesystem: trains `config` (the run's resolved config,
+    as text) in a temp dir of this node; returns the log and, for a finished run, its run
+    directory as a tar archive without the checkpoints."""
+    node, where = this_node()
+    try:
+        program = find_d2q(exe, where)
+    except NodeUnfit as unfit:
+        return {"outcome": "failed", "node": node, "error": str(unfit)}
+    work = tempfile.mkdtemp(prefix="d2q-run-")
+    try:
+        config_path, run_dir, log_path = (os.path.join(work, f) for f in ("config.toml", "run", "log"))
+        with open(config_path, "w") as file:
+            file.write(config)
+        with open(log_path, "w") as log:
+            log.write(f"d2q sweep: {name} started on {where}\n")
+            command = [program, "train", "--config", config_path, "--run-dir", run_dir, "--quiet"]
+            outcome = run_to_end(command, log, where)
+        result = {"outcome": outcome, "node": node}
+        with open(log_path) as log:
+            result["log"] = log.read()
+        if outcome == "finished":
+            archive = io.BytesIO()
+            with tarfile.open(fileobj=archive, mode="w") as tar:
+                for entry in sorted(os.listdir(run_dir)):
+                    if entry != "checkpoints":
+                        tar.add(os.path.join(run_dir, entry), arcname=entry)
+            result["files"] = archive.getvalue()
+        return result
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def deliver(sweep_dir, name, result):
+    """Writes what a node-local task sent back into the sweep directory: its log, and its
+    finished run directory (whole or not at all: unpacked beside it, then renamed)."""
+    runs = os.path.join(sweep_dir, "runs")
+    with open(os.path.join(sweep_dir, "logs", f"{name}.log"), "a") as log:
+        log.write(result.pop("log", ""))
+    files = result.pop("files", None)
+    if files is None:
+        return
+    incoming, target = os.path.join(runs, f".incoming-{name}"), os.path.join(runs, name)
+    shutil.rmtree(incoming, ignore_errors=True)
+    with tarfile.open(fileobj=io.BytesIO(files)) as tar:
+        tar.extractall(incoming, filter="data")
+    shutil.rmtree(target, ignore_errors=True)
+    os.rename(incoming, target)
 
 
 def read_commands(stop):
@@ -134,7 +207,19 @@ def main():
     nodes = sorted(n["NodeManagerAddress"] for n in ray.nodes() if n["Alive"])
     emit(event="connected", nodes=nodes, cpus=cpus())
 
-    task = ray.remote(num_cpus=1, max_retries=request["retries"], retry_exceptions=[RunKilled])(train_one)
+    sweep_dir, exe = request["sweep_dir"], request["exe"]
+    options = dict(num_cpus=1, max_retries=request["retries"], retry_exceptions=[RunKilled])
+    if request["node_local"]:
+        task = ray.remote(**options)(train_node_local)
+
+        def submit(name):
+            with open(os.path.join(sweep_dir, "configs", f"{name}.toml")) as config:
+                return task.remote(name, config.read(), exe)
+    else:
+        task = ray.remote(**options)(train_one)
+
+        def submit(name):
+            return task.remote(sweep_dir, name, exe)
     queue = list(request["runs"])
     running = {}
     stop = threading.Event()
@@ -146,7 +231,7 @@ def main():
             limit = request["jobs"] or max(1, cpus())
             while queue and len(running) < limit and not stop.is_set():
                 name = queue.pop(0)
-                running[task.remote(request["sweep_dir"], name, request["exe"])] = name
+                running[submit(name)] = name
                 emit(event="started", run=name)
             if not running:
                 break
@@ -166,6 +251,8 @@ def main():
                     result = {"outcome": "failed", "error": f"{one_line(cause)} (after {request['retries']} retries)"}
                 except ray.exceptions.RayError as error:  # the worker or its node died, past the retries
                     result = {"outcome": "failed", "error": one_line(error)}
+                if request["node_local"]:
+                    deliver(sweep_dir, name, result)
                 emit(event="ended", run=name, **result)
     except Exception as error:
         emit(event="error", message=f"lost the Ray cluster at {address}: {one_line(error)}")

@@ -58,6 +58,11 @@ pub struct SweepArgs {
     /// The Ray cluster's address HOST:PORT (`ray start --head` prints it) [default: $RAY_ADDRESS].
     #[arg(long, value_name = "HOST:PORT")]
     pub ray_address: Option<String>,
+    /// With `--backend ray` on a cluster without a shared filesystem: each run trains in its
+    /// node's temp dir and its finished run directory (without checkpoints) is sent back here; a
+    /// run stopped or retried starts over, and the live view sees a run only when it ends.
+    #[arg(long)]
+    pub node_local: bool,
 }
 
 /// Where the runs of a sweep train.
@@ -190,17 +195,16 @@ fn find(run_dir: &Path, config: &RunConfig) -> anyhow::Result<Result<Found, RunC
 /// Runs `d2q sweep`.
 pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.jobs != Some(0), "--jobs 0: at least one run must train at a time; give --jobs 1 or more");
-    anyhow::ensure!(
-        args.ray_address.is_none() || args.backend == Backend::Ray,
-        "--ray-address is for --backend ray; add --backend ray to train on that cluster, or drop --ray-address"
-    );
+    for (given, flag) in [(args.ray_address.is_some(), "--ray-address"), (args.node_local, "--node-local")] {
+        anyhow::ensure!(!given || args.backend == Backend::Ray, "{flag} is for --backend ray; add --backend ray to train on a Ray cluster, or drop {flag}");
+    }
     let (axes, seeds, runs) = plan(args)?;
     let dir = args.out.clone().unwrap_or_else(|| default_sweep_dir(&args.config));
     let found = survey(&dir, &runs)?;
     let to_train: Vec<usize> = (0..runs.len()).filter(|&i| found[i] != Found::Finished).collect();
     // The cluster is checked before anything is written.
     let cluster = match args.backend {
-        Backend::Ray if !args.dry_run && !to_train.is_empty() => Some(crate::sweep_ray::Cluster::find(args.ray_address.as_deref())?),
+        Backend::Ray if !args.dry_run && !to_train.is_empty() => Some(crate::sweep_ray::Cluster::find(args.ray_address.as_deref(), args.node_local)?),
         _ => None,
     };
 

@@ -7,7 +7,9 @@
 //! process was killed or whose node died, and the retry resumes. The sweep directory is the only
 //! state, as with the local backend, so it must be on a filesystem every node sees; the live
 //! view reads the run directories, and the node of each run comes from the line its task writes
-//! at the top of the run's log.
+//! at the top of the run's log. With `--node-local` (no shared filesystem) a task trains the run's
+//! config in its node's temp dir instead and returns the finished run directory, which the driver
+//! writes into the sweep directory.
 
 use std::io::{BufRead, BufReader, Write};
 use std::net::{TcpStream, ToSocketAddrs};
@@ -38,12 +40,15 @@ pub struct Cluster {
     address: String,
     /// The venv's Python, which has Ray.
     python: PathBuf,
+    /// Runs train in their nodes' temp dirs and come back finished (`--node-local`).
+    node_local: bool,
 }
 
 impl Cluster {
     /// The cluster named by `--ray-address`, else by `RAY_ADDRESS`, as Ray's own tools find it;
     /// checks that something answers there and that the venv has Python (and Ray, once started).
-    pub fn find(flag: Option<&str>) -> anyhow::Result<Self> {
+    /// `node_local`: see `--node-local`.
+    pub fn find(flag: Option<&str>, node_local: bool) -> anyhow::Result<Self> {
         let address = match flag {
             Some(address) => address.to_owned(),
             None => match std::env::var("RAY_ADDRESS") {
@@ -57,7 +62,7 @@ impl Cluster {
         let venv = d2q_envs::venv::venv_dir().ok_or_else(|| anyhow::anyhow!("no Python venv known for Ray; run ./setup/setup.sh or set D2Q_VENV"))?;
         let python = venv.join("bin/python");
         anyhow::ensure!(python.is_file(), "no Python at {} for Ray; run ./setup/setup.sh or set D2Q_VENV to the project's venv", python.display());
-        Ok(Self { address, python })
+        Ok(Self { address, python, node_local })
     }
 }
 
@@ -242,6 +247,7 @@ fn start_driver(
         "exe": exe,
         "jobs": jobs,
         "retries": TASK_RETRIES,
+        "node_local": cluster.node_local,
         "runs": to_train.iter().map(|&i| &runs[i].name).collect::<Vec<_>>(),
     });
     debug_assert!(to_train.iter().all(|&i| manifest.runs[i].name == runs[i].name));

@@ -3,7 +3,7 @@
 //! with its own CPU. The ray backend writes the same files as the local one; a run killed on its
 //! node is retried and resumes; a killed driver is rerun without training finished runs again; a
 //! cluster that goes away ends the sweep with one line; bad addresses and nodes that cannot see
-//! the sweep or d2q give one-line errors.
+//! the sweep or d2q give one-line errors; `--node-local` trains where the sweep is not seen.
 //!
 //! Every test talks only to 127.0.0.0/8 and stops what it started: every process of a test's
 //! cluster carries `D2Q_TEST_RAY_CLUSTER=<its temp dir>` in its environment (Ray's processes
@@ -435,24 +435,45 @@ fn a_node_without_the_sweep_directory_or_d2q_fails_its_runs_with_one_line_each()
     let _one = one_cluster_at_a_time();
     let dir = sweep_folder(300);
     let sweep_dir = dir.path().canonicalize().unwrap().join("sw");
-    for (hide, needle) in
-        [(dir.path().to_owned(), format!("cannot see the sweep directory {}", sweep_dir.display())), (exe_folder(), "has no d2q executable at".to_owned())]
-    {
-        // Every CPU is on the node that cannot see the folder.
-        let cluster = Cluster::start(0);
-        cluster.add_node("127.0.0.3", &[&hide]);
-        let out = finish(&mut sweep_command(dir.path(), "sw", "ray", Some(&cluster)));
-        let stderr = String::from_utf8_lossy(&out.stderr);
-        assert_eq!(out.status.code(), Some(1), "{stderr}");
-        assert!(!stderr.contains("panicked") && !stderr.contains("Traceback"), "{stderr}");
-        let failed: Vec<&str> = stderr.lines().filter(|l| l.starts_with("FAILED ")).collect();
-        assert_eq!(failed.len(), 4, "each run fails on its own, and the sweep goes on with the others: {stderr}");
-        assert!(failed.iter().all(|l| l.contains("node 127.0.0.3 (") && l.contains(&needle)), "{stderr}");
-        let last = stderr.lines().last().unwrap();
-        assert!(last.starts_with("error: 4 of 4 runs failed") && last.contains(&needle), "{stderr}");
-        let manifest = manifest(&sweep_dir);
-        assert!(manifest["runs"].as_array().unwrap().iter().all(|r| r["status"] == "failed" && r["error"].as_str().unwrap().contains(&needle)), "{manifest}");
-    }
+
+    // Every CPU is on a node that cannot see the sweep directory.
+    let cluster = Cluster::start(0);
+    cluster.add_node("127.0.0.3", &[dir.path()]);
+    assert_every_run_fails(
+        &finish(&mut sweep_command(dir.path(), "sw", "ray", Some(&cluster))),
+        &sweep_dir,
+        &format!("cannot see the sweep directory {}", sweep_dir.display()),
+    );
+    // --node-local is for such clusters: the node trains in its own temp dir and sends the
+    // finished runs back, the same files as the local backend's.
+    let printed = assert_success(&finish(sweep_command(dir.path(), "sw", "ray", Some(&cluster)).arg("--node-local")));
+    assert!(printed.contains("4 runs: 4 trained now, 0 already finished, 0 failed"), "{printed}");
+    assert_same_runs(&sweep_dir, &train_locally(dir.path()));
+    assert!(!sweep_dir.join("runs/lambda0_seed0/checkpoints").exists(), "checkpoints stay on the node");
+    let log = fs::read_to_string(sweep_dir.join("logs/lambda0_seed0.log")).unwrap();
+    assert!(log.contains("d2q sweep: lambda0_seed0 started on node 127.0.0.3 (") && log.contains("final evaluation at step 300"), "{log}");
+    drop(cluster);
+
+    // A node that sees the sweep but has no d2q (not at the driver's path, none on its PATH).
+    let cluster = Cluster::start(0);
+    cluster.add_node("127.0.0.3", &[&exe_folder()]);
+    let out = finish(sweep_command(dir.path(), "sw2", "ray", Some(&cluster)).arg("--node-local"));
+    assert_every_run_fails(&out, &dir.path().canonicalize().unwrap().join("sw2"), "has no d2q executable at");
+}
+
+/// Asserts a sweep whose four runs each failed with `needle` (and a node named), the sweep
+/// having gone on after the first: exit code 1, one FAILED line per run, the error last.
+fn assert_every_run_fails(out: &Output, sweep_dir: &Path, needle: &str) {
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(!stderr.contains("panicked") && !stderr.contains("Traceback"), "{stderr}");
+    let failed: Vec<&str> = stderr.lines().filter(|l| l.starts_with("FAILED ")).collect();
+    assert_eq!(failed.len(), 4, "each run fails on its own, and the sweep goes on with the others: {stderr}");
+    assert!(failed.iter().all(|l| l.contains("node 127.0.0.3 (") && l.contains(needle)), "{stderr}");
+    let last = stderr.lines().last().unwrap();
+    assert!(last.starts_with("error: 4 of 4 runs failed") && last.contains(needle), "{stderr}");
+    let manifest = manifest(sweep_dir);
+    assert!(manifest["runs"].as_array().unwrap().iter().all(|r| r["status"] == "failed" && r["error"].as_str().unwrap().contains(needle)), "{manifest}");
 }
 
 /// The folder of the d2q executable under test.
@@ -476,5 +497,7 @@ fn no_cluster_gives_one_line_and_writes_nothing() {
     assert_one_line_error(&run(&["--ray-address", "127.0.0.2"]), &["--ray-address 127.0.0.2", "HOST:PORT"]);
     let mut local = sweep_command(dir.path(), "sw", "local", None);
     assert_one_line_error(&finish(local.args(["--ray-address", &address])), &["--ray-address is for --backend ray"]);
+    let mut local = sweep_command(dir.path(), "sw", "local", None);
+    assert_one_line_error(&finish(local.arg("--node-local")), &["--node-local is for --backend ray"]);
     assert!(!dir.path().join("sw").exists(), "nothing written");
 }
