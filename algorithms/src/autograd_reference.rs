@@ -38,7 +38,7 @@ use tch::{Device, Kind, Reduction, Tensor};
 
 use crate::algorithm_plugin::algorithm_plugin;
 use crate::d2q::{ActorObjective, Beta, CorrFeatures, D2qConfig, Expectation, TargetMin};
-use crate::hyperparameters::{ActorCriticConfig, TwinDelayedConfig};
+use crate::hyperparameters::{ActorCriticConfig, Precisions, TwinDelayedConfig};
 use crate::networks::{self, NOISE_SEED};
 use crate::td3::Td3Config;
 
@@ -364,7 +364,11 @@ pub type D2qAutogradConfig = Autograd<D2qConfig>;
 /// What every reference implements: the `mlp` critic in float32.
 fn check_mlp_f32(common: &ActorCriticConfig) -> Result<(), ConfigError> {
     ensure(common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
-    ensure(common.precision == Precision::F32, "precision", "the autograd reference computes in float32 only (precision = \"f32\")")
+    ensure(
+        common.precisions() == Precisions::all(Precision::F32),
+        "precision",
+        "the autograd reference computes in float32 only (precision = \"f32\", no other per-network precision)",
+    )
 }
 
 impl Td3AutogradConfig {

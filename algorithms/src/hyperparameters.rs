@@ -35,6 +35,20 @@ pub struct ActorCriticConfig {
     /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
     /// AMX, see docs/performance.md).
     pub precision: Precision,
+    /// `precision` for the online actor's pass in the policy update only (acting is float32
+    /// always). Default:
+    /// `precision`. With `critic_precision` and `target_precision`, what an ablation of bf16
+    /// per network sets.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub actor_precision: Option<Precision>,
+    /// `precision` for the online critics only (their training pass, and the Q the actor's
+    /// update reads). Default: `precision`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub critic_precision: Option<Precision>,
+    /// `precision` for the target actor and target critics (the TD target). Default:
+    /// `precision`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub target_precision: Option<Precision>,
     /// Discount factor. Default 0.99.
     pub gamma: f64,
     /// Target network averaging rate. Default 0.005 (paper).
@@ -55,6 +69,9 @@ impl Default for ActorCriticConfig {
             buffer_size: 1_000_000,
             replay_buffer: ReplayBufferChoice::default(),
             precision: Precision::F32,
+            actor_precision: None,
+            critic_precision: None,
+            target_precision: None,
             gamma: 0.99,
             tau: 0.005,
             exploration_noise: 0.1,
@@ -81,6 +98,15 @@ impl ActorCriticConfig {
         ensure(self.buffer_size >= self.batch_size, "buffer_size", format!("must be at least batch_size ({})", self.batch_size))
     }
 
+    /// The precision of each network: `precision`, overridden per network where set.
+    pub fn precisions(&self) -> Precisions {
+        Precisions {
+            actor: self.actor_precision.unwrap_or(self.precision),
+            critics: self.critic_precision.unwrap_or(self.precision),
+            targets: self.target_precision.unwrap_or(self.precision),
+        }
+    }
+
     /// The replay buffer these settings ask for.
     pub fn replay_settings(&self) -> ReplaySettings {
         ReplaySettings { buffer: self.replay_buffer.clone(), capacity: self.buffer_size, batch_size: self.batch_size }
@@ -97,6 +123,24 @@ impl ActorCriticConfig {
             MemoryNeed { what: "the replay buffer", bytes: row.saturating_mul(self.buffer_size as u64), key: "agent.buffer_size" },
             MemoryNeed { what: "the networks, their targets and Adam's moments", bytes: trained_network_bytes(params), key: "agent.hidden" },
         ]
+    }
+}
+
+/// What the hidden layers' products of each network run in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Precisions {
+    /// The online actor.
+    pub actor: Precision,
+    /// The online critics.
+    pub critics: Precision,
+    /// The target actor and the target critics.
+    pub targets: Precision,
+}
+
+impl Precisions {
+    /// Every network in `precision`.
+    pub fn all(precision: Precision) -> Self {
+        Self { actor: precision, critics: precision, targets: precision }
     }
 }
 

@@ -4,7 +4,7 @@
 //! critics, then the targets as copies), so that equal seeds give equal initial weights across
 //! algorithms.
 
-use crate::hyperparameters::ActorCriticConfig;
+use crate::hyperparameters::{ActorCriticConfig, Precisions};
 use std::path::Path;
 
 use anyhow::Context;
@@ -13,7 +13,6 @@ use std::ops::Range;
 
 use d2q_framework::backprop::Tape;
 use d2q_framework::critic::{build_ensemble, CriticConfig, CriticEnsemble, CriticOutput, CriticSpec, ExplicitCritic};
-use d2q_framework::layers::Precision;
 use d2q_framework::optimizer::Adam;
 use d2q_framework::target_network::{hard_update, soft_update};
 use d2q_framework::{ActMode, AgentContext, ConfigError, Metrics};
@@ -66,14 +65,14 @@ pub struct NetworkSpec<'a> {
     pub critics: usize,
     /// Adam learning rate of both optimizers.
     pub lr: f64,
-    /// What the hidden layers' products run in.
-    pub precision: Precision,
+    /// What each network's hidden layers' products run in.
+    pub precision: Precisions,
 }
 
 impl<'a> NetworkSpec<'a> {
     /// The networks `common` describes, with `critics` critics.
     pub fn new(common: &'a ActorCriticConfig, critics: usize) -> Self {
-        Self { hidden: &common.hidden, critic: &*common.critic.0, critics, lr: common.lr, precision: common.precision }
+        Self { hidden: &common.hidden, critic: &*common.critic.0, critics, lr: common.lr, precision: common.precisions() }
     }
 }
 
@@ -84,10 +83,10 @@ pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks
     // Online networks first, actor then critics as in the reference, so the initial weights
     // draw from torch's generator in its order; the targets are overwritten with copies.
     let actor_vs = VarStore::new(ctx.device);
-    let actor = Actor::new(&actor_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
+    let actor = Actor::new(&actor_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision.actor);
     let critics = build_critics(ctx, spec);
     let mut target_vs = VarStore::new(ctx.device);
-    let target = Actor::new(&target_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision);
+    let target = Actor::new(&target_vs.root(), obs_dim, act_dim, spec.hidden, spec.precision.targets);
     hard_update(&mut target_vs, &actor_vs);
     target_vs.freeze();
     Ok((ActorNetworks { opt: Adam::new(&actor_vs, spec.lr), vs: actor_vs, target_vs, online: actor, target }, critics))
@@ -96,11 +95,11 @@ pub fn build(ctx: &AgentContext, spec: NetworkSpec<'_>) -> Result<(ActorNetworks
 /// Builds the critics of `spec` from torch's global generator and copies them into their
 /// targets: for [`build`], and for algorithms with an actor of their own (SAC).
 pub fn build_critics(ctx: &AgentContext, spec: NetworkSpec<'_>) -> CriticNetworks {
-    let critic_spec = CriticSpec { obs_dim: ctx.obs_dim as i64, act_dim: ctx.act_dim as i64, hidden: spec.hidden.to_vec(), precision: spec.precision };
+    let critic_spec = |precision| CriticSpec { obs_dim: ctx.obs_dim as i64, act_dim: ctx.act_dim as i64, hidden: spec.hidden.to_vec(), precision };
     let vs = VarStore::new(ctx.device);
-    let online = build_ensemble(spec.critic, &vs.root(), &critic_spec, spec.critics);
+    let online = build_ensemble(spec.critic, &vs.root(), &critic_spec(spec.precision.critics), spec.critics);
     let mut target_vs = VarStore::new(ctx.device);
-    let target = build_ensemble(spec.critic, &target_vs.root(), &critic_spec, spec.critics);
+    let target = build_ensemble(spec.critic, &target_vs.root(), &critic_spec(spec.precision.targets), spec.critics);
     hard_update(&mut target_vs, &vs);
     target_vs.freeze();
     CriticNetworks { opt: Adam::new(&vs, spec.lr), vs, target_vs, online, target }
@@ -414,6 +413,7 @@ pub const STATE_SECTIONS: [&str; 4] = ["agent/actor", "agent/critic", "agent/act
 mod tests {
     use super::*;
     use d2q_framework::critic::SeparateCritics;
+    use d2q_framework::layers::Precision;
     use d2q_framework::MlpCriticConfig;
     use tch::Kind;
 
@@ -423,7 +423,8 @@ mod tests {
     fn networks(like: Option<&(ActorNetworks, CriticNetworks)>) -> (ActorNetworks, CriticNetworks) {
         let ctx = AgentContext { obs_dim: 5, act_dim: 2, seed: 0, device: Device::Cpu };
         let (mut actor, fused) =
-            build(&ctx, NetworkSpec { hidden: &[16, 12], critic: &MlpCriticConfig {}, critics: 2, lr: 1e-2, precision: Precision::F32 }).unwrap();
+            build(&ctx, NetworkSpec { hidden: &[16, 12], critic: &MlpCriticConfig {}, critics: 2, lr: 1e-2, precision: Precisions::all(Precision::F32) })
+                .unwrap();
         let Some((like_actor, like_critics)) = like else {
             return (actor, fused);
         };
@@ -452,6 +453,56 @@ mod tests {
         } else {
             t
         }
+    }
+
+    #[test]
+    fn each_network_computes_in_its_own_precision() {
+        let ctx = AgentContext { obs_dim: 5, act_dim: 2, seed: 0, device: Device::Cpu };
+        let build_in =
+            |precision: Precisions| build(&ctx, NetworkSpec { hidden: &[64, 48], critic: &MlpCriticConfig {}, critics: 2, lr: 1e-2, precision }).unwrap();
+        let reference = build_in(Precisions::all(Precision::F32));
+        let (obs, action) = (Tensor::randn([32, 5], (Kind::Float, Device::Cpu)), Tensor::randn([32, 2], (Kind::Float, Device::Cpu)).tanh());
+        // Each network's outputs on the same weights: equal where it is float32, off by bf16
+        // rounding (not more) where it is bf16.
+        let outputs = |(actor, critics): &(ActorNetworks, CriticNetworks)| {
+            tch::no_grad(|| {
+                [actor.online.forward(&obs), actor.target.forward(&obs), critics.online.forward(&obs, &action).q, critics.target.forward(&obs, &action).q]
+            })
+        };
+        let want = outputs(&reference);
+        for (precision, bf16) in [
+            (Precisions { actor: Precision::Bf16, critics: Precision::F32, targets: Precision::F32 }, [true, false, false, false]),
+            (Precisions { actor: Precision::F32, critics: Precision::Bf16, targets: Precision::F32 }, [false, false, true, false]),
+            (Precisions { actor: Precision::F32, critics: Precision::F32, targets: Precision::Bf16 }, [false, true, false, true]),
+        ] {
+            let mut networks = build_in(precision);
+            networks.0.vs.copy(&reference.0.vs).unwrap();
+            networks.0.target_vs.copy(&reference.0.target_vs).unwrap();
+            networks.1.vs.copy(&reference.1.vs).unwrap();
+            networks.1.target_vs.copy(&reference.1.target_vs).unwrap();
+            for (((got, want), bf16), name) in outputs(&networks).iter().zip(&want).zip(bf16).zip(["actor", "target actor", "critics", "target critics"]) {
+                let off = (got - want).abs().max().double_value(&[]) / want.abs().max().double_value(&[]);
+                if bf16 {
+                    assert!(off > 0.0 && off < 3e-2, "{precision:?}: the {name} in bf16, relative error {off}");
+                } else {
+                    assert_eq!(off, 0.0, "{precision:?}: the {name} in float32");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn per_network_precision_keys_default_to_precision_and_stay_out_of_float32_configs() {
+        let parse = |text: &str| -> ActorCriticConfig { toml::from_str(text).unwrap() };
+        let bf16 = Precision::Bf16;
+        assert_eq!(parse("precision = \"bf16\"").precisions(), Precisions::all(bf16));
+        let targets = parse("precision = \"bf16\"\ntarget_precision = \"f32\"").precisions();
+        assert_eq!(targets, Precisions { actor: bf16, critics: bf16, targets: Precision::F32 });
+        let actor = parse("actor_precision = \"bf16\"").precisions();
+        assert_eq!(actor, Precisions { actor: bf16, critics: Precision::F32, targets: Precision::F32 });
+        // A float32 run's resolved config is what it was before these keys existed.
+        let written = toml::to_string(&ActorCriticConfig::default()).unwrap();
+        assert!(!written.contains("_precision"), "{written}");
     }
 
     #[test]

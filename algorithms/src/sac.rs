@@ -190,7 +190,7 @@ impl Sac {
         config.validate()?;
         let c = &config.common;
         let actor_vs = VarStore::new(ctx.device);
-        let actor = gaussian_actor(&actor_vs.root(), ctx.obs_dim as i64, ctx.act_dim as i64, &c.hidden, c.precision);
+        let actor = gaussian_actor(&actor_vs.root(), ctx.obs_dim as i64, ctx.act_dim as i64, &c.hidden, c.precisions().actor);
         let critics = networks::build_critics(ctx, NetworkSpec::new(c, 2));
         let mut ent_coef_vs = VarStore::new(ctx.device);
         let init = match config.ent_coef {

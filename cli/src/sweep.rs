@@ -70,7 +70,8 @@ pub struct SweepArgs {
 pub enum Backend {
     /// `d2q train` processes on this machine, `--jobs` at a time.
     Local,
-    /// One Ray task per run on a Ray cluster, each `d2q train` with one CPU (see sweep_ray.rs).
+    /// One Ray task per run on a Ray cluster, each `d2q train` with one CPU (README: Sweeps on a
+    /// cluster).
     Ray,
 }
 

@@ -268,14 +268,39 @@ fn attempts(sweep: &Path, name: &str) -> usize {
     log.lines().filter(|l| l.starts_with(&format!("d2q sweep: {name} started on node "))).count()
 }
 
-/// Waits until `path` exists while `child` runs.
-fn wait_for_file(path: &Path, child: &mut Child) {
+/// A two-node cluster training the sweep of `steps`-step runs into `sw`, the sweep still running.
+fn sweep_on_two_nodes(steps: u64) -> (Cluster, tempfile::TempDir, Child) {
+    let cluster = Cluster::start(1);
+    cluster.add_node("127.0.0.3", &[]);
+    let dir = sweep_folder(steps);
+    let sweep = sweep_command(dir.path(), "sw", "ray", Some(&cluster)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    (cluster, dir, sweep)
+}
+
+/// Polls `found` until it gives a value, while `sweep` runs (two minutes at most).
+fn wait_until<T>(sweep: &mut Child, what: &str, mut found: impl FnMut() -> Option<T>) -> T {
     let deadline = Instant::now() + Duration::from_secs(120);
-    while !path.exists() {
-        assert!(child.try_wait().unwrap().is_none(), "the sweep ended before {} appeared", path.display());
-        assert!(Instant::now() < deadline, "no {} after two minutes", path.display());
+    loop {
+        if let Some(value) = found() {
+            return value;
+        }
+        assert!(sweep.try_wait().unwrap().is_none(), "the sweep ended before {what}");
+        assert!(Instant::now() < deadline, "no {what} after two minutes");
         std::thread::sleep(Duration::from_millis(20));
     }
+}
+
+/// Asserts the sweep finished every run, and that Ray ran run `name` twice, the second time
+/// resuming it from a checkpoint, to the local backend's files.
+fn assert_retried_and_resumed(sweep: Child, dir: &Path, name: &str) {
+    let printed = assert_success(&wait_at_most(sweep, Duration::from_secs(180)));
+    assert!(printed.contains("4 runs: 4 trained now, 0 already finished, 0 failed"), "{printed}");
+    let sweep_dir = dir.join("sw");
+    assert_eq!(attempts(&sweep_dir, name), 2, "Ray ran the task again");
+    let log = fs::read_to_string(sweep_dir.join("logs").join(format!("{name}.log"))).unwrap();
+    let run_dir = sweep_dir.join("runs").join(name).canonicalize().unwrap();
+    assert!(log.contains(&format!("resuming {} at step ", run_dir.display())), "the retry resumed: {log}");
+    assert_same_runs(&sweep_dir, &train_locally(dir));
 }
 
 #[test]
@@ -309,81 +334,46 @@ fn the_ray_backend_writes_what_the_local_backend_writes() {
 #[test]
 fn a_run_killed_on_its_node_is_retried_and_resumes_to_the_same_files() {
     let _one = one_cluster_at_a_time();
-    let cluster = Cluster::start(1);
-    cluster.add_node("127.0.0.3", &[]);
-    let dir = sweep_folder(1000);
-    let mut sweep = sweep_command(dir.path(), "sw", "ray", Some(&cluster)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let (_cluster, dir, mut sweep) = sweep_on_two_nodes(1000);
     let sweep_dir = dir.path().join("sw");
-    let run_dir = sweep_dir.join("runs/lambda2_seed0");
-    wait_for_checkpoint(&run_dir, 200, &mut sweep);
+    wait_for_checkpoint(&sweep_dir.join("runs/lambda2_seed0"), 200, &mut sweep);
     let needle = format!("sweep-run {} lambda2_seed0", sweep_dir.canonicalize().unwrap().display());
     let run = processes_whose(|cmdline, _| cmdline.contains(&needle));
     assert_eq!(run.len(), 1, "one training process of lambda2_seed0");
     kill(run[0]); // SIGKILL of its `d2q train`
-    let out = wait_at_most(sweep, Duration::from_secs(180));
-    let printed = assert_success(&out);
-    assert!(printed.contains("4 runs: 4 trained now, 0 already finished, 0 failed"), "{printed}");
-    assert_eq!(attempts(&sweep_dir, "lambda2_seed0"), 2, "Ray ran the task again");
-    let log = fs::read_to_string(sweep_dir.join("logs/lambda2_seed0.log")).unwrap();
-    assert!(log.contains(&format!("resuming {} at step ", run_dir.canonicalize().unwrap().display())), "the retry resumed: {log}");
-    assert_same_runs(&sweep_dir, &train_locally(dir.path()));
+    assert_retried_and_resumed(sweep, dir.path(), "lambda2_seed0");
 }
 
 #[test]
 fn a_run_on_a_node_that_dies_is_retried_on_the_other_node_and_resumes() {
     let _one = one_cluster_at_a_time();
-    let cluster = Cluster::start(1);
-    cluster.add_node("127.0.0.3", &[]);
-    let dir = sweep_folder(1000);
-    let mut sweep = sweep_command(dir.path(), "sw", "ray", Some(&cluster)).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let (cluster, dir, mut sweep) = sweep_on_two_nodes(1000);
     let sweep_dir = dir.path().join("sw");
     // One of the first two runs trains on 127.0.0.3; that node dies once the run has a
     // checkpoint.
     let on_node = |name: &str| fs::read_to_string(sweep_dir.join("logs").join(format!("{name}.log"))).is_ok_and(|l| l.contains("started on node 127.0.0.3"));
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let name = loop {
-        assert!(sweep.try_wait().unwrap().is_none() && Instant::now() < deadline, "no run started on 127.0.0.3");
-        if let Some(name) = ["lambda0_seed0", "lambda2_seed0"].into_iter().find(|n| on_node(n)) {
-            break name;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let run_dir = sweep_dir.join("runs").join(name);
-    wait_for_checkpoint(&run_dir, 200, &mut sweep);
+    let name = wait_until(&mut sweep, "a run on 127.0.0.3", || ["lambda0_seed0", "lambda2_seed0"].into_iter().find(|n| on_node(n)));
+    wait_for_checkpoint(&sweep_dir.join("runs").join(name), 200, &mut sweep);
     let node = cluster.node_processes("127.0.0.3");
     assert!(node.len() >= 3, "the raylet, a worker and its run: {node:?}");
     for pid in node {
         kill(pid);
     }
-    let printed = assert_success(&wait_at_most(sweep, Duration::from_secs(180)));
-    assert!(printed.contains("4 runs: 4 trained now, 0 already finished, 0 failed"), "{printed}");
-    assert_eq!(attempts(&sweep_dir, name), 2, "Ray ran the task again");
-    let log = fs::read_to_string(sweep_dir.join("logs").join(format!("{name}.log"))).unwrap();
-    assert!(log.contains(&format!("resuming {} at step ", run_dir.canonicalize().unwrap().display())), "the retry resumed: {log}");
+    assert_retried_and_resumed(sweep, dir.path(), name);
     let nodes: Vec<String> = manifest(&sweep_dir)["runs"].as_array().unwrap().iter().map(|r| r["node"].as_str().unwrap().to_owned()).collect();
     assert!(nodes.iter().all(|n| n.starts_with("127.0.0.2")), "every run ends on the head: {nodes:?}");
-    assert_same_runs(&sweep_dir, &train_locally(dir.path()));
 }
 
 #[test]
 fn a_killed_driver_is_rerun_and_trains_no_finished_run_again() {
     let _one = one_cluster_at_a_time();
-    let cluster = Cluster::start(1);
-    cluster.add_node("127.0.0.3", &[]);
-    let dir = sweep_folder(1000);
-    let mut sweep = sweep_command(dir.path(), "sw", "ray", Some(&cluster)).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let (cluster, dir, mut sweep) = sweep_on_two_nodes(1000);
     let sweep_dir = dir.path().join("sw");
     // Killed once a run has finished and others train.
-    let deadline = Instant::now() + Duration::from_secs(120);
-    let finished = loop {
-        assert!(sweep.try_wait().unwrap().is_none() && Instant::now() < deadline, "no run finished");
-        let runs = fs::read_to_string(sweep_dir.join("sweep.json")).ok().and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok());
-        let done = runs.and_then(|m| m["runs"].as_array()?.iter().find(|r| r["status"] == "finished").map(|r| r["name"].as_str().unwrap().to_owned()));
-        if let Some(name) = done {
-            break name;
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let finished = wait_until(&mut sweep, "a finished run", || {
+        let manifest: serde_json::Value = serde_json::from_str(&fs::read_to_string(sweep_dir.join("sweep.json")).ok()?).ok()?;
+        manifest["runs"].as_array()?.iter().find(|r| r["status"] == "finished").map(|r| r["name"].as_str().unwrap().to_owned())
+    });
     let finished = finished.as_str();
     sweep.kill().unwrap();
     sweep.wait().unwrap();
@@ -413,7 +403,8 @@ fn a_cluster_that_goes_away_ends_the_sweep_with_one_line_and_keeps_finished_runs
     command.env("RAY_gcs_rpc_server_reconnect_timeout_s", "5");
     let mut sweep = command.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let sweep_dir = dir.path().join("sw");
-    wait_for_file(&sweep_dir.join("runs/lambda2_seed0/checkpoints/step-000000000100.ckpt"), &mut sweep);
+    let checkpoint = sweep_dir.join("runs/lambda2_seed0/checkpoints/step-000000000100.ckpt");
+    wait_until(&mut sweep, "the second run's first checkpoint", || checkpoint.exists().then_some(()));
     let finished = common::snapshot(&sweep_dir.join("runs/lambda0_seed0"));
     cluster.stop();
     let out = wait_at_most(sweep, Duration::from_secs(120));
