@@ -248,11 +248,15 @@ def main():
                     result = {"outcome": "interrupted"}  # stopped before it started
                 except RayTaskError as error:
                     cause = error.cause if error.cause is not None else error
-                    result = {"outcome": "failed", "error": f"{one_line(cause)} (after {request['retries']} retries)"}
+                    retried = f" (after {request['retries']} retries)" if isinstance(cause, RunKilled) else ""
+                    result = {"outcome": "failed", "error": f"{one_line(cause)}{retried}"}
                 except ray.exceptions.RayError as error:  # the worker or its node died, past the retries
                     result = {"outcome": "failed", "error": one_line(error)}
                 if request["node_local"]:
-                    deliver(sweep_dir, name, result)
+                    try:
+                        deliver(sweep_dir, name, result)
+                    except OSError as error:
+                        result = {"outcome": "failed", "error": f"cannot write the run {result.get('node', 'a node')} sent back into {sweep_dir}: {error}"}
                 emit(event="ended", run=name, **result)
     except Exception as error:
         emit(event="error", message=f"lost the Ray cluster at {address}: {one_line(error)}")
