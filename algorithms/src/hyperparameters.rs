@@ -36,9 +36,8 @@ pub struct ActorCriticConfig {
     /// AMX, see docs/performance.md).
     pub precision: Precision,
     /// `precision` for the online actor's pass in the policy update only (acting is float32
-    /// always). Default:
-    /// `precision`. With `critic_precision` and `target_precision`, what an ablation of bf16
-    /// per network sets.
+    /// always). Default: `precision`. With `critic_precision` and `target_precision`, what an
+    /// ablation of bf16 per network sets.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub actor_precision: Option<Precision>,
     /// `precision` for the online critics only (their training pass, and the Q the actor's

@@ -133,7 +133,7 @@ pub(crate) fn train_on_ray(
     cluster: &Cluster,
     pool: &Pool<'_>,
 ) -> anyhow::Result<usize> {
-    let (mut driver, mut stdin, events) = start_driver(dir, runs, to_train, manifest, cluster, pool.jobs)?;
+    let (mut driver, mut stdin, events) = start_driver(dir, runs, to_train, cluster, pool.jobs)?;
     let view = LiveView::new(pool.quiet, to_train.iter().map(|&i| runs[i].config.steps).sum(), to_train.len());
     let mut submitted: Vec<Submitted> = Vec::new();
     let (mut steps_done, mut trained, mut stop_sent, mut connected) = (0u64, 0usize, false, false);
@@ -235,7 +235,6 @@ fn start_driver(
     dir: &Path,
     runs: &[PlannedRun],
     to_train: &[usize],
-    manifest: &Manifest,
     cluster: &Cluster,
     jobs: Option<usize>,
 ) -> anyhow::Result<(Child, ChildStdin, Receiver<Event>)> {
@@ -250,7 +249,6 @@ fn start_driver(
         "node_local": cluster.node_local,
         "runs": to_train.iter().map(|&i| &runs[i].name).collect::<Vec<_>>(),
     });
-    debug_assert!(to_train.iter().all(|&i| manifest.runs[i].name == runs[i].name));
     let log_path = driver_log(dir);
     let log = std::fs::File::options().create(true).append(true).open(&log_path).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", log_path.display()))?;
     let mut command = Command::new(&cluster.python);
