@@ -133,21 +133,32 @@ impl ManifestRun {
     /// (the table's column), as `key=value` with `agent.` dropped; `algo` shows as its value alone.
     /// A point with nothing but `env` is labelled by `algo`.
     pub fn label(&self, algo: &str) -> String {
-        let parts: Vec<String> = self
-            .point
-            .iter()
-            .filter(|s| s.key != "env")
-            .map(|s| match s.key.as_str() {
-                "algo" => display_value(&s.value),
-                key => format!("{}={}", key.strip_prefix("agent.").unwrap_or(key), display_value(&s.value)),
-            })
-            .collect();
-        if parts.is_empty() {
+        let label = point_label(&self.point);
+        if label.is_empty() {
             algo.to_owned()
         } else {
-            parts.join(" ")
+            label
         }
     }
+}
+
+/// Settings as a label: `key=value` with `agent.` dropped, `algo` as its value alone, `env` left
+/// out (a table's column); empty when nothing is left.
+pub fn point_label<'a>(settings: impl IntoIterator<Item = &'a Setting>) -> String {
+    let parts: Vec<String> = settings
+        .into_iter()
+        .filter(|s| s.key != "env")
+        .map(|s| match s.key.as_str() {
+            "algo" => display_value(&s.value),
+            key => format!("{}={}", short_key(key), display_value(&s.value)),
+        })
+        .collect();
+    parts.join(" ")
+}
+
+/// A grid key as labels show it: `agent.` dropped.
+pub fn short_key(key: &str) -> &str {
+    key.strip_prefix("agent.").unwrap_or(key)
 }
 
 #[cfg(test)]

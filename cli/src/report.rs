@@ -11,7 +11,12 @@
 //!   env's threshold (a seed stuck at an action bound on InvertedDoublePendulum, say), which a
 //!   mean hides when seeds split.
 //!
-//! The best mean (IQM) per env is bold, as in the paper.
+//! - **against a baseline**, with `--baseline LABEL`: each row's difference in mean max average
+//!   return from the baseline row, the two-sided permutation test of that difference and the
+//!   probability of improvement (see [`statistics::permutation_test`]).
+//!
+//! The best mean (IQM) per env is bold, as in the paper. With `--by`, a row pools grid points and
+//! its IQM interval resamples within each of them, as rliable resamples within tasks.
 
 use std::path::PathBuf;
 
@@ -40,6 +45,9 @@ pub struct ReportArgs {
     /// Count a run as failed when its best evaluation return stays under RETURN: `1000` for every env, or `ENV=RETURN` for one (repeatable; an env's own threshold wins over the plain one).
     #[arg(long = "fail-below", value_name = "[ENV=]RETURN", value_parser = parse_threshold, allow_hyphen_values = true)]
     pub fail_below: Vec<Threshold>,
+    /// Compare every row with the row labelled LABEL (as the tables show it, for example `td3` or `lambda=0`): the difference in mean max average return, a permutation test's p-value and the probability of improvement, per env.
+    #[arg(long, value_name = "LABEL")]
+    pub baseline: Option<String>,
 }
 
 /// A `--fail-below` threshold: for one env, or for every env without one of its own.
@@ -91,9 +99,24 @@ pub struct CellStats {
 /// Seed of the bootstrap, fixed so a report is reproducible.
 const BOOTSTRAP_SEED: u64 = 0;
 
+/// Each run's paper metric, grouped by stratum (one group without `--by`), strata in the order
+/// they first appear.
+fn scores_by_stratum(cell: &Cell, window: usize) -> Vec<(String, Vec<f64>)> {
+    let mut strata: Vec<(String, Vec<f64>)> = Vec::new();
+    for run in &cell.runs {
+        let (stratum, score) = (run.stratum(), statistics::max_average_return(&run.record.returns(), window));
+        match strata.iter_mut().find(|(s, _)| *s == stratum) {
+            Some((_, scores)) => scores.push(score),
+            None => strata.push((stratum, vec![score])),
+        }
+    }
+    strata
+}
+
 /// Computes a cell's numbers; `fail_below` is the env's `--fail-below` threshold.
 pub fn cell_stats(cell: &Cell, window: usize, bootstrap_reps: usize, fail_below: Option<f64>) -> CellStats {
-    let scores: Vec<f64> = cell.runs.iter().map(|r| statistics::max_average_return(&r.record.returns(), window)).collect();
+    let strata: Vec<Vec<f64>> = scores_by_stratum(cell, window).into_iter().map(|(_, scores)| scores).collect();
+    let scores: Vec<f64> = strata.concat();
     let finals: Vec<f64> = cell.runs.iter().map(|r| r.record.returns().last().copied().unwrap_or(f64::NAN)).collect();
     CellStats {
         label: cell.label.clone(),
@@ -101,7 +124,7 @@ pub fn cell_stats(cell: &Cell, window: usize, bootstrap_reps: usize, fail_below:
         seeds: scores.len(),
         max_average: (statistics::mean(&scores), statistics::std(&scores)),
         final_return: (statistics::mean(&finals), statistics::std(&finals)),
-        iqm: statistics::stratified_bootstrap(&[scores], statistics::interquartile_mean, bootstrap_reps, 0.95, BOOTSTRAP_SEED),
+        iqm: statistics::stratified_bootstrap(&strata, statistics::interquartile_mean, bootstrap_reps, 0.95, BOOTSTRAP_SEED),
         failures: fail_below.map(|below| {
             let best = |returns: Vec<f64>| returns.into_iter().fold(f64::NEG_INFINITY, f64::max);
             (below, cell.runs.iter().filter(|r| best(r.record.returns()) < below).count())
@@ -109,14 +132,73 @@ pub fn cell_stats(cell: &Cell, window: usize, bootstrap_reps: usize, fail_below:
     }
 }
 
+/// One row's cell against the baseline's cell on the same env.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Comparison {
+    /// Row label.
+    pub label: String,
+    /// Env.
+    pub env: String,
+    /// The row's mean max average return minus the baseline's.
+    pub difference: f64,
+    /// The permutation test of that difference, labels exchanged within strata.
+    pub test: statistics::PermutationTest,
+    /// The probability that a run of the row beats a run of the baseline (per stratum, averaged).
+    pub probability_of_improvement: f64,
+}
+
+/// Seed of the Monte Carlo permutation tests, fixed so a report is reproducible.
+const PERMUTATION_SEED: u64 = 0;
+
+/// Compares `cell` with `baseline` (same env), stratum by stratum: with `--by`, the runs of one
+/// grid point of the other keys are compared only with each other. `None` when no stratum holds
+/// runs of both (pooled rows over different settings of the other keys).
+pub fn compare(cell: &Cell, baseline: &Cell, window: usize) -> Option<Comparison> {
+    let (ours, theirs) = (scores_by_stratum(cell, window), scores_by_stratum(baseline, window));
+    let mut strata: Vec<statistics::Stratum> = ours
+        .iter()
+        .map(|(name, a)| statistics::Stratum { a: a.clone(), b: theirs.iter().find(|(n, _)| n == name).map_or(Vec::new(), |(_, b)| b.clone()) })
+        .collect();
+    strata.extend(theirs.iter().filter(|(n, _)| !ours.iter().any(|(o, _)| o == n)).map(|(_, b)| statistics::Stratum { a: Vec::new(), b: b.clone() }));
+    if !strata.iter().any(|s| !s.a.is_empty() && !s.b.is_empty()) {
+        return None;
+    }
+    let (a, b): (Vec<f64>, Vec<f64>) = (strata.iter().flat_map(|s| s.a.clone()).collect(), strata.iter().flat_map(|s| s.b.clone()).collect());
+    Some(Comparison {
+        label: cell.label.clone(),
+        env: cell.env.clone(),
+        difference: statistics::mean(&a) - statistics::mean(&b),
+        test: statistics::permutation_test(&strata, PERMUTATION_SEED),
+        probability_of_improvement: statistics::probability_of_improvement(&strata),
+    })
+}
+
+/// Every row's comparison with the `baseline` row, env by env (rows other than the baseline's,
+/// on envs where both have runs).
+pub fn comparisons(set: &RunSet, baseline: &str, window: usize) -> anyhow::Result<Vec<Comparison>> {
+    anyhow::ensure!(
+        set.labels.iter().any(|l| l == baseline),
+        "--baseline {baseline}: no row has that label; the rows are: {}",
+        set.labels.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
+    );
+    Ok(set.cells.iter().filter(|c| c.label != baseline).filter_map(|c| set.cell(baseline, &c.env).and_then(|base| compare(c, base, window))).collect())
+}
+
 /// Runs `d2q report`.
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
     let set = args.runs.load(args.unfinished)?;
+    let versus = match &args.baseline {
+        Some(baseline) => Some((baseline.as_str(), comparisons(&set, baseline, args.runs.window)?)),
+        None => None,
+    };
     let stats: Vec<CellStats> =
         set.cells.iter().map(|c| cell_stats(c, args.runs.window, args.bootstrap_reps, threshold_for(&args.fail_below, &c.env))).collect();
-    let markdown = markdown(&set, &stats, args.runs.window);
-    let csv = csv(&stats);
+    let mut markdown = markdown(&set, &stats, args.runs.window);
+    if let Some((baseline, comparisons)) = &versus {
+        markdown += &comparison_markdown(&set, baseline, comparisons, args.runs.window);
+    }
+    let csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
     match &args.out {
         Some(out) => {
             let stem = match out.extension().and_then(|e| e.to_str()) {
@@ -199,10 +281,13 @@ pub fn markdown(set: &RunSet, stats: &[CellStats], window: usize) -> String {
     out
 }
 
-/// One row per cell, every number at full precision.
-pub fn csv(stats: &[CellStats]) -> String {
+/// One row per cell, every number at full precision; with a baseline and its comparisons, five
+/// more columns: the baseline, the difference, the p-value, whether it is exact, and the
+/// probability of improvement (empty but the first for the baseline's own cells).
+pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String {
     let best = best_per_env(stats, |s| s.max_average.0);
-    let mut out = "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best,fail_below,failures\n".to_owned();
+    let mut out = "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best,fail_below,failures".to_owned();
+    out += if versus.is_some() { ",baseline,difference,p_value,p_exact,probability_of_improvement\n" } else { "\n" };
     for s in stats {
         let is_best = best.iter().any(|(e, v)| *e == s.env && *v == s.max_average.0);
         let (below, failures) = s.failures.map_or((String::new(), String::new()), |(below, n)| (below.to_string(), n.to_string()));
@@ -219,6 +304,39 @@ pub fn csv(stats: &[CellStats]) -> String {
             s.iqm.low,
             s.iqm.high
         );
+        if let Some((baseline, comparisons)) = versus {
+            out.pop();
+            out += &match comparisons.iter().find(|c| c.label == s.label && c.env == s.env) {
+                Some(c) => format!(",{},{},{},{},{}\n", csv_field(baseline), c.difference, c.test.p_value, c.test.exact, c.probability_of_improvement),
+                None => format!(",{},,,,\n", csv_field(baseline)),
+            };
+        }
+    }
+    out
+}
+
+/// The "Against the baseline" section: a row per other label, a column per env.
+pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparison], window: usize) -> String {
+    let mut out = format!(
+        "\n## Against {baseline}\n\nEach row's mean max average return (window {window}) minus `{baseline}`'s; p: two-sided permutation test of \
+         that difference (p= over every split of the runs, p≈ over {} random relabellings), labels exchanged only between runs of the \
+         same stratum (the grid keys `--by` pools over); PoI: probability of improvement, the chance that a run of the row beats a run of \
+         `{baseline}` (ties count half; per stratum, averaged). A dash: no runs of both there (with `--by`: none in a common stratum).\n\n",
+        statistics::PERMUTATION_RESAMPLES
+    );
+    out += &format!("| | {} |\n|---|{}\n", set.envs.join(" | "), "---|".repeat(set.envs.len()));
+    for label in set.labels.iter().filter(|l| *l != baseline) {
+        let cells: Vec<String> = set
+            .envs
+            .iter()
+            .map(|env| match comparisons.iter().find(|c| c.label == *label && c.env == *env) {
+                Some(c) => {
+                    format!("{:+.2} (p{}{:.3}, PoI {:.2})", c.difference, if c.test.exact { "=" } else { "≈" }, c.test.p_value, c.probability_of_improvement)
+                }
+                None => "–".to_owned(),
+            })
+            .collect();
+        out += &format!("| {label} | {} |\n", cells.join(" | "));
     }
     out
 }
@@ -259,10 +377,10 @@ mod tests {
     fn csv_quotes_labels_with_commas() {
         assert_eq!(csv_field("lambda=2, beta=corr"), "\"lambda=2, beta=corr\"");
         assert_eq!(csv_field("d2q"), "d2q");
-        let text = csv(&[cell("d2q", "Hopper-v5", 2.5)]);
+        let text = csv(&[cell("d2q", "Hopper-v5", 2.5)], None);
         assert_eq!(text.lines().nth(1), Some("d2q,Hopper-v5,5,2.5,1,2.5,2,2.5,1.5,3.5,true,,"));
         let failed = CellStats { failures: Some((1000.0, 2)), ..cell("d2q", "Hopper-v5", 2.5) };
-        assert!(csv(&[failed]).lines().nth(1).unwrap().ends_with(",true,1000,2"));
+        assert!(csv(&[failed], None).lines().nth(1).unwrap().ends_with(",true,1000,2"));
     }
 
     #[test]

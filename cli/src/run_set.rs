@@ -5,10 +5,14 @@
 //! `log_every`, which change no result); a column compares labels on one env, so its runs must
 //! share the evaluation protocol (`steps`, `eval_every`, `eval_episodes`) and `env_options`.
 //! Anything else is refused with the two runs that disagree.
+//!
+//! With `--by KEY`, rows are labelled by those grid keys alone and a row pools the grid points
+//! that differ only in the other grid keys (a factor's main effect over the rest of the grid);
+//! its runs may differ in those keys too, and each run keeps the rest of its point as its stratum.
 
 use std::path::{Path, PathBuf};
 
-use crate::manifest::{Manifest, Setting};
+use crate::manifest::{point_label, short_key, Manifest, Setting};
 use crate::run_record::{config_differences, is_run_dir, RunRecord};
 
 /// The runs `d2q plot` and `d2q report` read, and the smoothing window both apply.
@@ -20,6 +24,9 @@ pub struct RunsArgs {
     /// Evaluations in the trailing moving average of each curve and of the metric (the paper's 10; 1 = raw curve).
     #[arg(long, default_value_t = 10, value_name = "N")]
     pub window: usize,
+    /// Label rows by these grid keys alone (repeatable), pooling the grid points that differ only in the other grid keys into one row: a factor's main effect over the rest of the grid. As in the grid (`agent.lambda`) or as labels show it (`lambda`).
+    #[arg(long = "by", value_name = "KEY")]
+    pub by: Vec<String>,
 }
 
 impl RunsArgs {
@@ -29,7 +36,7 @@ impl RunsArgs {
     /// A window of 0, or what [`load`] refuses.
     pub fn load(&self, unfinished: Unfinished) -> anyhow::Result<RunSet> {
         anyhow::ensure!(self.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
-        load(&self.dirs, unfinished)
+        load(&self.dirs, unfinished, &self.by)
     }
 }
 
@@ -54,6 +61,17 @@ pub struct LabelledRun {
     pub label: String,
     /// The grid point, empty for a run directory given on its own.
     pub point: Vec<Setting>,
+    /// The grid point's settings that `--by` leaves out of the label (none without `--by`): the
+    /// keys a pooled row's runs may differ in.
+    pub pooled: Vec<Setting>,
+}
+
+impl LabelledRun {
+    /// The run's stratum in a pooled row: its pooled settings as a label (empty without `--by`).
+    /// Runs of one stratum differ only in the seed, and rows are compared stratum by stratum.
+    pub fn stratum(&self) -> String {
+        point_label(&self.pooled)
+    }
 }
 
 /// The runs of one label on one env.
@@ -98,12 +116,16 @@ impl RunSet {
 /// Keys that may differ between the seeds of one cell.
 const PER_RUN_KEYS: [&str; 3] = ["seed", "threads", "log_every"];
 
-/// Reads and checks every run under `dirs`.
-pub fn load(dirs: &[PathBuf], unfinished: Unfinished) -> anyhow::Result<RunSet> {
+/// Reads and checks every run under `dirs`; `by` are the `--by` keys (empty: a row per grid
+/// point).
+pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::Result<RunSet> {
     anyhow::ensure!(
         !dirs.is_empty(),
         "no directories given: name run directories, sweep directories, or folders of them (for example runs/ or sweeps/ablation)"
     );
+    if let Some(env) = by.iter().find(|k| *k == "env") {
+        anyhow::bail!("--by {env}: envs are the table's columns; name a grid key that varies within a column (for example agent.lambda)");
+    }
     let mut found: Vec<(PathBuf, String, Vec<Setting>)> = Vec::new();
     for dir in dirs {
         collect(dir, 0, &mut found)?;
@@ -141,8 +163,9 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished) -> anyhow::Result<RunSet> 
             }
         }
         let record = record.expect("runs without files were skipped or refused above");
+        let (label, pooled) = if by.is_empty() { (label, Vec::new()) } else { split_point(&dir, &point, by)? };
         let label = if label.is_empty() { record.config.algo.clone() } else { label };
-        add(&mut set, LabelledRun { record, label, point })?;
+        add(&mut set, LabelledRun { record, label, point, pooled })?;
     }
     anyhow::ensure!(
         !set.cells.is_empty(),
@@ -151,6 +174,27 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished) -> anyhow::Result<RunSet> 
         dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
     );
     Ok(set)
+}
+
+/// The label of `point`'s `by` keys, and the settings of the other keys (`env` aside).
+fn split_point(dir: &Path, point: &[Setting], by: &[String]) -> anyhow::Result<(String, Vec<Setting>)> {
+    let chosen = |s: &Setting| by.iter().any(|k| *k == s.key || k == short_key(&s.key));
+    if let Some(missing) = by.iter().find(|k| !point.iter().any(|s| s.key == **k || *k == short_key(&s.key))) {
+        let keys: Vec<&str> = point.iter().map(|s| s.key.as_str()).filter(|k| *k != "env").collect();
+        anyhow::bail!(
+            "--by {missing}: run {} has no grid value for it ({}); name a key of the sweep's grid",
+            dir.display(),
+            if keys.is_empty() { "it is not a grid point of a sweep over other keys".to_owned() } else { format!("its grid keys: {}", keys.join(", ")) }
+        );
+    }
+    let pooled = point.iter().filter(|s| !chosen(s) && s.key != "env").cloned().collect();
+    Ok((point_label(point.iter().filter(|s| chosen(s))), pooled))
+}
+
+/// Whether the runs of one cell may differ in config key `key`: per-run keys, and the grid keys
+/// a `--by` row pools over (`pooled`; all agent keys when it pools algorithms).
+fn may_differ(key: &str, pooled: &[Setting]) -> bool {
+    PER_RUN_KEYS.contains(&key) || pooled.iter().any(|s| s.key == key || (s.key == "algo" && key.starts_with("agent.")))
 }
 
 /// Adds a run to its cell after checking it against the cell and the column.
@@ -168,7 +212,7 @@ fn add(set: &mut RunSet, run: LabelledRun) -> anyhow::Result<()> {
     match set.cells.iter_mut().find(|c| c.label == run.label && c.env == env) {
         Some(cell) => {
             let first = &cell.runs[0];
-            if let Some(diff) = config_differences(&first.record.config, &run.record.config, |k| !PER_RUN_KEYS.contains(&k)).first() {
+            if let Some(diff) = config_differences(&first.record.config, &run.record.config, |k| !may_differ(k, &run.pooled)).first() {
                 anyhow::bail!(
                     "runs {} and {} are both `{}` on {env} but differ in {diff}: a cell averages seeds of one config; give them different labels (sweep them as grid points) or report them separately",
                     first.record.dir.display(),
@@ -176,7 +220,7 @@ fn add(set: &mut RunSet, run: LabelledRun) -> anyhow::Result<()> {
                     run.label
                 );
             }
-            if let Some(twin) = cell.runs.iter().find(|r| r.record.config.seed == run.record.config.seed) {
+            if let Some(twin) = cell.runs.iter().find(|r| r.record.config.seed == run.record.config.seed && r.pooled == run.pooled) {
                 anyhow::bail!(
                     "runs {} and {} are both seed {} of `{}` on {env}: a cell averages distinct seeds; leave one out",
                     twin.record.dir.display(),

@@ -105,6 +105,137 @@ pub fn stratified_bootstrap(tasks: &[Vec<f64>], statistic: fn(&[f64]) -> f64, re
     Interval { estimate: statistic(&pooled), low: percentile(&statistics, tail), high: percentile(&statistics, 100.0 - tail) }
 }
 
+/// The scores of two groups in one stratum: the runs of a row and of the baseline that share
+/// everything but the seed and the compared keys.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Stratum {
+    /// The row's scores.
+    pub a: Vec<f64>,
+    /// The baseline's scores.
+    pub b: Vec<f64>,
+}
+
+/// A permutation test's p-value and how it was found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PermutationTest {
+    /// The share of relabellings whose difference of means is at least as far from 0 as the
+    /// observed one (two-sided).
+    pub p_value: f64,
+    /// True when every relabelling was enumerated; false for a Monte Carlo estimate.
+    pub exact: bool,
+}
+
+/// Relabellings enumerated exactly up to this many; beyond, [`PERMUTATION_RESAMPLES`] random ones.
+pub const EXACT_PERMUTATIONS: u64 = 1_000_000;
+
+/// Random relabellings of a Monte Carlo permutation test.
+pub const PERMUTATION_RESAMPLES: usize = 100_000;
+
+/// Two-sided permutation test of `mean(a) - mean(b)` over all strata's scores together, with the
+/// labels exchanged only within a stratum (the null hypothesis: in every stratum, which group a
+/// run belongs to makes no difference). With one stratum (a plain two-group comparison) of at
+/// most [`EXACT_PERMUTATIONS`] splits, every split of the pooled scores into groups of the
+/// observed sizes is counted, as `benches/permutation_test.py` does; otherwise
+/// [`PERMUTATION_RESAMPLES`] seeded random relabellings give `(1 + hits) / (1 + resamples)`
+/// (Phipson and Smyth 2010: never 0). Strata holding only one group change nothing and are kept
+/// as they are.
+///
+/// # Panics
+/// If either group is empty over all strata.
+pub fn permutation_test(strata: &[Stratum], seed: u64) -> PermutationTest {
+    let (na, nb) = (strata.iter().map(|s| s.a.len()).sum::<usize>(), strata.iter().map(|s| s.b.len()).sum::<usize>());
+    assert!(na > 0 && nb > 0, "a permutation test needs scores in both groups");
+    let total: f64 = strata.iter().flat_map(|s| s.a.iter().chain(&s.b)).sum();
+    // mean(a) - mean(b) from the sum of the scores labelled a.
+    let difference = |sum_a: f64| sum_a / na as f64 - (total - sum_a) / nb as f64;
+    let observed = difference(strata.iter().flat_map(|s| &s.a).sum()).abs();
+    // Sums in another order differ by rounding: a relabelling within this of the observed
+    // difference ties with it.
+    let scale = strata.iter().flat_map(|s| s.a.iter().chain(&s.b)).fold(1.0f64, |m, x| m.max(x.abs()));
+    let at_least_observed = |sum_a: f64| difference(sum_a).abs() >= observed - 1e-9 * scale;
+    let mixed: Vec<(Vec<f64>, usize)> =
+        strata.iter().filter(|s| !s.a.is_empty() && !s.b.is_empty()).map(|s| (s.a.iter().chain(&s.b).copied().collect(), s.a.len())).collect();
+    let fixed: f64 = strata.iter().filter(|s| s.b.is_empty()).flat_map(|s| &s.a).sum();
+    if let [(pooled, k)] = mixed.as_slice() {
+        if binomial(pooled.len(), *k).is_some_and(|n| n <= EXACT_PERMUTATIONS) {
+            let (mut splits, mut hits) = (0u64, 0u64);
+            for_each_subset_sum(pooled, *k, &mut |sum| {
+                splits += 1;
+                hits += u64::from(at_least_observed(fixed + sum));
+            });
+            return PermutationTest { p_value: hits as f64 / splits as f64, exact: true };
+        }
+    }
+    let mut rng = Pcg64::seed_from_u64(seed);
+    let mut scratch: Vec<Vec<f64>> = mixed.iter().map(|(pooled, _)| pooled.clone()).collect();
+    let mut hits = 0usize;
+    for _ in 0..PERMUTATION_RESAMPLES {
+        let mut sum_a = fixed;
+        for (values, (_, k)) in scratch.iter_mut().zip(&mixed) {
+            // A partial Fisher-Yates shuffle: the first k values are a uniform random subset.
+            for i in 0..*k {
+                let j = rng.random_range(i..values.len());
+                values.swap(i, j);
+                sum_a += values[i];
+            }
+        }
+        hits += usize::from(at_least_observed(sum_a));
+    }
+    PermutationTest { p_value: (1 + hits) as f64 / (1 + PERMUTATION_RESAMPLES) as f64, exact: false }
+}
+
+/// `n` choose `k`, or `None` past `u64`.
+fn binomial(n: usize, k: usize) -> Option<u64> {
+    let k = k.min(n - k) as u64;
+    (0..k).try_fold(1u64, |c, i| c.checked_mul(n as u64 - i).map(|c| c / (i + 1)))
+}
+
+/// Calls `f` with the sum of each `k`-element subset of `values` (by position).
+fn for_each_subset_sum(values: &[f64], k: usize, f: &mut impl FnMut(f64)) {
+    fn walk(values: &[f64], k: usize, from: usize, sum: f64, f: &mut impl FnMut(f64)) {
+        if k == 0 {
+            return f(sum);
+        }
+        for i in from..=values.len() - k {
+            walk(values, k - 1, i + 1, sum + values[i], f);
+        }
+    }
+    walk(values, k, 0, 0.0, f)
+}
+
+/// Probability of improvement, as `rliable` computes it per task and averages over tasks: in
+/// each stratum holding both groups, the chance that a random run of `a` scores above a random
+/// run of `b`, ties counting half (the Mann-Whitney U statistic over `|a| |b|`); the mean over
+/// those strata. 0.5 means neither is better.
+///
+/// # Panics
+/// If no stratum holds both groups.
+pub fn probability_of_improvement(strata: &[Stratum]) -> f64 {
+    let per_stratum: Vec<f64> = strata
+        .iter()
+        .filter(|s| !s.a.is_empty() && !s.b.is_empty())
+        .map(|s| {
+            let wins: f64 =
+                s.a.iter()
+                    .flat_map(|x| {
+                        s.b.iter().map(move |y| {
+                            if x > y {
+                                1.0
+                            } else if x == y {
+                                0.5
+                            } else {
+                                0.0
+                            }
+                        })
+                    })
+                    .sum();
+            wins / (s.a.len() * s.b.len()) as f64
+        })
+        .collect();
+    assert!(!per_stratum.is_empty(), "the probability of improvement needs a stratum with both groups");
+    mean(&per_stratum)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -211,5 +342,91 @@ mod tests {
         assert!((true_iqm - 0.738_38).abs() < 1e-4, "{true_iqm}");
         let rate = coverage(|rng, _| -(1.0 - rng.random::<f64>()).ln(), true_iqm, 2, 20);
         assert!((0.90..=0.99).contains(&rate), "coverage {rate}");
+    }
+
+    fn stratum(a: &[f64], b: &[f64]) -> Stratum {
+        Stratum { a: a.to_vec(), b: b.to_vec() }
+    }
+
+    #[test]
+    fn exact_permutation_test_counts_splits_by_hand() {
+        // {1,2,3} vs {4,5,6}: of the 20 splits, only the observed one and its mirror are 3 apart.
+        let t = permutation_test(&[stratum(&[1.0, 2.0, 3.0], &[4.0, 5.0, 6.0])], 0);
+        assert!(t.exact && close(t.p_value, 2.0 / 20.0), "{t:?}");
+        // {1,3} vs {2,4}: differences over the 6 splits are -2, -1, 0, 0, 1, 2; |observed| = 1.
+        let t = permutation_test(&[stratum(&[1.0, 3.0], &[2.0, 4.0])], 0);
+        assert!(close(t.p_value, 4.0 / 6.0), "{t:?}");
+        // Identical groups: every split is as far as the observed 0.
+        assert!(close(permutation_test(&[stratum(&[5.0, 5.0], &[5.0])], 0).p_value, 1.0));
+        // Unequal sizes: {10} vs {0, 1, 2}, 4 splits; |10 - 1| = 9 only for the observed one.
+        assert!(close(permutation_test(&[stratum(&[10.0], &[0.0, 1.0, 2.0])], 0).p_value, 0.25));
+    }
+
+    #[test]
+    fn binomials_and_subset_sums() {
+        assert_eq!(binomial(20, 10), Some(184_756));
+        assert_eq!(binomial(5, 0), Some(1));
+        assert_eq!(binomial(200, 100), None);
+        let mut sums = Vec::new();
+        for_each_subset_sum(&[1.0, 2.0, 4.0], 2, &mut |s| sums.push(s));
+        assert_eq!(sums, [3.0, 5.0, 6.0]);
+    }
+
+    #[test]
+    fn a_stratum_with_one_group_shifts_the_means_and_keeps_the_test_exact() {
+        // The run in a stratum of its own stays in `a`: {1, 2, 3} + {9} vs {4, 5, 6}; relabelling
+        // the first stratum gives differences (s + 9) / 4 - (21 - s) / 3 for its subset sums s.
+        let t = permutation_test(&[stratum(&[1.0, 2.0, 3.0], &[4.0, 5.0, 6.0]), stratum(&[9.0], &[])], 0);
+        assert!(t.exact, "{t:?}");
+        // With subset sum s in a: (7s - 57) / 12, observed (s = 6) -1.25. |7s - 57| >= 15 for
+        // s = 6 (one subset) and s >= 11 (10 of the 20 subsets, by the symmetry s <-> 21 - s).
+        assert!(close(t.p_value, 11.0 / 20.0), "{t:?}");
+    }
+
+    #[test]
+    fn monte_carlo_permutation_test_matches_the_normal_approximation() {
+        // 26 vs 26: C(52, 26) splits, far past EXACT_PERMUTATIONS.
+        let a: Vec<f64> = (0..26).map(|i| (i as f64 * 1.3).sin() * 10.0 + 3.0).collect();
+        let b: Vec<f64> = (0..26).map(|i| (i as f64 * 0.7).cos() * 10.0).collect();
+        let mc = permutation_test(&[stratum(&a, &b)], 1);
+        assert!(!mc.exact);
+        // The permutation distribution of a difference of means is nearly normal here, with the
+        // pooled variance (ddof 1) times 1/26 + 1/26.
+        let pooled: Vec<f64> = a.iter().chain(&b).copied().collect();
+        let variance = std(&pooled).powi(2) * 52.0 / 51.0;
+        let z = (mean(&a) - mean(&b)).abs() / (variance * 2.0 / 26.0).sqrt();
+        let normal_p = erfc(z / std::f64::consts::SQRT_2);
+        assert!(normal_p > 0.01 && normal_p < 0.5, "the data should give a middling p, got {normal_p}");
+        assert!((mc.p_value - normal_p).abs() < 0.02, "Monte Carlo {} vs normal approximation {normal_p}", mc.p_value);
+        assert_eq!(mc, permutation_test(&[stratum(&a, &b)], 1), "seeded");
+    }
+
+    /// erfc by Abramowitz and Stegun 7.1.26 (error below 1.5e-7), for the test above.
+    fn erfc(x: f64) -> f64 {
+        let t = 1.0 / (1.0 + 0.327_591_1 * x);
+        let poly = t * (0.254_829_592 + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+        poly * (-x * x).exp()
+    }
+
+    #[test]
+    fn stratified_permutation_test_relabels_within_strata_only() {
+        // Each stratum's a beats its b by 1, but the strata sit 100 apart: exchanging labels
+        // within strata can only flip each pair, so of the 2^3 relabellings only the observed
+        // one and its mirror reach |difference| 1. Pooled without strata, the 100s would drown it.
+        let strata = [stratum(&[1.0], &[0.0]), stratum(&[101.0], &[100.0]), stratum(&[201.0], &[200.0])];
+        let t = permutation_test(&strata, 3);
+        assert!(!t.exact);
+        assert!((t.p_value - 0.25).abs() < 0.01, "{t:?}");
+        let pooled = permutation_test(&[stratum(&[1.0, 101.0, 201.0], &[0.0, 100.0, 200.0])], 0);
+        assert!(pooled.exact && close(pooled.p_value, 14.0 / 20.0), "{pooled:?}");
+    }
+
+    #[test]
+    fn probability_of_improvement_counts_ties_half_and_averages_strata() {
+        assert!(close(probability_of_improvement(&[stratum(&[3.0, 1.0], &[2.0, 2.0])]), 0.5));
+        assert!(close(probability_of_improvement(&[stratum(&[3.0], &[2.0, 3.0, 4.0])]), (1.0 + 0.5) / 3.0));
+        // Strata weigh equally whatever their sizes; a stratum with one group is left out.
+        let strata = [stratum(&[1.0], &[0.0]), stratum(&[0.0, 0.0], &[1.0, 1.0]), stratum(&[5.0], &[])];
+        assert!(close(probability_of_improvement(&strata), 0.5));
     }
 }

@@ -365,6 +365,84 @@ fn report_and_plot_refuse_an_empty_run_directory_and_write_nothing() {
     assert_eq!(names.len(), 2, "no output files: {names:?}");
 }
 
+/// A sweep directory as `d2q sweep` leaves it: a grid over `agent.lambda` (0, 1) and
+/// `agent.beta` ("a", "b") of D2Q on Hopper-v5, seeds 0 to 2, flat curves at
+/// 100 + 10 lambda + 1000 [beta = b] + seed.
+fn synthetic_grid_sweep(dir: &Path) {
+    let mut runs = Vec::new();
+    for seed in 0..3u64 {
+        for lambda in [0, 1] {
+            for beta in ["a", "b"] {
+                let name = format!("lambda{lambda}_beta{beta}_seed{seed}");
+                let level = 100.0 + 10.0 * f64::from(lambda) + if beta == "b" { 1000.0 } else { 0.0 } + seed as f64;
+                let agent = format!("[agent]\nlambda = {lambda}\nbeta = \"{beta}\"\n");
+                synthetic_run(&dir.join("runs").join(&name), "d2q", "Hopper-v5", seed, &[level; 12], &agent);
+                runs.push(format!(
+                    r#"{{"name":"{name}","point":[{{"key":"agent.lambda","value":{lambda}}},{{"key":"agent.beta","value":"{beta}"}}],"seed":{seed},"run_dir":"runs/{name}","config":"runs/{name}/config.toml","status":"finished"}}"#
+                ));
+            }
+        }
+    }
+    let grid = r#"[{"key":"agent.lambda","values":[0,1]},{"key":"agent.beta","values":["a","b"]}]"#;
+    let manifest = format!(r#"{{"format":1,"config":"grid.toml","grid":{grid},"seeds":[0,1,2],"runs":[{}]}}"#, runs.join(","));
+    fs::write(dir.join("sweep.json"), manifest).unwrap();
+}
+
+#[test]
+fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = dir.path().join("sw");
+    synthetic_grid_sweep(&sweep);
+    let report = |extra: &[&str]| {
+        let mut args = vec!["report", "sw", "--bootstrap-reps", "2000"];
+        args.extend(extra);
+        d2q(&args, dir.path())
+    };
+
+    // One row per grid point. `lambda=1 beta=a` scores {110, 111, 112} against the baseline's
+    // {100, 101, 102}: +10, and of the C(6, 3) = 20 splits only the observed one and its mirror
+    // are 10 apart (p = 0.1, exact); every run beats every baseline run (PoI 1). `lambda=0
+    // beta=b` sits 1000 above, `lambda=1 beta=b` 1010.
+    let markdown = stdout(&report(&["--baseline", "lambda=0 beta=a"]));
+    let section = &markdown[markdown.find("## Against lambda=0 beta=a").expect(&markdown)..];
+    assert!(section.contains("| lambda=1 beta=a | +10.00 (p=0.100, PoI 1.00) |"), "{section}");
+    assert!(section.contains("| lambda=0 beta=b | +1000.00 (p=0.100, PoI 1.00) |"), "{section}");
+    assert!(!section.contains("| lambda=0 beta=a |"), "no row for the baseline itself: {section}");
+    let csv = stdout(&report(&["--baseline", "lambda=0 beta=a", "--csv"]));
+    assert!(csv.lines().next().unwrap().ends_with(",failures,baseline,difference,p_value,p_exact,probability_of_improvement"), "{csv}");
+    assert!(csv.lines().any(|l| l.starts_with("lambda=1 beta=a,Hopper-v5,3,") && l.ends_with(",lambda=0 beta=a,10,0.1,true,1")), "{csv}");
+    assert!(csv.lines().any(|l| l.starts_with("lambda=0 beta=a,Hopper-v5,3,") && l.ends_with(",lambda=0 beta=a,,,,")), "{csv}");
+
+    // --by lambda pools the beta points: two rows of 6 runs, 601 and 611 on average. The labels
+    // are exchanged only within a beta: each stratum's 20 subsets reach the observed +10 (or
+    // its mirror) only at its extremes, so 2 of the 400 relabellings do (p = 0.005, Monte Carlo
+    // over two strata). Pooled without strata, the beta's 1000 would drown the difference.
+    let markdown = stdout(&report(&["--by", "lambda", "--baseline", "lambda=0"]));
+    assert!(markdown.contains("| lambda=0 | 601.00 ± 500.00 |") && markdown.contains("| lambda=1 | **611.00 ± 500.00** |"), "{markdown}");
+    let line = markdown.lines().find(|l| l.starts_with("| lambda=1 | +10.00 (p≈")).unwrap_or_else(|| panic!("{markdown}"));
+    let p: f64 = line["| lambda=1 | +10.00 (p≈".len()..].split(',').next().unwrap().parse().unwrap();
+    assert!((p - 0.005).abs() < 0.001 && line.ends_with("PoI 1.00) |"), "{line}");
+    // The grid key's full name works as well, and so does pooling the other key.
+    assert_eq!(stdout(&report(&["--by", "agent.lambda", "--baseline", "lambda=0"])), markdown);
+    let by_beta = stdout(&report(&["--by", "beta", "--baseline", "beta=a"]));
+    assert!(by_beta.contains("| beta=b | +1000.00 (p≈"), "{by_beta}");
+
+    // The p-values match benches/permutation_test.py, the reference the results pages used.
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../benches/permutation_test.py");
+    let python = d2q_envs::venv::venv_dir().map(|v| v.join("bin/python")).filter(|p| p.exists()).unwrap_or_else(|| "python3".into());
+    let reference = std::process::Command::new(python)
+        .args([script, &format!("{}/runs/lambda1_betaa_seed*", sweep.display()), &format!("{}/runs/lambda0_betaa_seed*", sweep.display())])
+        .output()
+        .expect("python runs");
+    let reference = String::from_utf8_lossy(&reference.stdout);
+    assert!(reference.contains("max average return: 111 ± 1 (n=3) against 101 ± 1 (n=3): two-sided p = 0.1"), "{reference}");
+
+    // Bad input: one line, nothing written.
+    assert_one_line_error(&report(&["--baseline", "lambda=2"]), &["--baseline lambda=2", "no row has that label", "`lambda=0 beta=a`"]);
+    assert_one_line_error(&report(&["--by", "env"]), &["--by env", "columns"]);
+    assert_one_line_error(&report(&["--by", "gamma"]), &["--by gamma", "no grid value", "agent.lambda, agent.beta"]);
+}
+
 #[test]
 fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report() {
     let dir = tempfile::tempdir().unwrap();
