@@ -7,7 +7,6 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use d2q_envs::pendulum::{Pendulum, PendulumOptions};
 use d2q_envs::GymEnv;
 use d2q_framework::config::{self, Override};
-use d2q_framework::registry;
 use d2q_framework::trainer::{self, TrainOptions};
 use d2q_framework::{ActMode, AgentContext, Env, ReplayBuffer, Transition, UniformReplayBuffer};
 

@@ -12,7 +12,7 @@
 ///
 /// The config has an inherent `validate(&self) -> Result<(), ConfigError>` and its shared
 /// hyperparameters in `self.common` (its memory needs are the networks of `critics` critics
-/// and the replay buffer); `bounds` lists the `Bound` arrays of its parts; `build(ctx, config)`
+/// and the replay buffer, its `"auto"` precisions are settled there); `bounds` lists the `Bound` arrays of its parts; `build(ctx, config)`
 /// makes its agent. A macro because typetag registers one concrete type per `impl` block, so
 /// no generic impl can stand for them all, and the five impls would otherwise be one text
 /// written five times.
@@ -34,6 +34,10 @@ macro_rules! algorithm_plugin {
 
             fn bounds(&self) -> Vec<d2q_framework::config::Bound> {
                 [$(&$bounds[..]),+].concat()
+            }
+
+            fn resolve_for(&mut self, device: tch::Device) {
+                self.common.resolve_precisions(device)
             }
 
             fn build(&self, ctx: &d2q_framework::AgentContext) -> Result<Box<dyn d2q_framework::Agent>, d2q_framework::ConfigError> {

@@ -355,6 +355,12 @@ impl<C> std::ops::Deref for Autograd<C> {
     }
 }
 
+impl<C> std::ops::DerefMut for Autograd<C> {
+    fn deref_mut(&mut self) -> &mut C {
+        &mut self.0
+    }
+}
+
 /// `td3-autograd`: TD3's `[agent]` keys.
 pub type Td3AutogradConfig = Autograd<Td3Config>;
 

@@ -7,7 +7,7 @@
 use d2q_framework::api::memory::{mlp_params, trained_network_bytes, MemoryNeed};
 use d2q_framework::config::{check_bounds, ensure, to_table, Bound};
 use d2q_framework::critic::CriticChoice;
-use d2q_framework::layers::Precision;
+use d2q_framework::layers::{Precision, PrecisionChoice};
 use d2q_framework::replay_buffer::ReplayBufferChoice;
 use d2q_framework::{ConfigError, ReplaySettings};
 use serde::{Deserialize, Deserializer, Serialize};
@@ -31,23 +31,25 @@ pub struct ActorCriticConfig {
     pub buffer_size: usize,
     /// Replay buffer plugin: a name or a table of its `type` and options. Default `"uniform"`.
     pub replay_buffer: ReplayBufferChoice,
-    /// What the hidden layers' matrix products run in: `"f32"` (default) or `"bf16"` (bfloat16
+    /// What the hidden layers' matrix products run in: `"f32"` (default), `"bf16"` (bfloat16
     /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
-    /// AMX, see docs/performance.md).
-    pub precision: Precision,
+    /// AMX, see docs/performance.md), or `"auto"`: bf16 on a CPU with AMX-BF16 or AVX512-BF16,
+    /// f32 on other CPUs and with `device = "cuda"`, settled where the config is resolved (by
+    /// `d2q train`, or by `d2q sweep` for all its runs) and recorded as the one used.
+    pub precision: PrecisionChoice,
     /// `precision` for the online actor's pass in the policy update only (acting is float32
     /// always). Default: `precision`. With `critic_precision` and `target_precision`, what an
     /// ablation of bf16 per network sets.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub actor_precision: Option<Precision>,
+    pub actor_precision: Option<PrecisionChoice>,
     /// `precision` for the online critics only (their training pass, and the Q the actor's
     /// update reads). Default: `precision`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub critic_precision: Option<Precision>,
+    pub critic_precision: Option<PrecisionChoice>,
     /// `precision` for the target actor and target critics (the TD target). Default:
     /// `precision`.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub target_precision: Option<Precision>,
+    pub target_precision: Option<PrecisionChoice>,
     /// Discount factor. Default 0.99.
     pub gamma: f64,
     /// Target network averaging rate. Default 0.005 (paper).
@@ -67,7 +69,7 @@ impl Default for ActorCriticConfig {
             batch_size: 100,
             buffer_size: 1_000_000,
             replay_buffer: ReplayBufferChoice::default(),
-            precision: Precision::F32,
+            precision: PrecisionChoice::F32,
             actor_precision: None,
             critic_precision: None,
             target_precision: None,
@@ -97,12 +99,19 @@ impl ActorCriticConfig {
         ensure(self.buffer_size >= self.batch_size, "buffer_size", format!("must be at least batch_size ({})", self.batch_size))
     }
 
-    /// The precision of each network: `precision`, overridden per network where set.
+    /// The precision of each network: `precision`, overridden per network where set. An
+    /// `"auto"` that [`ActorCriticConfig::resolve_precisions`] has not settled (a config built
+    /// without `d2q train`'s resolution) is settled for the CPU.
     pub fn precisions(&self) -> Precisions {
-        Precisions {
-            actor: self.actor_precision.unwrap_or(self.precision),
-            critics: self.critic_precision.unwrap_or(self.precision),
-            targets: self.target_precision.unwrap_or(self.precision),
+        let of = |choice: Option<PrecisionChoice>| choice.unwrap_or(self.precision).resolve(tch::Device::Cpu);
+        Precisions { actor: of(self.actor_precision), critics: of(self.critic_precision), targets: of(self.target_precision) }
+    }
+
+    /// Replaces every `"auto"` precision by the one it stands for with networks on `device`.
+    pub fn resolve_precisions(&mut self, device: tch::Device) {
+        self.precision = self.precision.resolve(device).into();
+        for choice in [&mut self.actor_precision, &mut self.critic_precision, &mut self.target_precision].into_iter().flatten() {
+            *choice = choice.resolve(device).into();
         }
     }
 

@@ -506,6 +506,21 @@ mod tests {
     }
 
     #[test]
+    fn auto_precisions_resolve_to_what_the_device_gets_and_are_written_resolved() {
+        let mut config: ActorCriticConfig = toml::from_str("precision = \"auto\"\ncritic_precision = \"f32\"\ntarget_precision = \"auto\"").unwrap();
+        let here = d2q_framework::layers::PrecisionChoice::Auto.resolve(Device::Cpu);
+        assert_eq!(config.precisions(), Precisions { actor: here, critics: Precision::F32, targets: here });
+        let mut on_gpu = config.clone();
+        on_gpu.resolve_precisions(Device::Cuda(0));
+        assert_eq!(on_gpu.precisions(), Precisions::all(Precision::F32), "float32 on a GPU");
+        config.resolve_precisions(Device::Cpu);
+        let written = toml::to_string(&config).unwrap();
+        assert!(!written.contains("auto"), "the resolved config names the precisions used: {written}");
+        let name = if here == Precision::Bf16 { "bf16" } else { "f32" };
+        assert!(written.contains(&format!("precision = \"{name}\"")) && written.contains(&format!("target_precision = \"{name}\"")), "{written}");
+    }
+
+    #[test]
     fn mse_and_mean_gradients_match_autograd() {
         let q = Tensor::from_slice(&[0.5f32, -1.0, 2.0, 0.0, 3.0, 1.5]).view([2, 3, 1]).set_requires_grad(true);
         let y = Tensor::from_slice(&[1.0f32, 0.0, -2.0]).view([3, 1]);

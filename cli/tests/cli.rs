@@ -266,6 +266,31 @@ fn a_sweep_file_given_to_train_says_to_use_sweep() {
 }
 
 #[test]
+fn precision_auto_is_recorded_as_the_precision_the_run_used() {
+    // What this CPU offers, read here independently of d2q: bfloat16 instructions or not.
+    let cpuinfo = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let flags = cpuinfo.lines().find(|l| l.starts_with("flags")).unwrap_or_default();
+    let has_bf16 = flags.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16");
+    for (device, want) in [("cpu", if has_bf16 { "bf16" } else { "f32" }), ("cuda", "f32")] {
+        let dir = tempfile::tempdir().unwrap();
+        let command = format!(
+            "train --steps 150 --run-dir run --quiet --set device={device} --set agent.precision=auto --set agent.target_precision=auto --set start_steps=100 --set eval_every=150 --set eval_episodes=1 --set agent.hidden=[16,16]"
+        );
+        let args = words(&command);
+        let out = d2q(&args, dir.path());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let config: toml::Table = toml::from_str(&fs::read_to_string(dir.path().join("run/config.toml")).unwrap()).unwrap();
+        assert_eq!(config["agent"]["precision"].as_str(), Some(want), "device {device}: {config:?}");
+        assert_eq!(config["agent"]["target_precision"].as_str(), Some(want), "device {device}");
+        // The recorded config trains again as it is: no "auto" left to resolve differently.
+        let again = d2q(&["train", "--config", "run/config.toml", "--run-dir", "again", "--quiet"], dir.path());
+        assert!(again.status.success(), "{}", String::from_utf8_lossy(&again.stderr));
+        assert_eq!(fs::read_to_string(dir.path().join("again/eval.csv")).unwrap(), fs::read_to_string(dir.path().join("run/eval.csv")).unwrap());
+    }
+    assert_one_line_error(&d2q(&["train", "--set", "agent.precision=fast"], Path::new(".")), &["agent.precision", "`fast`", "auto"]);
+}
+
+#[test]
 fn device_cuda_without_a_gpu_falls_back_to_the_cpu_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let args = words(

@@ -95,6 +95,10 @@ pub trait AlgorithmConfig: dyn_clone::DynClone + std::fmt::Debug + Send + Sync {
     fn bounds(&self) -> Vec<crate::api::bounds::Bound> {
         Vec::new()
     }
+    /// Settles the settings that depend on the machine (`precision = "auto"`) for networks on
+    /// `device`, before the config is recorded: a run's `config.toml` names what it used.
+    /// Default: nothing to settle.
+    fn resolve_for(&mut self, _device: tch::Device) {}
 }
 
 dyn_clone::clone_trait_object!(AlgorithmConfig);

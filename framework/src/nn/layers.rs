@@ -19,6 +19,78 @@ pub enum Precision {
     Bf16,
 }
 
+/// A precision as configs give it: one of the two, or `"auto"`, which [`PrecisionChoice::resolve`]
+/// settles for the machine before a run's config is recorded (a run's `config.toml` names the
+/// precision it used, never `"auto"`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum PrecisionChoice {
+    /// bfloat16 products on a CPU with bfloat16 instructions (AMX-BF16 or AVX512-BF16), where
+    /// they are faster; float32 on other CPUs and on GPUs.
+    #[serde(rename = "auto")]
+    Auto,
+    /// float32 products.
+    #[serde(rename = "f32")]
+    F32,
+    /// bfloat16 products.
+    #[serde(rename = "bf16")]
+    Bf16,
+}
+
+impl From<Precision> for PrecisionChoice {
+    fn from(precision: Precision) -> Self {
+        match precision {
+            Precision::F32 => PrecisionChoice::F32,
+            Precision::Bf16 => PrecisionChoice::Bf16,
+        }
+    }
+}
+
+impl PrecisionChoice {
+    /// The precision this stands for when networks run on `device`.
+    pub fn resolve(self, device: tch::Device) -> Precision {
+        match self {
+            PrecisionChoice::F32 => Precision::F32,
+            PrecisionChoice::Bf16 => Precision::Bf16,
+            PrecisionChoice::Auto => auto_precision(device == tch::Device::Cpu && cpu_has_bf16_products()),
+        }
+    }
+}
+
+/// What `"auto"` gives: bf16 where the networks run on a CPU with bfloat16 instructions.
+fn auto_precision(cpu_with_bf16: bool) -> Precision {
+    if cpu_with_bf16 {
+        Precision::Bf16
+    } else {
+        Precision::F32
+    }
+}
+
+/// Whether this CPU multiplies bfloat16 matrices in hardware (AMX-BF16 or AVX512-BF16), as the
+/// kernel reports it in `/proc/cpuinfo` (which also says the kernel lets programs use AMX); on
+/// other systems, what the CPU reports for AVX512-BF16.
+pub fn cpu_has_bf16_products() -> bool {
+    static DETECTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *DETECTED.get_or_init(|| match std::fs::read_to_string("/proc/cpuinfo") {
+        Ok(cpuinfo) => cpuinfo_has_bf16_products(&cpuinfo),
+        Err(_) => {
+            #[cfg(target_arch = "x86_64")]
+            {
+                std::arch::is_x86_feature_detected!("avx512bf16")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                false
+            }
+        }
+    })
+}
+
+/// Whether the first `flags` line of a `/proc/cpuinfo` text lists `amx_bf16` or `avx512_bf16`.
+pub fn cpuinfo_has_bf16_products(cpuinfo: &str) -> bool {
+    let flags = cpuinfo.lines().find_map(|line| line.split_once(':').filter(|(key, _)| key.trim() == "flags").map(|(_, flags)| flags));
+    flags.is_some_and(|flags| flags.split_whitespace().any(|flag| flag == "amx_bf16" || flag == "avx512_bf16"))
+}
+
 /// A linear layer `y = x W^T + b`, initialised exactly as PyTorch's `nn.Linear` (and so as the
 /// TD3 reference code): weights and biases uniform in `±1/sqrt(fan_in)`.
 ///
@@ -120,6 +192,26 @@ mod tests {
         let b_max = layer.bs.abs().max().double_value(&[]);
         assert!(w_max <= bound && w_max > 0.9 * bound, "weights span ±1/sqrt(fan_in), got max |w| = {w_max}");
         assert!(b_max <= bound && b_max > 0.8 * bound, "biases span ±1/sqrt(fan_in), got max |b| = {b_max}");
+    }
+
+    #[test]
+    fn auto_precision_is_bf16_only_on_a_cpu_with_bfloat16_instructions() {
+        let epyc = "processor\t: 0\nflags\t\t: fpu sse avx2 avx512f avx512bw\nbugs\t\t: sysret_ss_attrs\n";
+        let sapphire_rapids = "processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16 amx_bf16 amx_tile amx_int8\n";
+        let cooper_lake = "flags\t\t: fpu avx512f avx512_bf16\n";
+        assert!(!cpuinfo_has_bf16_products(epyc));
+        assert!(cpuinfo_has_bf16_products(sapphire_rapids) && cpuinfo_has_bf16_products(cooper_lake));
+        assert!(!cpuinfo_has_bf16_products("flags\t\t: fpu amx_bf16x\n"), "whole flags only");
+        assert!(!cpuinfo_has_bf16_products(""));
+        assert_eq!((auto_precision(true), auto_precision(false)), (Precision::Bf16, Precision::F32));
+        // A GPU gets float32 whatever the CPU; the fixed choices ignore the machine.
+        assert_eq!(PrecisionChoice::Auto.resolve(tch::Device::Cuda(0)), Precision::F32);
+        assert_eq!(PrecisionChoice::Bf16.resolve(tch::Device::Cuda(0)), Precision::Bf16);
+        assert_eq!(PrecisionChoice::F32.resolve(tch::Device::Cpu), Precision::F32);
+        let here = std::fs::read_to_string("/proc/cpuinfo").map(|c| cpuinfo_has_bf16_products(&c)).unwrap_or(false);
+        assert_eq!(PrecisionChoice::Auto.resolve(tch::Device::Cpu), auto_precision(here));
+        let parsed: std::collections::BTreeMap<String, PrecisionChoice> = toml::from_str("a = \"auto\"\nb = \"bf16\"").unwrap();
+        assert_eq!(parsed.values().copied().collect::<Vec<_>>(), [PrecisionChoice::Auto, PrecisionChoice::Bf16]);
     }
 
     #[test]

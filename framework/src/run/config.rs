@@ -183,6 +183,15 @@ pub enum DeviceChoice {
 }
 
 impl DeviceChoice {
+    /// The device asked for, without checking that it exists (what `"auto"` settings are
+    /// resolved for: a CUDA run that falls back to the CPU keeps what it planned).
+    pub fn planned(self) -> tch::Device {
+        match self {
+            DeviceChoice::Cpu => tch::Device::Cpu,
+            DeviceChoice::Cuda => tch::Device::Cuda(0),
+        }
+    }
+
     /// The libtorch device to use, and a warning when a GPU was asked for but none is available
     /// (a CPU-only libtorch, as `setup/setup.sh` installs by default, or no GPU).
     pub fn resolve(self) -> (tch::Device, Option<String>) {
@@ -369,7 +378,8 @@ pub fn load(file: Option<&Path>, overrides: &[Override]) -> anyhow::Result<Resol
     let env = registry::find_env(&run.env).map_err(|e| source.locate(ConfigError::new("env", e.to_string())))?;
     // Build the env once so that a bad `[env_options]` key or model file fails here, with its line.
     let built = (env.build)(&run.env, &run.env_options).map_err(|e| source.locate(e.under_env_options()))?;
-    let agent = parse_agent(&run.algo, &run.agent).map_err(|e| source.locate(e))?;
+    let mut agent = parse_agent(&run.algo, &run.agent).map_err(|e| source.locate(e))?;
+    agent.resolve_for(run.device.planned());
     run.agent = agent_table(&*agent);
     // Before anything is allocated or written: a run that cannot fit is one line, not an abort.
     let mut needs = agent.memory_needs(built.observation_space().dim(), built.action_space().dim());
