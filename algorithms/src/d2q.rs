@@ -430,7 +430,7 @@ impl UpdateRule for D2qUpdate {
         // its own (about 5% of an update), so it is measured on the updates that step the actor
         // and averaged over those, as `actor_loss` is.
         let c = &agent.rule.config;
-        let actor_update = agent.updates % c.twin_delayed.policy_delay == 0;
+        let actor_update = agent.updates.is_multiple_of(c.twin_delayed.policy_delay);
         let q_value = (actor_update || c.expectation != Expectation::Target).then(|| {
             tch::no_grad(|| {
                 let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, &batch.obs, &batch.action).q);

@@ -218,7 +218,7 @@ mod tests {
     use d2q_framework::agent::parse_agent;
 
     fn agent_error(algo: &str, text: &str) -> ConfigError {
-        parse_agent(algo, &toml::from_str(text).unwrap()).err().expect("an error")
+        parse_agent(algo, &toml::from_str(text).unwrap()).expect_err("an error")
     }
 
     #[test]

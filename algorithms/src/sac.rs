@@ -57,7 +57,7 @@ pub enum EntCoef {
 impl Serialize for EntCoef {
     fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
         match *self {
-            EntCoef::Auto { init } if init == 1.0 => serializer.serialize_str("auto"),
+            EntCoef::Auto { init: 1.0 } => serializer.serialize_str("auto"),
             EntCoef::Auto { init } => serializer.serialize_str(&format!("auto_{init}")),
             EntCoef::Fixed(value) => serializer.serialize_f64(value),
         }

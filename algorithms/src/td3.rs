@@ -105,7 +105,7 @@ impl UpdateRule for Td3Update {
         let means = tch::no_grad(|| [&q1_value, &q2_value, &target].map(|t| t.mean(Kind::Float)));
         let mut metrics = networks::scalars(&[("critic_loss", &critic_loss), ("q1_mean", &means[0]), ("q2_mean", &means[1]), ("target_mean", &means[2])]);
 
-        if agent.updates % td3.policy_delay == 0 {
+        if agent.updates.is_multiple_of(td3.policy_delay) {
             let mut pass = agent.actor.forward_for_step(&batch.obs);
             let q1_pi = pass.critic(&*agent.critics.online, 0..1).q;
             let actor_loss = tch::no_grad(|| -q1_pi.mean(Kind::Float));

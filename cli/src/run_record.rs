@@ -26,7 +26,7 @@ pub fn is_run_dir(dir: &Path) -> bool {
 pub fn expected_eval_steps(config: &RunConfig) -> Vec<u64> {
     let every = config.eval_every.max(1);
     let mut steps: Vec<u64> = (0..=config.steps / every).map(|k| k * every).collect();
-    if config.steps % every != 0 {
+    if !config.steps.is_multiple_of(every) {
         steps.push(config.steps);
     }
     steps

@@ -82,7 +82,8 @@ fn every_key_refuses_every_bad_value_with_one_line_and_no_run_directory() {
     }
     let dir = tempfile::tempdir().unwrap();
     // Two processes at a time: each spends most of its time loading libtorch.
-    let chunks: Vec<Vec<(usize, &(Option<&str>, String))>> = {
+    type Numbered<'a, T> = Vec<(usize, &'a T)>;
+    let chunks: Vec<Numbered<_>> = {
         let indexed: Vec<_> = cases.iter().enumerate().collect();
         let half = indexed.len().div_ceil(2);
         indexed.chunks(half).map(|c| c.to_vec()).collect()

@@ -377,7 +377,7 @@ pub fn read_f32s_into(bytes: &[u8], out: &mut [f32]) {
 /// # Errors
 /// If the byte count is not a multiple of 4.
 pub fn f32s(bytes: &[u8]) -> anyhow::Result<Vec<f32>> {
-    anyhow::ensure!(bytes.len() % 4 == 0, "a float32 array has {} bytes, not a multiple of 4", bytes.len());
+    anyhow::ensure!(bytes.len().is_multiple_of(4), "a float32 array has {} bytes, not a multiple of 4", bytes.len());
     let mut values = vec![0.0; bytes.len() / 4];
     read_f32s_into(bytes, &mut values);
     Ok(values)

@@ -132,8 +132,11 @@ pub struct EnvPlugin {
     pub description: &'static str,
     /// Builds the env called `name` (as the config wrote it) from the config's `[env_options]`
     /// table (empty when absent).
-    pub build: fn(name: &str, options: &toml::Table) -> Result<Box<dyn Env>, ConfigError>,
+    pub build: EnvBuilder,
 }
+
+/// An env plugin's constructor: the env's name as the config wrote it and its `[env_options]`.
+pub type EnvBuilder = fn(name: &str, options: &toml::Table) -> Result<Box<dyn Env>, ConfigError>;
 
 inventory::collect!(EnvPlugin);
 

@@ -339,6 +339,8 @@ mod tests {
     }
 
     #[test]
+    // The exact decimal values of bfloat16 ties, spelled out.
+    #[allow(clippy::excessive_precision)]
     fn bf16_rounding_matches_libtorchs_cast() {
         let x = Tensor::from_slice(&[1.0f32, -2.5, 1.00390625, 1.01171875, 3.0e38, 1e-40, f32::INFINITY, 0.1, -0.3]);
         let theirs = x.to_kind(Kind::BFloat16).to_kind(Kind::Float);
@@ -356,6 +358,8 @@ mod tests {
     }
 
     #[test]
+    // The exact decimal values of bfloat16 ties, spelled out.
+    #[allow(clippy::excessive_precision)]
     fn every_conversion_path_matches_libtorchs_cast_bit_for_bit() {
         // Five 16-float chunks and a 7-float tail: spread-out values with rounding ties both
         // ways, a chunk holding a subnormal (which the conversion instruction would flush), one

@@ -429,27 +429,27 @@ impl Trainer<'_> {
         while self.progress.step < run.steps {
             self.step()?;
             let done = self.progress.step;
-            if done % run.log_every == 0 {
+            if done.is_multiple_of(run.log_every) {
                 self.log(dir, done)?;
                 let elapsed = window_start.0.elapsed().as_secs_f64().max(1e-9);
                 dir.log_tensorboard(done, &[("time/steps_per_sec".into(), (done - window_start.1) as f64 / elapsed)])?;
                 window_start = (Instant::now(), done);
             }
-            if done % run.eval_every == 0 || done == run.steps {
+            if done.is_multiple_of(run.eval_every) || done == run.steps {
                 let eval = self.evaluate(done)?;
                 dir.log_eval(&eval)?;
                 bar.set_message(format!("eval {:.1} @ {done}", eval.return_mean));
                 self.progress.evals.push(eval);
             }
             let interrupted = options.interrupt.as_ref().is_some_and(|flag| flag.load(Ordering::SeqCst)) || options.stop_after == Some(done);
-            let scheduled = run.checkpoint_every > 0 && done % run.checkpoint_every == 0;
+            let scheduled = run.checkpoint_every > 0 && done.is_multiple_of(run.checkpoint_every);
             if interrupted || scheduled || done == run.steps {
                 let checkpoint = self.checkpoint(dir)?;
                 if interrupted && done < run.steps {
                     return Err(Interrupted { step: done, checkpoint, run_dir: self.run_dir.clone() }.into());
                 }
             }
-            if done % 100 == 0 || done == run.steps {
+            if done.is_multiple_of(100) || done == run.steps {
                 bar.set_position(done);
             }
         }
