@@ -319,10 +319,11 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
 pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparison], window: usize) -> String {
     let mut out = format!(
         "\n## Against {baseline}\n\nEach row's mean max average return (window {window}) minus `{baseline}`'s; p: two-sided permutation test of \
-         that difference (p= over every split of the runs, p≈ over {} random relabellings), labels exchanged only between runs of the \
+         that difference (p= over every relabelling of the runs, p≈ over {} random ones where there are more than {}), labels exchanged only between runs of the \
          same stratum (the grid keys `--by` pools over); PoI: probability of improvement, the chance that a run of the row beats a run of \
          `{baseline}` (ties count half; per stratum, averaged). A dash: no runs of both there (with `--by`: none in a common stratum).\n\n",
-        statistics::PERMUTATION_RESAMPLES
+        statistics::PERMUTATION_RESAMPLES,
+        statistics::EXACT_PERMUTATIONS
     );
     out += &format!("| | {} |\n|---|{}\n", set.envs.join(" | "), "---|".repeat(set.envs.len()));
     for label in set.labels.iter().filter(|l| *l != baseline) {

@@ -133,12 +133,12 @@ pub const PERMUTATION_RESAMPLES: usize = 100_000;
 
 /// Two-sided permutation test of `mean(a) - mean(b)` over all strata's scores together, with the
 /// labels exchanged only within a stratum (the null hypothesis: in every stratum, which group a
-/// run belongs to makes no difference). With one stratum (a plain two-group comparison) of at
-/// most [`EXACT_PERMUTATIONS`] splits, every split of the pooled scores into groups of the
-/// observed sizes is counted, as `benches/permutation_test.py` does; otherwise
-/// [`PERMUTATION_RESAMPLES`] seeded random relabellings give `(1 + hits) / (1 + resamples)`
-/// (Phipson and Smyth 2010: never 0). Strata holding only one group change nothing and are kept
-/// as they are.
+/// run belongs to makes no difference). When there are at most [`EXACT_PERMUTATIONS`]
+/// relabellings (the product over strata of the ways to split a stratum's scores into groups of
+/// its sizes), every one is counted, as `benches/permutation_test.py` does for one stratum;
+/// otherwise [`PERMUTATION_RESAMPLES`] seeded random relabellings give `(1 + hits) / (1 +
+/// resamples)` (Phipson and Smyth 2010: never 0). Strata holding only one group change nothing
+/// and are kept as they are.
 ///
 /// # Panics
 /// If either group is empty over all strata.
@@ -156,15 +156,23 @@ pub fn permutation_test(strata: &[Stratum], seed: u64) -> PermutationTest {
     let mixed: Vec<(Vec<f64>, usize)> =
         strata.iter().filter(|s| !s.a.is_empty() && !s.b.is_empty()).map(|s| (s.a.iter().chain(&s.b).copied().collect(), s.a.len())).collect();
     let fixed: f64 = strata.iter().filter(|s| s.b.is_empty()).flat_map(|s| &s.a).sum();
-    if let [(pooled, k)] = mixed.as_slice() {
-        if binomial(pooled.len(), *k).is_some_and(|n| n <= EXACT_PERMUTATIONS) {
-            let (mut splits, mut hits) = (0u64, 0u64);
-            for_each_subset_sum(pooled, *k, &mut |sum| {
-                splits += 1;
-                hits += u64::from(at_least_observed(fixed + sum));
-            });
-            return PermutationTest { p_value: hits as f64 / splits as f64, exact: true };
-        }
+    let relabellings = mixed.iter().try_fold(1u64, |n, (pooled, k)| binomial(pooled.len(), *k).and_then(|c| n.checked_mul(c)));
+    if relabellings.is_some_and(|n| n <= EXACT_PERMUTATIONS) {
+        // Every stratum's subset sums, then every combination of one sum per stratum.
+        let sums: Vec<Vec<f64>> = mixed
+            .iter()
+            .map(|(pooled, k)| {
+                let mut sums = Vec::new();
+                for_each_subset_sum(pooled, *k, &mut |sum| sums.push(sum));
+                sums
+            })
+            .collect();
+        let (mut splits, mut hits) = (0u64, 0u64);
+        for_each_combination_sum(&sums, fixed, &mut |sum_a| {
+            splits += 1;
+            hits += u64::from(at_least_observed(sum_a));
+        });
+        return PermutationTest { p_value: hits as f64 / splits as f64, exact: true };
     }
     let mut rng = Pcg64::seed_from_u64(seed);
     let mut scratch: Vec<Vec<f64>> = mixed.iter().map(|(pooled, _)| pooled.clone()).collect();
@@ -201,6 +209,18 @@ fn for_each_subset_sum(values: &[f64], k: usize, f: &mut impl FnMut(f64)) {
         }
     }
     walk(values, k, 0, 0.0, f)
+}
+
+/// Calls `f` with `start` plus one value from each of `lists`, for every such choice.
+fn for_each_combination_sum(lists: &[Vec<f64>], start: f64, f: &mut impl FnMut(f64)) {
+    match lists.split_first() {
+        None => f(start),
+        Some((first, rest)) => {
+            for &value in first {
+                for_each_combination_sum(rest, start + value, f);
+            }
+        }
+    }
 }
 
 /// Probability of improvement, as `rliable` computes it per task and averages over tasks: in
@@ -415,8 +435,12 @@ mod tests {
         // one and its mirror reach |difference| 1. Pooled without strata, the 100s would drown it.
         let strata = [stratum(&[1.0], &[0.0]), stratum(&[101.0], &[100.0]), stratum(&[201.0], &[200.0])];
         let t = permutation_test(&strata, 3);
-        assert!(!t.exact);
-        assert!((t.p_value - 0.25).abs() < 0.01, "{t:?}");
+        assert!(t.exact && close(t.p_value, 0.25), "{t:?}");
+        // Past EXACT_PERMUTATIONS relabellings (here 2^21), the Monte Carlo estimate: the same
+        // pairs, 21 of them, a beating b by 1 in each, 2 of the 2^21 relabellings as far.
+        let many: Vec<Stratum> = (0..21).map(|i| stratum(&[100.0 * f64::from(i) + 1.0], &[100.0 * f64::from(i)])).collect();
+        let t = permutation_test(&many, 3);
+        assert!(!t.exact && close(t.p_value, 1.0 / (1.0 + PERMUTATION_RESAMPLES as f64)), "{t:?}");
         let pooled = permutation_test(&[stratum(&[1.0, 101.0, 201.0], &[0.0, 100.0, 200.0])], 0);
         assert!(pooled.exact && close(pooled.p_value, 14.0 / 20.0), "{pooled:?}");
     }

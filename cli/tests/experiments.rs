@@ -415,17 +415,15 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
 
     // --by lambda pools the beta points: two rows of 6 runs, 601 and 611 on average. The labels
     // are exchanged only within a beta: each stratum's 20 subsets reach the observed +10 (or
-    // its mirror) only at its extremes, so 2 of the 400 relabellings do (p = 0.005, Monte Carlo
-    // over two strata). Pooled without strata, the beta's 1000 would drown the difference.
+    // its mirror) only at its extremes, so 2 of the 400 relabellings do (p = 0.005, counted
+    // exactly). Pooled without strata, the beta's 1000 would drown the difference.
     let markdown = stdout(&report(&["--by", "lambda", "--baseline", "lambda=0"]));
     assert!(markdown.contains("| lambda=0 | 601.00 ± 500.00 |") && markdown.contains("| lambda=1 | **611.00 ± 500.00** |"), "{markdown}");
-    let line = markdown.lines().find(|l| l.starts_with("| lambda=1 | +10.00 (p≈")).unwrap_or_else(|| panic!("{markdown}"));
-    let p: f64 = line["| lambda=1 | +10.00 (p≈".len()..].split(',').next().unwrap().parse().unwrap();
-    assert!((p - 0.005).abs() < 0.001 && line.ends_with("PoI 1.00) |"), "{line}");
+    assert!(markdown.contains("| lambda=1 | +10.00 (p=0.005, PoI 1.00) |"), "{markdown}");
     // The grid key's full name works as well, and so does pooling the other key.
     assert_eq!(stdout(&report(&["--by", "agent.lambda", "--baseline", "lambda=0"])), markdown);
     let by_beta = stdout(&report(&["--by", "beta", "--baseline", "beta=a"]));
-    assert!(by_beta.contains("| beta=b | +1000.00 (p≈"), "{by_beta}");
+    assert!(by_beta.contains("| beta=b | +1000.00 (p=0.005, PoI 1.00) |"), "the same design with lambda as the strata: {by_beta}");
 
     // The p-values match benches/permutation_test.py, the reference the results pages used.
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../benches/permutation_test.py");
