@@ -258,7 +258,12 @@ fn table(set: &RunSet, stats: &[CellStats], value: impl Fn(&CellStats) -> f64, f
 /// The three tables with their captions.
 pub fn markdown(set: &RunSet, stats: &[CellStats], window: usize) -> String {
     let seeds = stats.iter().map(|s| s.seeds).max().unwrap_or(0);
-    let seeds = if seeds == 1 { "1 seed".to_owned() } else { format!("{seeds} seeds") };
+    let pooled = set.cells.iter().flat_map(|c| &c.runs).any(|r| !r.pooled.is_empty());
+    let seeds = match (seeds, pooled) {
+        (1, false) => "1 seed".to_owned(),
+        (n, false) => format!("{n} seeds"),
+        (n, true) => format!("{n} runs (`--by`: each row pools the grid points of the other keys, their seeds together)"),
+    };
     let mut out = format!(
         "## Max average return\n\nThe highest mean of {window} consecutive evaluation returns over training, \
          mean ± std over {seeds} (population std); the best per env in bold.\n\n"

@@ -420,6 +420,7 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     let markdown = stdout(&report(&["--by", "lambda", "--baseline", "lambda=0"]));
     assert!(markdown.contains("| lambda=0 | 601.00 ± 500.00 |") && markdown.contains("| lambda=1 | **611.00 ± 500.00** |"), "{markdown}");
     assert!(markdown.contains("| lambda=1 | +10.00 (p=0.005, PoI 1.00) |"), "{markdown}");
+    assert!(markdown.contains("mean ± std over 6 runs (`--by`"), "{markdown}");
     // The grid key's full name works as well, and so does pooling the other key.
     assert_eq!(stdout(&report(&["--by", "agent.lambda", "--baseline", "lambda=0"])), markdown);
     let by_beta = stdout(&report(&["--by", "beta", "--baseline", "beta=a"]));
