@@ -219,7 +219,8 @@ pub fn bf16_vec(src: &[f32]) -> Vec<u16> {
 
 /// Writes `to_bf16` of each element of `src` into `dst`, with the CPU's conversion instruction
 /// where it has one (AVX512-BF16: 16 floats per instruction, about twice as fast as the
-/// vectorised loop), else a loop compiled for AVX-512 where the CPU has it, else a plain loop.
+/// vectorised loop), else a loop compiled for AVX-512 or AVX2 where the CPU has it, else a plain
+/// loop (SSE2's 4 lanes).
 fn convert_into(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
     assert_eq!(src.len(), dst.len(), "convert_to_bf16: source and destination lengths differ");
     #[cfg(target_arch = "x86_64")]
@@ -231,6 +232,10 @@ fn convert_into(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
         if std::arch::is_x86_feature_detected!("avx512bw") {
             // SAFETY: as above.
             return unsafe { convert_avx512(src, dst) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: as above.
+            return unsafe { convert_avx2(src, dst) };
         }
     }
     convert_portable(src, dst);
@@ -269,6 +274,14 @@ unsafe fn convert_with_vcvtneps2bf16(src: &[f32], dst: &mut [MaybeUninit<u16>]) 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bw")]
 unsafe fn convert_avx512(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
+    convert_portable(src, dst);
+}
+
+/// The loop of [`convert_portable`], compiled for AVX2 (8 lanes): CPUs without AVX-512 (AMD
+/// before Zen 4, for one), where bf16 runs spent 8% of their time converting with 4 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn convert_avx2(src: &[f32], dst: &mut [MaybeUninit<u16>]) {
     convert_portable(src, dst);
 }
 
@@ -380,10 +393,28 @@ mod tests {
         let mut dst = vec![0u16; x.len()];
         convert_to_bf16(&x, &mut dst);
         assert_eq!(dst, theirs, "convert_to_bf16");
-        let mut portable = vec![MaybeUninit::uninit(); x.len()];
-        convert_portable(&x, &mut portable);
-        // SAFETY: `convert_portable` wrote every element.
-        let portable: Vec<u16> = portable.into_iter().map(|b| unsafe { b.assume_init() }).collect();
-        assert_eq!(portable, theirs, "the portable loop");
+        let run = |convert: &dyn Fn(&[f32], &mut [MaybeUninit<u16>])| -> Vec<u16> {
+            let mut out = vec![MaybeUninit::uninit(); x.len()];
+            convert(&x, &mut out);
+            // SAFETY: every conversion writes every element.
+            out.into_iter().map(|b| unsafe { b.assume_init() }).collect()
+        };
+        assert_eq!(run(&convert_portable), theirs, "the portable loop");
+        // Each compiled variant this CPU can run, whichever `convert_to_bf16` picked.
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU has AVX2.
+                assert_eq!(run(&|s, d| unsafe { convert_avx2(s, d) }), theirs, "the AVX2 loop");
+            }
+            if std::arch::is_x86_feature_detected!("avx512bw") {
+                // SAFETY: the CPU has AVX-512 BW.
+                assert_eq!(run(&|s, d| unsafe { convert_avx512(s, d) }), theirs, "the AVX-512 loop");
+            }
+            if std::arch::is_x86_feature_detected!("avx512bf16") && std::arch::is_x86_feature_detected!("avx512vl") {
+                // SAFETY: the CPU has AVX512-BF16.
+                assert_eq!(run(&|s, d| unsafe { convert_with_vcvtneps2bf16(s, d) }), theirs, "vcvtneps2bf16");
+            }
+        }
     }
 }
