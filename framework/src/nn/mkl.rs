@@ -393,7 +393,8 @@ mod tests {
         let mut dst = vec![0u16; x.len()];
         convert_to_bf16(&x, &mut dst);
         assert_eq!(dst, theirs, "convert_to_bf16");
-        let run = |convert: &dyn Fn(&[f32], &mut [MaybeUninit<u16>])| -> Vec<u16> {
+        type Conversion<'a> = &'a dyn Fn(&[f32], &mut [MaybeUninit<u16>]);
+        let run = |convert: Conversion| -> Vec<u16> {
             let mut out = vec![MaybeUninit::uninit(); x.len()];
             convert(&x, &mut out);
             // SAFETY: every conversion writes every element.
