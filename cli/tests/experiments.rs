@@ -436,7 +436,13 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     let reference = String::from_utf8_lossy(&reference.stdout);
     assert!(reference.contains("max average return: 111 ± 1 (n=3) against 101 ± 1 (n=3): two-sided p = 0.1"), "{reference}");
 
-    // Bad input: one line, nothing written.
+    // Bad input: one line, nothing written. A pooled row still averages one config but for the
+    // pooled keys: a run that also differs in a key outside the grid is refused.
+    let odd = sweep.join("runs/lambda0_betab_seed2/config.toml");
+    let config = fs::read_to_string(&odd).unwrap();
+    fs::write(&odd, config.replace("[agent]\n", "[agent]\nlr = 0.01\n")).unwrap();
+    assert_one_line_error(&report(&["--by", "lambda"]), &["both `lambda=0` on Hopper-v5 but differ in `agent.lr`"]);
+    fs::write(&odd, config).unwrap();
     assert_one_line_error(&report(&["--baseline", "lambda=2"]), &["--baseline lambda=2", "no row has that label", "`lambda=0 beta=a`"]);
     assert_one_line_error(&report(&["--by", "env"]), &["--by env", "columns"]);
     assert_one_line_error(&report(&["--by", "gamma"]), &["--by gamma", "no grid value", "agent.lambda, agent.beta"]);
