@@ -139,9 +139,8 @@ pub struct Comparison {
     pub label: String,
     /// Env.
     pub env: String,
-    /// The row's mean max average return minus the baseline's.
-    pub difference: f64,
-    /// The permutation test of that difference, labels exchanged within strata.
+    /// The row's mean max average return minus the baseline's (`difference`), and its
+    /// permutation test, labels exchanged within strata.
     pub test: statistics::PermutationTest,
     /// The probability that a run of the row beats a run of the baseline (per stratum, averaged).
     pub probability_of_improvement: f64,
@@ -163,11 +162,9 @@ pub fn compare(cell: &Cell, baseline: &Cell, window: usize) -> Option<Comparison
     if !strata.iter().any(|s| !s.a.is_empty() && !s.b.is_empty()) {
         return None;
     }
-    let (a, b): (Vec<f64>, Vec<f64>) = (strata.iter().flat_map(|s| s.a.clone()).collect(), strata.iter().flat_map(|s| s.b.clone()).collect());
     Some(Comparison {
         label: cell.label.clone(),
         env: cell.env.clone(),
-        difference: statistics::mean(&a) - statistics::mean(&b),
         test: statistics::permutation_test(&strata, PERMUTATION_SEED),
         probability_of_improvement: statistics::probability_of_improvement(&strata),
     })
@@ -297,7 +294,7 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
         let is_best = best.iter().any(|(e, v)| *e == s.env && *v == s.max_average.0);
         let (below, failures) = s.failures.map_or((String::new(), String::new()), |(below, n)| (below.to_string(), n.to_string()));
         out += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{is_best},{below},{failures}\n",
+            "{},{},{},{},{},{},{},{},{},{},{is_best},{below},{failures}",
             csv_field(&s.label),
             csv_field(&s.env),
             s.seeds,
@@ -310,12 +307,12 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
             s.iqm.high
         );
         if let Some((baseline, comparisons)) = versus {
-            out.pop();
             out += &match comparisons.iter().find(|c| c.label == s.label && c.env == s.env) {
-                Some(c) => format!(",{},{},{},{},{}\n", csv_field(baseline), c.difference, c.test.p_value, c.test.exact, c.probability_of_improvement),
-                None => format!(",{},,,,\n", csv_field(baseline)),
+                Some(c) => format!(",{},{},{},{},{}", csv_field(baseline), c.test.difference, c.test.p_value, c.test.exact, c.probability_of_improvement),
+                None => format!(",{},,,,", csv_field(baseline)),
             };
         }
+        out.push('\n');
     }
     out
 }
@@ -337,7 +334,13 @@ pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparis
             .iter()
             .map(|env| match comparisons.iter().find(|c| c.label == *label && c.env == *env) {
                 Some(c) => {
-                    format!("{:+.2} (p{}{:.3}, PoI {:.2})", c.difference, if c.test.exact { "=" } else { "≈" }, c.test.p_value, c.probability_of_improvement)
+                    format!(
+                        "{:+.2} (p{}{:.3}, PoI {:.2})",
+                        c.test.difference,
+                        if c.test.exact { "=" } else { "≈" },
+                        c.test.p_value,
+                        c.probability_of_improvement
+                    )
                 }
                 None => "–".to_owned(),
             })

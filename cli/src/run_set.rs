@@ -178,8 +178,10 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
 
 /// The label of `point`'s `by` keys, and the settings of the other keys (`env` aside).
 fn split_point(dir: &Path, point: &[Setting], by: &[String]) -> anyhow::Result<(String, Vec<Setting>)> {
-    let chosen = |s: &Setting| by.iter().any(|k| *k == s.key || k == short_key(&s.key));
-    if let Some(missing) = by.iter().find(|k| !point.iter().any(|s| s.key == **k || *k == short_key(&s.key))) {
+    // A `--by` key names a setting by its grid key or by its label's form.
+    let names = |key: &str, s: &Setting| key == s.key || key == short_key(&s.key);
+    let chosen = |s: &Setting| by.iter().any(|k| names(k, s));
+    if let Some(missing) = by.iter().find(|k| !point.iter().any(|s| names(k, s))) {
         let keys: Vec<&str> = point.iter().map(|s| s.key.as_str()).filter(|k| *k != "env").collect();
         anyhow::bail!(
             "--by {missing}: run {} has no grid value for it ({}); name a key of the sweep's grid",

@@ -115,9 +115,11 @@ pub struct Stratum {
     pub b: Vec<f64>,
 }
 
-/// A permutation test's p-value and how it was found.
+/// A permutation test's observed difference, its p-value and how it was found.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PermutationTest {
+    /// The observed `mean(a) - mean(b)` over all strata's scores.
+    pub difference: f64,
     /// The share of relabellings whose difference of means is at least as far from 0 as the
     /// observed one (two-sided).
     pub p_value: f64,
@@ -148,7 +150,8 @@ pub fn permutation_test(strata: &[Stratum], seed: u64) -> PermutationTest {
     let total: f64 = strata.iter().flat_map(|s| s.a.iter().chain(&s.b)).sum();
     // mean(a) - mean(b) from the sum of the scores labelled a.
     let difference = |sum_a: f64| sum_a / na as f64 - (total - sum_a) / nb as f64;
-    let observed = difference(strata.iter().flat_map(|s| &s.a).sum()).abs();
+    let signed = difference(strata.iter().flat_map(|s| &s.a).sum());
+    let observed = signed.abs();
     // Sums in another order differ by rounding: a relabelling within this of the observed
     // difference ties with it.
     let scale = strata.iter().flat_map(|s| s.a.iter().chain(&s.b)).fold(1.0f64, |m, x| m.max(x.abs()));
@@ -172,7 +175,7 @@ pub fn permutation_test(strata: &[Stratum], seed: u64) -> PermutationTest {
             splits += 1;
             hits += u64::from(at_least_observed(sum_a));
         });
-        return PermutationTest { p_value: hits as f64 / splits as f64, exact: true };
+        return PermutationTest { difference: signed, p_value: hits as f64 / splits as f64, exact: true };
     }
     let mut rng = Pcg64::seed_from_u64(seed);
     let mut scratch: Vec<Vec<f64>> = mixed.iter().map(|(pooled, _)| pooled.clone()).collect();
@@ -189,7 +192,7 @@ pub fn permutation_test(strata: &[Stratum], seed: u64) -> PermutationTest {
         }
         hits += usize::from(at_least_observed(sum_a));
     }
-    PermutationTest { p_value: (1 + hits) as f64 / (1 + PERMUTATION_RESAMPLES) as f64, exact: false }
+    PermutationTest { difference: signed, p_value: (1 + hits) as f64 / (1 + PERMUTATION_RESAMPLES) as f64, exact: false }
 }
 
 /// `n` choose `k`, or `None` past `u64`.
