@@ -190,7 +190,8 @@ fn split_point(dir: &Path, point: &[Setting], by: &[String]) -> anyhow::Result<(
         );
     }
     let pooled = point.iter().filter(|s| !chosen(s) && s.key != "env").cloned().collect();
-    Ok((point_label(point.iter().filter(|s| chosen(s))), pooled))
+    // The label lists the keys in the order `--by` gave them.
+    Ok((point_label(by.iter().flat_map(|k| point.iter().filter(move |s| names(k, s)))), pooled))
 }
 
 /// Whether the runs of one cell may differ in config key `key`: per-run keys, and the grid keys

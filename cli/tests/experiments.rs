@@ -425,6 +425,9 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     assert_eq!(stdout(&report(&["--by", "agent.lambda", "--baseline", "lambda=0"])), markdown);
     let by_beta = stdout(&report(&["--by", "beta", "--baseline", "beta=a"]));
     assert!(by_beta.contains("| beta=b | +1000.00 (p=0.005, PoI 1.00) |"), "the same design with lambda as the strata: {by_beta}");
+    // Both keys in `--by` give the grid points back, labelled in the order `--by` names them.
+    let both = stdout(&report(&["--by", "beta", "--by", "lambda", "--baseline", "beta=a lambda=0"]));
+    assert!(both.contains("| beta=a lambda=1 | +10.00 (p=0.100, PoI 1.00) |"), "{both}");
 
     // The p-values match benches/permutation_test.py, the reference the results pages used.
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../benches/permutation_test.py");
@@ -471,6 +474,9 @@ fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report(
     // Two seeds of one cell that differ in a hyperparameter.
     let other_lambda = synthetic_run(&root.join("lambda4"), "d2q", "Hopper-v5", 1, &curve, "[agent]\nlambda = 4.0\n");
     assert_one_line_error(&report(&[&a, &other_lambda]), &["both `d2q` on Hopper-v5", "`agent.lambda` (unset vs 4.0)"]);
+    // Or in the precision of their products (issue 20: `precision = "auto"` records the one used).
+    let bf16 = synthetic_run(&root.join("bf16"), "d2q", "Hopper-v5", 1, &curve, "[agent]\nprecision = \"bf16\"\n");
+    assert_one_line_error(&report(&[&a, &bf16]), &["both `d2q` on Hopper-v5", "`agent.precision` (unset vs \"bf16\")"]);
     // The same seed twice.
     let twin = synthetic_run(&root.join("twin"), "d2q", "Hopper-v5", 0, &curve, "");
     assert_one_line_error(&report(&[&a, &twin]), &["both seed 0 of `d2q` on Hopper-v5"]);
