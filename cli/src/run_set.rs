@@ -190,8 +190,10 @@ fn split_point(dir: &Path, point: &[Setting], by: &[String]) -> anyhow::Result<(
         );
     }
     let pooled = point.iter().filter(|s| !chosen(s) && s.key != "env").cloned().collect();
-    // The label lists the keys in the order `--by` gave them.
-    Ok((point_label(by.iter().flat_map(|k| point.iter().filter(move |s| names(k, s)))), pooled))
+    // The label lists the keys in the order `--by` gave them, each once.
+    let mut labelled: Vec<&Setting> = point.iter().filter(|s| chosen(s)).collect();
+    labelled.sort_by_key(|s| by.iter().position(|k| names(k, s)));
+    Ok((point_label(labelled), pooled))
 }
 
 /// Whether the runs of one cell may differ in config key `key`: per-run keys, and the grid keys

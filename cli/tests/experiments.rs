@@ -423,6 +423,8 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     assert!(markdown.contains("mean ± std over 6 runs (`--by`"), "{markdown}");
     // The grid key's full name works as well, and so does pooling the other key.
     assert_eq!(stdout(&report(&["--by", "agent.lambda", "--baseline", "lambda=0"])), markdown);
+    // A key named twice (in both forms) labels the row once.
+    assert_eq!(stdout(&report(&["--by", "lambda", "--by", "agent.lambda", "--baseline", "lambda=0"])), markdown);
     let by_beta = stdout(&report(&["--by", "beta", "--baseline", "beta=a"]));
     assert!(by_beta.contains("| beta=b | +1000.00 (p=0.005, PoI 1.00) |"), "the same design with lambda as the strata: {by_beta}");
     // Both keys in `--by` give the grid points back, labelled in the order `--by` names them.
