@@ -69,7 +69,7 @@ fn assert_resumes_exactly(algo: &str, extra: &[&str], stop: u64) {
     let err = train(&config, &stopped, TrainOptions { stop_after: Some(stop), ..TrainOptions::default() }).unwrap_err();
     let interrupted = err.downcast_ref::<Interrupted>().unwrap_or_else(|| panic!("{algo}: {err:#}"));
     assert_eq!(interrupted.step, stop);
-    assert!(interrupted.checkpoint.ends_with(format!("step-{stop:012}.ckpt")), "{interrupted}");
+    assert!(interrupted.checkpoint.as_ref().is_some_and(|c| c.ends_with(format!("step-{stop:012}.ckpt"))), "{interrupted}");
     let summary = train(&config, &stopped, TrainOptions { resume: true, ..TrainOptions::default() }).unwrap();
     assert_eq!(summary.steps_trained, 700 - stop);
     assert_eq!(summary.evals.iter().map(|e| e.step).collect::<Vec<_>>(), [0, 300, 600, 700], "evaluations from before the stop are kept");
@@ -112,6 +112,25 @@ fn a_native_mujoco_env_resumes_bit_for_bit() {
 #[test]
 fn a_gymnasium_env_resumes_bit_for_bit() {
     assert_resumes_exactly("td3", &["env=gym:Pendulum-v1"], 333);
+}
+
+#[test]
+fn an_agent_that_cannot_resume_writes_no_checkpoints_and_says_to_start_over() {
+    let config = config("td3-autograd", &[]);
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path().join("run");
+    // Past the scheduled checkpoint at 250.
+    let err = train(&config, &dir, TrainOptions { stop_after: Some(333), ..TrainOptions::default() }).unwrap_err();
+    let interrupted = err.downcast_ref::<Interrupted>().unwrap_or_else(|| panic!("{err:#}"));
+    assert_eq!((interrupted.step, &interrupted.checkpoint), (333, &None));
+    assert!(interrupted.to_string().contains("cannot resume, so no checkpoint was written; train"), "{interrupted}");
+    let written = fs::read_dir(dir.join("checkpoints")).map_or(0, |files| files.count());
+    assert_eq!(written, 0, "no checkpoint files");
+    let err = train(&config, &dir, TrainOptions { resume: true, ..TrainOptions::default() }).unwrap_err();
+    assert!(format!("{err:#}").contains("holds no checkpoint to resume from"), "{err:#}");
+    // Trained again from the start, it finishes.
+    let summary = train(&config, &dir, TrainOptions { force: true, ..TrainOptions::default() }).unwrap();
+    assert_eq!(summary.steps_trained, 700);
 }
 
 #[test]

@@ -340,6 +340,10 @@ impl Agent for AutogradAgent {
     fn restore(&mut self, _state: &State) -> anyhow::Result<()> {
         anyhow::bail!("the autograd reference agents cannot resume (libtorch's Adam keeps its moments to itself); train the run again from the start")
     }
+
+    fn can_resume(&self) -> bool {
+        false
+    }
 }
 
 /// A reference's config: the `[agent]` keys of the algorithm it implements (`C`), trained by

@@ -388,7 +388,15 @@ pub(crate) fn conclude(dir: &Path, entry: &mut ManifestRun, ended: Ended, elapse
     let error = match (ended, &record) {
         (Ended::Interrupted, _) => {
             entry.status = RunStatus::Pending;
-            return format!("stopped {}{on} with a checkpoint; it resumes when the sweep runs again", entry.name);
+            // An agent that cannot resume writes no checkpoints; the next sweep starts it over.
+            let has_checkpoint = Checkpoints::new(&dir.join(&entry.run_dir), 1).list().is_ok_and(|all| !all.is_empty());
+            return match has_checkpoint {
+                true => format!("stopped {}{on} with a checkpoint; it resumes when the sweep runs again", entry.name),
+                false => format!(
+                    "stopped {}{on} without a checkpoint (its agent cannot resume); it trains again from the start when the sweep runs again",
+                    entry.name
+                ),
+            };
         }
         (Ended::Finished, Some(record)) => {
             entry.status = RunStatus::Finished;

@@ -532,3 +532,39 @@ fn an_interrupted_sweep_stops_its_runs_with_checkpoints_and_resumes_them() {
     let eval = fs::read_to_string(first.join("eval.csv")).unwrap();
     assert_eq!(eval.lines().count(), 6, "header and steps 0, 1000, ..., 4000 once each: {eval}");
 }
+
+#[test]
+fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let long =
+        TINY.replace("algo = \"d2q\"", "algo = \"td3-autograd\"").replace("steps = 300", "steps = 4000").replace("eval_every = 100", "eval_every = 1000");
+    fs::write(dir.path().join("long.toml"), long.replace("log_every = 100\n", "log_every = 100\ncheckpoint_every = 500\n")).unwrap();
+    let args = ["sweep", "long.toml", "--seeds", "0..1", "--jobs", "1", "--out", "sw", "--quiet"];
+    let mut sweep = std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
+        .args(args)
+        .current_dir(dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let run = dir.path().join("sw/runs/seed0");
+    // Past the scheduled checkpoint at 500: the evaluation at step 1000 is written.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
+    while fs::read_to_string(run.join("eval.csv")).map_or(0, |e| e.lines().count()) < 3 {
+        assert!(std::time::Instant::now() < deadline && sweep.try_wait().unwrap().is_none(), "the run reached no evaluation at step 1000");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    assert!(std::process::Command::new("kill").arg("-INT").arg(sweep.id().to_string()).status().unwrap().success());
+    let out = sweep.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("stopped seed0 without a checkpoint (its agent cannot resume); it trains again from the start"), "{stderr}");
+    assert_eq!(fs::read_dir(run.join("checkpoints")).map_or(0, |files| files.count()), 0, "no checkpoint written");
+
+    let printed = stdout(&d2q(&args, dir.path()));
+    assert!(printed.contains("runs: 1 trained now, 0 already finished, 0 failed"), "{printed}");
+    let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
+    assert!(log.contains("writes no checkpoints") && !log.contains("resuming "), "trained from the start: {log}");
+    let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert_eq!(eval.lines().count(), 6, "header and steps 0, 1000, ..., 4000 once each: {eval}");
+}

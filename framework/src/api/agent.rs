@@ -55,6 +55,12 @@ pub trait Agent {
     /// # Errors
     /// If a section is missing or does not fit this agent's networks.
     fn restore(&mut self, state: &State) -> anyhow::Result<()>;
+    /// Whether [`Agent::restore`] can continue a run. The trainer writes no checkpoints for an
+    /// agent that cannot (the autograd references), so a stopped run of it is trained again from
+    /// the start instead of failing on resume.
+    fn can_resume(&self) -> bool {
+        true
+    }
 }
 
 /// What an algorithm needs to know about the task to build its networks.

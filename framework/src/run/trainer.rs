@@ -17,7 +17,8 @@
 //! - Every `checkpoint_every` steps, at the end, and when interrupted, a checkpoint holds the
 //!   agent, the replay buffer, every generator and counter, and the log files' lengths
 //!   ([`crate::api::checkpoint`]). Resumed from it, a run continues bit for bit as if it had never
-//!   stopped (on the CPU with the same thread count).
+//!   stopped (on the CPU with the same thread count). An agent that cannot resume
+//!   ([`Agent::can_resume`]) gets no checkpoints: a stopped run of it is trained again.
 //! - A non-finite action, reward, observation, loss or Q value stops the run with an error that
 //!   names the step and the quantity, before anything of that step is checkpointed.
 
@@ -75,21 +76,29 @@ pub struct TrainOptions {
 pub struct Interrupted {
     /// Steps done.
     pub step: u64,
-    /// The checkpoint written.
-    pub checkpoint: PathBuf,
+    /// The checkpoint written; `None` for an agent that cannot resume ([`Agent::can_resume`]).
+    pub checkpoint: Option<PathBuf>,
     /// The run directory (what `--resume` takes).
     pub run_dir: PathBuf,
 }
 
 impl fmt::Display for Interrupted {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "interrupted after step {}; checkpoint {} written; continue with: d2q train --resume {}",
-            self.step,
-            self.checkpoint.display(),
-            self.run_dir.display()
-        )
+        match &self.checkpoint {
+            Some(checkpoint) => write!(
+                f,
+                "interrupted after step {}; checkpoint {} written; continue with: d2q train --resume {}",
+                self.step,
+                checkpoint.display(),
+                self.run_dir.display()
+            ),
+            None => write!(
+                f,
+                "interrupted after step {}; this agent cannot resume, so no checkpoint was written; train {} again from the start (d2q train with --force)",
+                self.step,
+                self.run_dir.display()
+            ),
+        }
     }
 }
 
@@ -249,6 +258,9 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     let act_space = env.action_space().clone();
     anyhow::ensure!(act_space.is_bounded(), "{}: the action space must be bounded to train a deterministic policy", run.env);
     let agent = build_agent(config, obs_dim, act_space.dim())?;
+    if !agent.can_resume() && run.checkpoint_every > 0 {
+        eprintln!("note: this agent cannot resume a run, so it writes no checkpoints (checkpoint_every = {} is not used)", run.checkpoint_every);
+    }
     let replay = agent.replay_settings();
     let buffer = replay.buffer.0.build(replay.capacity, obs_dim, act_space.dim(), run.seed.wrapping_add(1))?;
 
@@ -444,7 +456,7 @@ impl Trainer<'_> {
             let interrupted = options.interrupt.as_ref().is_some_and(|flag| flag.load(Ordering::SeqCst)) || options.stop_after == Some(done);
             let scheduled = run.checkpoint_every > 0 && done.is_multiple_of(run.checkpoint_every);
             if interrupted || scheduled || done == run.steps {
-                let checkpoint = self.checkpoint(dir)?;
+                let checkpoint = if self.agent.can_resume() { Some(self.checkpoint(dir)?) } else { None };
                 if interrupted && done < run.steps {
                     return Err(Interrupted { step: done, checkpoint, run_dir: self.run_dir.clone() }.into());
                 }
