@@ -279,14 +279,30 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
 fn the_paper_sweep_file_plans_seven_tasks_four_algorithms_five_seeds() {
     let dir = tempfile::tempdir().unwrap();
     let config = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/paper-table1.toml");
-    let printed = stdout(&d2q(&["sweep", config, "--dry-run"], dir.path()));
+    let out = d2q(&["sweep", config, "--dry-run"], dir.path());
+    let printed = stdout(&out);
     assert!(printed.contains("140 runs in sweeps/paper-table1: 140 to train, 0 finished"), "{printed}");
+    // Gymnasium's half_cheetah.xml uses a deprecated attribute, which is not the user's to fix.
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("warning: MuJoCo"), "{stderr}");
     for run in ["d2q_HalfCheetah-v5_seed0", "td3_Walker2d-v5_seed4", "ddpg_InvertedDoublePendulum-v5_seed2", "d2q_Reacher-v5_seed1", "sac_Ant-v5_seed3"] {
         assert!(printed.lines().any(|l| l.starts_with(&format!("{run}  train"))), "{run} in:\n{printed}");
     }
     // Not even libmujoco's MUJOCO_LOG.TXT: its warnings go to stderr.
     let written: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert!(written.is_empty(), "a dry run writes nothing: {written:?}");
+}
+
+#[test]
+fn a_deprecation_in_the_users_own_model_file_is_shown() {
+    let dir = tempfile::tempdir().unwrap();
+    let assets = d2q_envs::venv::gymnasium_mujoco_assets().unwrap();
+    fs::copy(assets.join("half_cheetah.xml"), dir.path().join("cheetah.xml")).unwrap();
+    fs::write(dir.path().join("own.toml"), "env = \"HalfCheetah-v5\"\n\n[env_options]\nxml_file = \"./cheetah.xml\"\n").unwrap();
+    let out = d2q(&["sweep", "own.toml", "--dry-run"], dir.path());
+    assert!(stdout(&out).contains("1 to train"), "{out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("warning: MuJoCo: compiler attribute 'settotalmass' is deprecated"), "{stderr}");
 }
 
 /// Every sweep file in configs/ and configs/results/ plans its runs (a dry run: nothing trains).

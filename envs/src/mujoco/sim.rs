@@ -39,10 +39,10 @@ pub enum VelocityNoise {
 /// Resolves a model file as Gymnasium's `expand_model_path` does: a path starting with `.`, `/`
 /// or `~` is the user's own file; a bare name is one of Gymnasium's assets.
 pub fn model_path(xml_file: &str) -> Result<PathBuf, ConfigError> {
-    let path = if xml_file.starts_with('.') || xml_file.starts_with('/') {
-        PathBuf::from(xml_file)
-    } else if let Some(rest) = xml_file.strip_prefix("~/") {
+    let path = if let Some(rest) = xml_file.strip_prefix("~/") {
         std::env::var_os("HOME").map(PathBuf::from).unwrap_or_default().join(rest)
+    } else if is_users_own(xml_file) {
+        PathBuf::from(xml_file)
     } else {
         gymnasium_mujoco_assets().map_err(|e| ConfigError::new("xml_file", e))?.join(xml_file)
     };
@@ -51,6 +51,11 @@ pub fn model_path(xml_file: &str) -> Result<PathBuf, ConfigError> {
     } else {
         Err(ConfigError::new("xml_file", format!("model file {} does not exist", path.display())))
     }
+}
+
+/// Whether `xml_file` names the user's own file rather than one of Gymnasium's (see [`model_path`]).
+fn is_users_own(xml_file: &str) -> bool {
+    xml_file.starts_with('.') || xml_file.starts_with('/') || xml_file.starts_with("~/")
 }
 
 impl MujocoSim {
@@ -66,8 +71,8 @@ impl MujocoSim {
         }
         let xml = model_path(xml_file)?;
         route_warnings_to_stderr();
-        let model =
-            MjModel::from_xml(&xml).map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
+        let model = loading_gymnasium_asset(!is_users_own(xml_file), || MjModel::from_xml(&xml))
+            .map_err(|e| ConfigError::new("xml_file", format!("MuJoCo cannot load {}: {}", xml.display(), one_line(&e.to_string()))))?;
         let ranges = model.actuator_ctrlrange();
         // Gymnasium's Box is float32: round the bounds as it does.
         let action_space = BoxSpace::new(ranges.iter().map(|r| f64::from(r[0] as f32)).collect(), ranges.iter().map(|r| f64::from(r[1] as f32)).collect());
@@ -199,8 +204,7 @@ impl MujocoSim {
 /// Sends libmujoco's warnings to stderr as `warning: MuJoCo: ...`, each distinct message once
 /// per process, instead of its default handler, which prints them to stdout and appends them to a
 /// `MUJOCO_LOG.TXT` it creates in the working directory: a stray file in the user's folder at
-/// every run (Gymnasium's `half_cheetah.xml` alone warns about a deprecated attribute at each
-/// load). Installed once, before the first model is loaded, native or through a `gym:` env
+/// every run. Installed once, before the first model is loaded, native or through a `gym:` env
 /// (Python's `mujoco` uses the same libmujoco and leaves the handler alone).
 #[allow(unsafe_code)]
 pub fn route_warnings_to_stderr() {
@@ -208,6 +212,27 @@ pub fn route_warnings_to_stderr() {
     // SAFETY: `mju_user_warning` is a plain global function pointer in libmujoco, read when it
     // warns; it is set once, before this process loads its first native model.
     INSTALL.call_once(|| unsafe { *std::ptr::addr_of_mut!(mujoco_rs::mujoco_c::mju_user_warning) = Some(print_warning) });
+}
+
+thread_local! {
+    /// Set while this thread loads one of Gymnasium's own model files (libmujoco warns on the
+    /// thread that loads).
+    static LOADING_GYMNASIUM_ASSET: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `load` with [`LOADING_GYMNASIUM_ASSET`] set to `gymnasiums`.
+fn loading_gymnasium_asset<T>(gymnasiums: bool, load: impl FnOnce() -> T) -> T {
+    let before = LOADING_GYMNASIUM_ASSET.with(|flag| flag.replace(gymnasiums));
+    let loaded = load();
+    LOADING_GYMNASIUM_ASSET.with(|flag| flag.set(before));
+    loaded
+}
+
+/// Whether a warning is one not to show: a deprecation in one of Gymnasium's own model files
+/// (`half_cheetah.xml`'s `settotalmass`, at every load). Parity means loading those files as
+/// Gymnasium does, so the user can do nothing about it; in the user's own file it is shown.
+fn is_hidden(warning: &str) -> bool {
+    LOADING_GYMNASIUM_ASSET.with(std::cell::Cell::get) && warning.contains(" is deprecated")
 }
 
 /// How many distinct MuJoCo warnings are printed before the rest are dropped: an unstable
@@ -226,6 +251,9 @@ extern "C" fn print_warning(message: *const std::os::raw::c_char) {
         // SAFETY: libmujoco passes a NUL-terminated string that lives for the call.
         one_line(&unsafe { std::ffi::CStr::from_ptr(message) }.to_string_lossy())
     };
+    if is_hidden(&text) {
+        return;
+    }
     let mut seen = SEEN.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     if seen.len() > MAX_DISTINCT_WARNINGS || seen.contains(&text) {
         return;
@@ -268,4 +296,18 @@ pub fn squared_norm(values: &[f64]) -> f64 {
 /// `values` clipped to `[-limit, limit]`.
 pub fn clip(values: &[f64], limit: f64) -> impl Iterator<Item = f64> + '_ {
     values.iter().map(move |v| v.clamp(-limit, limit))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_deprecations_in_gymnasiums_own_files_are_hidden() {
+        let deprecated = "compiler attribute 'settotalmass' is deprecated and will be removed in a future release";
+        assert!(loading_gymnasium_asset(true, || is_hidden(deprecated)));
+        assert!(!loading_gymnasium_asset(false, || is_hidden(deprecated)), "the user's own file: shown");
+        assert!(!loading_gymnasium_asset(true, || is_hidden("Nan, Inf or huge value in QACC at DOF 0")), "not a deprecation: shown");
+        assert!(!is_hidden(deprecated), "after the load, shown again");
+    }
 }
