@@ -144,6 +144,9 @@ pub struct Comparison {
     pub test: statistics::PermutationTest,
     /// The probability that a run of the row beats a run of the baseline (per stratum, averaged).
     pub probability_of_improvement: f64,
+    /// `test.p_value` adjusted by Holm's method over every comparison of the report (all rows and
+    /// envs): the p to read when asking whether any of them differs.
+    pub p_holm: f64,
 }
 
 /// Seed of the Monte Carlo permutation tests, fixed so a report is reproducible.
@@ -167,6 +170,7 @@ pub fn compare(cell: &Cell, baseline: &Cell, window: usize) -> Option<Comparison
         env: cell.env.clone(),
         test: statistics::permutation_test(&strata, PERMUTATION_SEED),
         probability_of_improvement: statistics::probability_of_improvement(&strata),
+        p_holm: f64::NAN,
     })
 }
 
@@ -178,7 +182,13 @@ pub fn comparisons(set: &RunSet, baseline: &str, window: usize) -> anyhow::Resul
         "--baseline {baseline}: no row has that label; the rows are: {}",
         set.labels.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
     );
-    Ok(set.cells.iter().filter(|c| c.label != baseline).filter_map(|c| set.cell(baseline, &c.env).and_then(|base| compare(c, base, window))).collect())
+    let mut comparisons: Vec<Comparison> =
+        set.cells.iter().filter(|c| c.label != baseline).filter_map(|c| set.cell(baseline, &c.env).and_then(|base| compare(c, base, window))).collect();
+    let adjusted = statistics::holm_adjusted(&comparisons.iter().map(|c| c.test.p_value).collect::<Vec<_>>());
+    for (comparison, p_holm) in comparisons.iter_mut().zip(adjusted) {
+        comparison.p_holm = p_holm;
+    }
+    Ok(comparisons)
 }
 
 /// Runs `d2q report`.
@@ -289,7 +299,7 @@ pub fn markdown(set: &RunSet, stats: &[CellStats], window: usize) -> String {
 pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String {
     let best = best_per_env(stats, |s| s.max_average.0);
     let mut out = "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best,fail_below,failures".to_owned();
-    out += if versus.is_some() { ",baseline,difference,p_value,p_exact,probability_of_improvement\n" } else { "\n" };
+    out += if versus.is_some() { ",baseline,difference,p_value,p_exact,probability_of_improvement,p_holm\n" } else { "\n" };
     for s in stats {
         let is_best = best.iter().any(|(e, v)| *e == s.env && *v == s.max_average.0);
         let (below, failures) = s.failures.map_or((String::new(), String::new()), |(below, n)| (below.to_string(), n.to_string()));
@@ -308,8 +318,10 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
         );
         if let Some((baseline, comparisons)) = versus {
             out += &match comparisons.iter().find(|c| c.label == s.label && c.env == s.env) {
-                Some(c) => format!(",{},{},{},{},{}", csv_field(baseline), c.test.difference, c.test.p_value, c.test.exact, c.probability_of_improvement),
-                None => format!(",{},,,,", csv_field(baseline)),
+                Some(c) => {
+                    format!(",{},{},{},{},{},{}", csv_field(baseline), c.test.difference, c.test.p_value, c.test.exact, c.probability_of_improvement, c.p_holm)
+                }
+                None => format!(",{},,,,,", csv_field(baseline)),
             };
         }
         out.push('\n');
@@ -323,9 +335,17 @@ pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparis
         "\n## Against {baseline}\n\nEach row's mean max average return (window {window}) minus `{baseline}`'s; p: two-sided permutation test of \
          that difference (p= over every relabelling of the runs, p≈ over {} random ones where there are more than {}), labels exchanged only between runs of the \
          same stratum (the grid keys `--by` pools over); PoI: probability of improvement, the chance that a run of the row beats a run of \
-         `{baseline}` (ties count half; per stratum, averaged). A dash: no runs of both there (with `--by`: none in a common stratum).\n\n",
+         `{baseline}` (ties count half; per stratum, averaged). A dash: no runs of both there (with `--by`: none in a common stratum).{}\n\n",
         statistics::PERMUTATION_RESAMPLES,
-        statistics::EXACT_PERMUTATIONS
+        statistics::EXACT_PERMUTATIONS,
+        if comparisons.len() > 1 {
+            format!(
+                " Holm: p adjusted by Holm's method over the {} comparisons of this table, the p to read when asking whether any of them differs (it keeps the chance of any false call at most α when you call those below α).",
+                comparisons.len()
+            )
+        } else {
+            String::new()
+        }
     );
     out += &format!("| | {} |\n|---|{}\n", set.envs.join(" | "), "---|".repeat(set.envs.len()));
     for label in set.labels.iter().filter(|l| *l != baseline) {
@@ -334,8 +354,9 @@ pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparis
             .iter()
             .map(|env| match comparisons.iter().find(|c| c.label == *label && c.env == *env) {
                 Some(c) => {
+                    let holm = if comparisons.len() > 1 { format!(", Holm {:.3}", c.p_holm) } else { String::new() };
                     format!(
-                        "{:+.2} (p{}{:.3}, PoI {:.2})",
+                        "{:+.2} (p{}{:.3}{holm}, PoI {:.2})",
                         c.test.difference,
                         if c.test.exact { "=" } else { "≈" },
                         c.test.p_value,

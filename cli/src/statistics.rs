@@ -259,6 +259,23 @@ pub fn probability_of_improvement(strata: &[Stratum]) -> f64 {
     mean(&per_stratum)
 }
 
+/// Holm's step-down adjustment of a family of p-values (Holm 1979), in their order: the `k`-th
+/// smallest (from 0) of `m` is multiplied by `m - k`, raised to at least the adjusted value before
+/// it, and capped at 1. Calling every test with an adjusted p below α significant keeps the
+/// chance of any false call among the `m` at most α, whatever their dependence.
+pub fn holm_adjusted(p_values: &[f64]) -> Vec<f64> {
+    let m = p_values.len();
+    let mut order: Vec<usize> = (0..m).collect();
+    order.sort_by(|&i, &j| p_values[i].total_cmp(&p_values[j]));
+    let mut adjusted = vec![0.0; m];
+    let mut running_max: f64 = 0.0;
+    for (k, &i) in order.iter().enumerate() {
+        running_max = running_max.max(((m - k) as f64 * p_values[i]).min(1.0));
+        adjusted[i] = running_max;
+    }
+    adjusted
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -446,6 +463,18 @@ mod tests {
         assert!(!t.exact && close(t.p_value, 1.0 / (1.0 + PERMUTATION_RESAMPLES as f64)), "{t:?}");
         let pooled = permutation_test(&[stratum(&[1.0, 101.0, 201.0], &[0.0, 100.0, 200.0])], 0);
         assert!(pooled.exact && close(pooled.p_value, 14.0 / 20.0), "{pooled:?}");
+    }
+
+    #[test]
+    fn holm_multiplies_the_sorted_p_values_by_m_minus_rank_and_keeps_them_monotone() {
+        // Sorted: 0.01 * 4 = 0.04, 0.02 * 3 = 0.06, 0.03 * 2 = 0.06, 0.5 * 1 = 0.5; in input order.
+        assert_eq!(holm_adjusted(&[0.03, 0.5, 0.01, 0.02]), [0.06, 0.5, 0.04, 0.06]);
+        // 0.04 * 2 = 0.08 would fall below the first's 0.09: raised to it. Capped at 1.
+        let adjusted = holm_adjusted(&[0.03, 0.04, 0.04]);
+        assert!(adjusted.iter().zip([0.09, 0.09, 0.09]).all(|(a, b)| (a - b).abs() < 1e-12), "{adjusted:?}");
+        assert_eq!(holm_adjusted(&[0.6, 0.9]), [1.0, 1.0]);
+        assert_eq!(holm_adjusted(&[0.2]), [0.2], "one test: unchanged");
+        assert!(holm_adjusted(&[]).is_empty());
     }
 
     #[test]

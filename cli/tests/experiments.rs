@@ -418,16 +418,22 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     // One row per grid point. `lambda=1 beta=a` scores {110, 111, 112} against the baseline's
     // {100, 101, 102}: +10, and of the C(6, 3) = 20 splits only the observed one and its mirror
     // are 10 apart (p = 0.1, exact); every run beats every baseline run (PoI 1). `lambda=0
-    // beta=b` sits 1000 above, `lambda=1 beta=b` 1010.
+    // beta=b` sits 1000 above, `lambda=1 beta=b` 1010. Holm's adjustment over the three
+    // comparisons: 3 x 0.1 for the smallest, then raised to it for the two others.
     let markdown = stdout(&report(&["--baseline", "lambda=0 beta=a"]));
     let section = &markdown[markdown.find("## Against lambda=0 beta=a").expect(&markdown)..];
-    assert!(section.contains("| lambda=1 beta=a | +10.00 (p=0.100, PoI 1.00) |"), "{section}");
-    assert!(section.contains("| lambda=0 beta=b | +1000.00 (p=0.100, PoI 1.00) |"), "{section}");
+    assert!(section.contains("| lambda=1 beta=a | +10.00 (p=0.100, Holm 0.300, PoI 1.00) |"), "{section}");
+    assert!(section.contains("| lambda=0 beta=b | +1000.00 (p=0.100, Holm 0.300, PoI 1.00) |"), "{section}");
     assert!(!section.contains("| lambda=0 beta=a |"), "no row for the baseline itself: {section}");
     let csv = stdout(&report(&["--baseline", "lambda=0 beta=a", "--csv"]));
-    assert!(csv.lines().next().unwrap().ends_with(",failures,baseline,difference,p_value,p_exact,probability_of_improvement"), "{csv}");
-    assert!(csv.lines().any(|l| l.starts_with("lambda=1 beta=a,Hopper-v5,3,") && l.ends_with(",lambda=0 beta=a,10,0.1,true,1")), "{csv}");
-    assert!(csv.lines().any(|l| l.starts_with("lambda=0 beta=a,Hopper-v5,3,") && l.ends_with(",lambda=0 beta=a,,,,")), "{csv}");
+    assert!(csv.lines().next().unwrap().ends_with(",failures,baseline,difference,p_value,p_exact,probability_of_improvement,p_holm"), "{csv}");
+    assert!(
+        csv.lines().any(|l| l.starts_with("lambda=1 beta=a,Hopper-v5,3,")
+            && l.contains(",lambda=0 beta=a,10,0.1,true,1,")
+            && l.rsplit(',').next().unwrap().parse::<f64>().is_ok_and(|p| (p - 0.3).abs() < 1e-12)),
+        "{csv}"
+    );
+    assert!(csv.lines().any(|l| l.starts_with("lambda=0 beta=a,Hopper-v5,3,") && l.ends_with(",lambda=0 beta=a,,,,,")), "{csv}");
 
     // --by lambda pools the beta points: two rows of 6 runs, 601 and 611 on average. The labels
     // are exchanged only within a beta: each stratum's 20 subsets reach the observed +10 (or
@@ -445,7 +451,7 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     assert!(by_beta.contains("| beta=b | +1000.00 (p=0.005, PoI 1.00) |"), "the same design with lambda as the strata: {by_beta}");
     // Both keys in `--by` give the grid points back, labelled in the order `--by` names them.
     let both = stdout(&report(&["--by", "beta", "--by", "lambda", "--baseline", "beta=a lambda=0"]));
-    assert!(both.contains("| beta=a lambda=1 | +10.00 (p=0.100, PoI 1.00) |"), "{both}");
+    assert!(both.contains("| beta=a lambda=1 | +10.00 (p=0.100, Holm 0.300, PoI 1.00) |"), "{both}");
 
     // The p-values match benches/permutation_test.py, the reference the results pages used.
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../benches/permutation_test.py");
