@@ -519,6 +519,27 @@ fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report(
     assert!(stdout(&out).contains("1 unfinished run was left out"));
 }
 
+/// Starts `d2q ARGS` in `cwd` without waiting for it, its output captured.
+fn spawn_d2q(args: &[&str], cwd: &Path) -> std::process::Child {
+    std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
+        .args(args)
+        .current_dir(cwd)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Does what a Ctrl-C in the terminal does to a running sweep, SIGINT to it (its runs have their
+/// own group), and returns its stderr once it has exited, as an interrupted sweep does, with 1.
+fn interrupt_sweep(sweep: std::process::Child) -> String {
+    assert!(std::process::Command::new("kill").arg("-INT").arg(sweep.id().to_string()).status().unwrap().success());
+    let out = sweep.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    stderr
+}
+
 #[test]
 fn an_interrupted_sweep_stops_its_runs_with_checkpoints_and_resumes_them() {
     let dir = tempfile::tempdir().unwrap();
@@ -526,20 +547,10 @@ fn an_interrupted_sweep_stops_its_runs_with_checkpoints_and_resumes_them() {
     let long = long.replace("log_every = 100\n", "log_every = 100\ncheckpoint_every = 500\n");
     fs::write(dir.path().join("long.toml"), long).unwrap();
     let args = ["sweep", "long.toml", "--seeds", "0..2", "--jobs", "1", "--out", "sw", "--quiet"];
-    let mut sweep = std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
-        .args(args)
-        .current_dir(dir.path())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut sweep = spawn_d2q(&args, dir.path());
     let first = dir.path().join("sw/runs/seed0");
     wait_for_checkpoint(&first, 500, &mut sweep);
-    // What a Ctrl-C in the terminal does: SIGINT to the sweep (its runs have their own group).
-    assert!(std::process::Command::new("kill").arg("-INT").arg(sweep.id().to_string()).status().unwrap().success());
-    let out = sweep.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let stderr = interrupt_sweep(sweep);
     assert!(stderr.contains("stopped seed0 with a checkpoint; it resumes when the sweep runs again"), "{stderr}");
     let last = stderr.lines().last().unwrap_or_default();
     assert_eq!(last, "error: sweep sw interrupted: 0 runs trained now, 2 left; run the same command again to resume them");
@@ -562,13 +573,7 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
         TINY.replace("algo = \"d2q\"", "algo = \"td3-autograd\"").replace("steps = 300", "steps = 4000").replace("eval_every = 100", "eval_every = 1000");
     fs::write(dir.path().join("long.toml"), long.replace("log_every = 100\n", "log_every = 100\ncheckpoint_every = 500\n")).unwrap();
     let args = ["sweep", "long.toml", "--seeds", "0..1", "--jobs", "1", "--out", "sw", "--quiet"];
-    let mut sweep = std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
-        .args(args)
-        .current_dir(dir.path())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut sweep = spawn_d2q(&args, dir.path());
     let run = dir.path().join("sw/runs/seed0");
     // Past the scheduled checkpoint at 500: the evaluation at step 1000 is written.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
@@ -576,10 +581,7 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
         assert!(std::time::Instant::now() < deadline && sweep.try_wait().unwrap().is_none(), "the run reached no evaluation at step 1000");
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    assert!(std::process::Command::new("kill").arg("-INT").arg(sweep.id().to_string()).status().unwrap().success());
-    let out = sweep.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let stderr = interrupt_sweep(sweep);
     assert!(stderr.contains("stopped seed0 without a checkpoint (its agent cannot resume); it trains again from the start"), "{stderr}");
     assert_eq!(fs::read_dir(run.join("checkpoints")).map_or(0, |files| files.count()), 0, "no checkpoint written");
 
