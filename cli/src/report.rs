@@ -145,7 +145,8 @@ pub struct Comparison {
     /// The probability that a run of the row beats a run of the baseline (per stratum, averaged).
     pub probability_of_improvement: f64,
     /// `test.p_value` adjusted by Holm's method over every comparison of the report (all rows and
-    /// envs): the p to read when asking whether any of them differs.
+    /// envs): the p to read when asking whether any of them differs. NaN from [`compare`] alone,
+    /// which sees one comparison; [`comparisons`] sets it.
     pub p_holm: f64,
 }
 
