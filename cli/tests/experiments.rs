@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 
 mod common;
-use common::{assert_one_line_error, d2q, snapshot, wait_for_checkpoint};
+use common::{assert_one_line_error, d2q, snapshot, spawn_d2q, wait_for_checkpoint, wait_until};
 
 fn stdout(out: &Output) -> String {
     assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
@@ -519,17 +519,6 @@ fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report(
     assert!(stdout(&out).contains("1 unfinished run was left out"));
 }
 
-/// Starts `d2q ARGS` in `cwd` without waiting for it, its output captured.
-fn spawn_d2q(args: &[&str], cwd: &Path) -> std::process::Child {
-    std::process::Command::new(env!("CARGO_BIN_EXE_d2q"))
-        .args(args)
-        .current_dir(cwd)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap()
-}
-
 /// Does what a Ctrl-C in the terminal does to a running sweep, SIGINT to it (its runs have their
 /// own group), and returns its stderr once it has exited, as an interrupted sweep does, with 1.
 fn interrupt_sweep(sweep: std::process::Child) -> String {
@@ -576,11 +565,8 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
     let mut sweep = spawn_d2q(&args, dir.path());
     let run = dir.path().join("sw/runs/seed0");
     // Past the scheduled checkpoint at 500: the evaluation at step 1000 is written.
-    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(300);
-    while fs::read_to_string(run.join("eval.csv")).map_or(0, |e| e.lines().count()) < 3 {
-        assert!(std::time::Instant::now() < deadline && sweep.try_wait().unwrap().is_none(), "the run reached no evaluation at step 1000");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    let evaluated = || fs::read_to_string(run.join("eval.csv")).is_ok_and(|e| e.lines().count() >= 3).then_some(());
+    wait_until(&mut sweep, "the evaluation at step 1000", 300, evaluated);
     let stderr = interrupt_sweep(sweep);
     assert!(stderr.contains("stopped seed0 without a checkpoint (its agent cannot resume); it trains again from the start"), "{stderr}");
     assert_eq!(fs::read_dir(run.join("checkpoints")).map_or(0, |files| files.count()), 0, "no checkpoint written");

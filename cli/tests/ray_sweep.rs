@@ -18,7 +18,7 @@ use std::sync::{Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{assert_one_line_error, d2q, wait_for_checkpoint};
+use common::{assert_one_line_error, d2q, wait_for_checkpoint, wait_until};
 
 /// D2Q on Pendulum-v1 for 300 steps, checkpointing every 100.
 const TINY: &str = "algo = \"d2q\"\nenv = \"Pendulum-v1\"\nsteps = 300\nstart_steps = 100\neval_every = 100\neval_episodes = 1\nlog_every = 100\ncheckpoint_every = 100\n\n[agent]\nhidden = [16, 16]\n";
@@ -277,19 +277,6 @@ fn sweep_on_two_nodes(steps: u64) -> (Cluster, tempfile::TempDir, Child) {
     (cluster, dir, sweep)
 }
 
-/// Polls `found` until it gives a value, while `sweep` runs (two minutes at most).
-fn wait_until<T>(sweep: &mut Child, what: &str, mut found: impl FnMut() -> Option<T>) -> T {
-    let deadline = Instant::now() + Duration::from_secs(120);
-    loop {
-        if let Some(value) = found() {
-            return value;
-        }
-        assert!(sweep.try_wait().unwrap().is_none(), "the sweep ended before {what}");
-        assert!(Instant::now() < deadline, "no {what} after two minutes");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
-
 /// Asserts the sweep finished every run, and that Ray ran run `name` twice, the second time
 /// resuming it from a checkpoint, to the local backend's files.
 fn assert_retried_and_resumed(sweep: Child, dir: &Path, name: &str) {
@@ -352,7 +339,7 @@ fn a_run_on_a_node_that_dies_is_retried_on_the_other_node_and_resumes() {
     // One of the first two runs trains on 127.0.0.3; that node dies once the run has a
     // checkpoint.
     let on_node = |name: &str| fs::read_to_string(sweep_dir.join("logs").join(format!("{name}.log"))).is_ok_and(|l| l.contains("started on node 127.0.0.3"));
-    let name = wait_until(&mut sweep, "a run on 127.0.0.3", || ["lambda0_seed0", "lambda2_seed0"].into_iter().find(|n| on_node(n)));
+    let name = wait_until(&mut sweep, "a run on 127.0.0.3", 120, || ["lambda0_seed0", "lambda2_seed0"].into_iter().find(|n| on_node(n)));
     wait_for_checkpoint(&sweep_dir.join("runs").join(name), 200, &mut sweep);
     let node = cluster.node_processes("127.0.0.3");
     assert!(node.len() >= 3, "the raylet, a worker and its run: {node:?}");
@@ -370,7 +357,7 @@ fn a_killed_driver_is_rerun_and_trains_no_finished_run_again() {
     let (cluster, dir, mut sweep) = sweep_on_two_nodes(1000);
     let sweep_dir = dir.path().join("sw");
     // Killed once a run has finished and others train.
-    let finished = wait_until(&mut sweep, "a finished run", || {
+    let finished = wait_until(&mut sweep, "a finished run", 120, || {
         let manifest: serde_json::Value = serde_json::from_str(&fs::read_to_string(sweep_dir.join("sweep.json")).ok()?).ok()?;
         manifest["runs"].as_array()?.iter().find(|r| r["status"] == "finished").map(|r| r["name"].as_str().unwrap().to_owned())
     });
@@ -404,7 +391,7 @@ fn a_cluster_that_goes_away_ends_the_sweep_with_one_line_and_keeps_finished_runs
     let mut sweep = command.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     let sweep_dir = dir.path().join("sw");
     let checkpoint = sweep_dir.join("runs/lambda2_seed0/checkpoints/step-000000000100.ckpt");
-    wait_until(&mut sweep, "the second run's first checkpoint", || checkpoint.exists().then_some(()));
+    wait_until(&mut sweep, "the second run's first checkpoint", 120, || checkpoint.exists().then_some(()));
     let finished = common::snapshot(&sweep_dir.join("runs/lambda0_seed0"));
     cluster.stop();
     let out = wait_at_most(sweep, Duration::from_secs(120));

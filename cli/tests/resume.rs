@@ -5,20 +5,16 @@
 use std::fs;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
 mod common;
-use common::{assert_one_line_error, assert_run_error, d2q, snapshot, wait_for_checkpoint, words, write};
+use common::{assert_one_line_error, assert_run_error, d2q, snapshot, spawn_d2q, wait_for_checkpoint, words, write};
 
 /// A Pendulum-v1 TD3 run of about three seconds, checkpointing every 500 steps.
 const RUN: &str = "train --algo td3 --env Pendulum-v1 --steps 3000 --seed 1 --quiet --set start_steps=200 --set checkpoint_every=500 --set eval_episodes=2 --set eval_every=1000 --set log_every=100 --set agent.hidden=[32,32]";
 
 fn run_args(run_dir: &str) -> Vec<&str> {
     words(RUN).into_iter().chain(["--run-dir", run_dir]).collect()
-}
-
-fn spawn(args: &[&str], cwd: &Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
 }
 
 /// Steps of the `kind` rows of a `metrics.jsonl`, every line parsed as JSON.
@@ -57,7 +53,7 @@ fn assert_matches_reference(run_dir: &Path) {
 /// Starts [`RUN`] in a new folder and kills it (SIGKILL) once it has checkpointed `step`.
 fn killed_after_checkpoint(step: u64) -> (tempfile::TempDir, PathBuf) {
     let dir = tempfile::tempdir().unwrap();
-    let mut child = spawn(&run_args("run"), dir.path());
+    let mut child = spawn_d2q(&run_args("run"), dir.path());
     let run_dir = dir.path().join("run");
     wait_for_checkpoint(&run_dir, step, &mut child);
     child.kill().unwrap(); // SIGKILL
@@ -125,7 +121,7 @@ fn a_checkpoint_write_that_fails_stops_the_run_and_resume_continues_once_there_i
 fn ctrl_c_and_sigterm_checkpoint_say_how_to_resume_and_exit_130() {
     for signal in ["INT", "TERM"] {
         let dir = tempfile::tempdir().unwrap();
-        let mut child = spawn(&run_args("run"), dir.path());
+        let mut child = spawn_d2q(&run_args("run"), dir.path());
         let run_dir = dir.path().join("run");
         wait_for_checkpoint(&run_dir, 500, &mut child);
         let status = Command::new("kill").arg(format!("-{signal}")).arg(child.id().to_string()).status().unwrap();

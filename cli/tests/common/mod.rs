@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output};
+use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 /// Runs the `d2q` binary with `args` in `cwd`.
@@ -71,14 +71,28 @@ pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     files
 }
 
+/// Starts the `d2q` binary with `args` in `cwd` without waiting for it; its stderr is captured
+/// (for tests that stop it with a signal), its stdout dropped.
+pub fn spawn_d2q(args: &[&str], cwd: &Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap()
+}
+
+/// Polls `found` until it gives a value, while `child` keeps running (`seconds` at most).
+pub fn wait_until<T>(child: &mut Child, what: &str, seconds: u64, mut found: impl FnMut() -> Option<T>) -> T {
+    let deadline = Instant::now() + Duration::from_secs(seconds);
+    loop {
+        if let Some(value) = found() {
+            return value;
+        }
+        assert!(child.try_wait().unwrap().is_none(), "the process ended before {what}");
+        assert!(Instant::now() < deadline, "no {what} after {seconds} s");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// Waits until `run_dir` holds the checkpoint of `step`, while `child` (the run, or the sweep
 /// that trains it) keeps running.
 pub fn wait_for_checkpoint(run_dir: &Path, step: u64, child: &mut Child) {
     let path = run_dir.join(format!("checkpoints/step-{step:012}.ckpt"));
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while !path.exists() {
-        assert!(child.try_wait().unwrap().is_none(), "the run ended before writing {}", path.display());
-        assert!(Instant::now() < deadline, "no {} after two minutes", path.display());
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_until(child, &format!("checkpoint {}", path.display()), 120, || path.exists().then_some(()));
 }
