@@ -1,5 +1,5 @@
 //! [`algorithm_plugin!`]: how an algorithm's config becomes the framework's [`AlgorithmConfig`]
-//! plugin, written once for the five algorithms of this crate.
+//! plugin, written once for the six algorithms of this crate (four, and two autograd references).
 //!
 //! [`AlgorithmConfig`]: d2q_framework::AlgorithmConfig
 
@@ -7,17 +7,19 @@
 ///
 /// ```text
 /// algorithm_plugin!("td3", Td3Config, "one line for `d2q list`",
-///                   critics: 2, bounds: [ActorCriticConfig::BOUNDS, ...], build: Td3::new);
+///                   critics: 2, bounds: [ActorCriticConfig::BOUNDS, ...],
+///                   precisions: ActorCriticConfig::resolve_precisions, build: Td3::new);
 /// ```
 ///
 /// The config has an inherent `validate(&self) -> Result<(), ConfigError>` and its shared
 /// hyperparameters in `self.common` (its memory needs are the networks of `critics` critics
-/// and the replay buffer, its `"auto"` precisions are settled there); `bounds` lists the `Bound` arrays of its parts; `build(ctx, config)`
-/// makes its agent. A macro because typetag registers one concrete type per `impl` block, so
-/// no generic impl can stand for them all, and the five impls would otherwise be one text
-/// written five times.
+/// and the replay buffer); `bounds` lists the `Bound` arrays of its parts; `precisions(common,
+/// device)` settles its `"auto"` precisions (bf16 where the machine has it, or float32 for an
+/// algorithm that computes in float32 only); `build(ctx, config)` makes its agent. A macro
+/// because typetag registers one concrete type per `impl` block, so no generic impl can stand
+/// for them all, and the six impls would otherwise be one text written six times.
 macro_rules! algorithm_plugin {
-    ($name:literal, $config:ty, $description:literal, critics: $critics:literal, bounds: [$($bounds:expr),+ $(,)?], build: $build:path $(,)?) => {
+    ($name:literal, $config:ty, $description:literal, critics: $critics:literal, bounds: [$($bounds:expr),+ $(,)?], precisions: $precisions:path, build: $build:path $(,)?) => {
         #[typetag::serde(name = $name)]
         impl d2q_framework::AlgorithmConfig for $config {
             fn description(&self) -> &'static str {
@@ -37,7 +39,7 @@ macro_rules! algorithm_plugin {
             }
 
             fn resolve_for(&mut self, device: tch::Device) {
-                self.common.resolve_precisions(device)
+                $precisions(&mut self.common, device)
             }
 
             fn build(&self, ctx: &d2q_framework::AgentContext) -> Result<Box<dyn d2q_framework::Agent>, d2q_framework::ConfigError> {

@@ -371,11 +371,13 @@ pub type Td3AutogradConfig = Autograd<Td3Config>;
 /// `d2q-autograd`: D2Q's `[agent]` keys.
 pub type D2qAutogradConfig = Autograd<D2qConfig>;
 
-/// What every reference implements: the `mlp` critic in float32.
+/// What every reference implements: the `mlp` critic in float32 (where `"auto"` means float32).
 fn check_mlp_f32(common: &ActorCriticConfig) -> Result<(), ConfigError> {
     ensure(common.critic.name() == "mlp", "critic", "the autograd reference builds the `mlp` critic only")?;
+    let mut float32 = common.clone();
+    float32.resolve_precisions_to_f32(tch::Device::Cpu);
     ensure(
-        common.precisions() == Precisions::all(Precision::F32),
+        float32.precisions() == Precisions::all(Precision::F32),
         "precision",
         "the autograd reference computes in float32 only (precision = \"f32\", no other per-network precision)",
     )
@@ -405,6 +407,7 @@ algorithm_plugin!(
     "TD3 on plain autograd and libtorch's Adam: the slow reference `td3` is checked against (same [agent] keys)",
     critics: 2,
     bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS],
+    precisions: ActorCriticConfig::resolve_precisions_to_f32,
     build: AutogradAgent::td3,
 );
 
@@ -414,6 +417,7 @@ algorithm_plugin!(
     "D2Q on plain autograd and libtorch's Adam: the slow reference `d2q` is checked against (same [agent] keys)",
     critics: 2,
     bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS, D2qConfig::BOUNDS],
+    precisions: ActorCriticConfig::resolve_precisions_to_f32,
     build: AutogradAgent::d2q,
 );
 
@@ -429,6 +433,7 @@ mod tests {
     use crate::networks::{ActorNetworks, CriticNetworks};
     use crate::td3::Td3;
     use crate::test_support::config;
+    use d2q_framework::layers::PrecisionChoice;
 
     const OBS: i64 = 9;
     const ACT: i64 = 1;
@@ -602,7 +607,9 @@ mod tests {
         worst
     }
 
-    fn td3_lockstep(config: Td3Config, updates: u64) -> f64 {
+    /// The fast path in float32 (not the machine's `"auto"`) against the reference.
+    fn td3_lockstep(mut config: Td3Config, updates: u64) -> f64 {
+        config.common.precision = PrecisionChoice::F32;
         from_the_same_start(
             Td3::new(&ctx(), config.clone()).unwrap(),
             |a| (a.actor(), a.critics()),
@@ -611,7 +618,9 @@ mod tests {
         )
     }
 
-    fn d2q_lockstep(config: D2qConfig, updates: u64) -> f64 {
+    /// The fast path in float32 (not the machine's `"auto"`) against the reference.
+    fn d2q_lockstep(mut config: D2qConfig, updates: u64) -> f64 {
+        config.common.precision = PrecisionChoice::F32;
         from_the_same_start(
             D2q::new(&ctx(), config.clone()).unwrap(),
             |a| (a.actor(), a.critics()),

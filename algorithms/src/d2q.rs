@@ -489,6 +489,7 @@ algorithm_plugin!(
     "D2Q (Decorrelated Double Q-learning): control-variate Q and decorrelated twin critics",
     critics: 2,
     bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS, D2qConfig::BOUNDS],
+    precisions: ActorCriticConfig::resolve_precisions,
     build: D2q::new,
 );
 

@@ -12,6 +12,7 @@
 //! theta' <- tau theta + (1 - tau) theta'         actor and critic, every update
 //! ```
 
+use d2q_framework::layers::PrecisionChoice;
 use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
@@ -22,13 +23,21 @@ use crate::hyperparameters::ActorCriticConfig;
 use crate::networks;
 
 /// DDPG's hyperparameters (`[agent]`), with the D2Q paper's settings as defaults.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct DdpgConfig {
     /// `hidden`, `critic`, `lr`, `batch_size`, `buffer_size`, `replay_buffer`, `precision`,
-    /// `gamma`, `tau`, `exploration_noise` (Gaussian, as the TD3 paper's DDPG).
+    /// `gamma`, `tau`, `exploration_noise` (Gaussian, as the TD3 paper's DDPG). `precision`
+    /// defaults to `"f32"`, not `"auto"`: DDPG has not had the learning check in bf16 that TD3
+    /// and D2Q had (docs/results.md).
     #[serde(flatten)]
     pub common: ActorCriticConfig,
+}
+
+impl Default for DdpgConfig {
+    fn default() -> Self {
+        Self { common: ActorCriticConfig { precision: PrecisionChoice::F32, ..ActorCriticConfig::default() } }
+    }
 }
 
 impl DdpgConfig {
@@ -104,6 +113,7 @@ algorithm_plugin!(
     "DDPG (Lillicrap et al. 2015) as the TD3 paper's \"our DDPG\": one critic, actor updated every step",
     critics: 1,
     bounds: [ActorCriticConfig::BOUNDS],
+    precisions: ActorCriticConfig::resolve_precisions,
     build: Ddpg::new,
 );
 

@@ -115,6 +115,18 @@ impl ActorCriticConfig {
         }
     }
 
+    /// [`ActorCriticConfig::resolve_precisions`] for an algorithm that computes in float32 only
+    /// (the autograd references): its `"auto"` is float32 on every machine.
+    pub fn resolve_precisions_to_f32(&mut self, _device: tch::Device) {
+        for choice in
+            [Some(&mut self.precision), self.actor_precision.as_mut(), self.critic_precision.as_mut(), self.target_precision.as_mut()].into_iter().flatten()
+        {
+            if *choice == PrecisionChoice::Auto {
+                *choice = PrecisionChoice::F32;
+            }
+        }
+    }
+
     /// The replay buffer these settings ask for.
     pub fn replay_settings(&self) -> ReplaySettings {
         ReplaySettings { buffer: self.replay_buffer.clone(), capacity: self.buffer_size, batch_size: self.batch_size }

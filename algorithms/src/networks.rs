@@ -498,9 +498,9 @@ mod tests {
         assert_eq!(parse("precision = \"bf16\"").precisions(), Precisions::all(bf16));
         let targets = parse("precision = \"bf16\"\ntarget_precision = \"f32\"").precisions();
         assert_eq!(targets, Precisions { actor: bf16, critics: bf16, targets: Precision::F32 });
-        let actor = parse("actor_precision = \"bf16\"").precisions();
+        let actor = parse("precision = \"f32\"\nactor_precision = \"bf16\"").precisions();
         assert_eq!(actor, Precisions { actor: bf16, critics: Precision::F32, targets: Precision::F32 });
-        // A float32 run's resolved config is what it was before these keys existed.
+        // A resolved config names no per-network precision that was not set, as before these keys existed.
         let written = toml::to_string(&ActorCriticConfig::default()).unwrap();
         assert!(!written.contains("_precision"), "{written}");
     }
@@ -518,6 +518,16 @@ mod tests {
         assert!(!written.contains("auto"), "the resolved config names the precisions used: {written}");
         let name = if here == Precision::Bf16 { "bf16" } else { "f32" };
         assert!(written.contains(&format!("precision = \"{name}\"")) && written.contains(&format!("target_precision = \"{name}\"")), "{written}");
+    }
+
+    #[test]
+    fn auto_means_float32_for_an_algorithm_that_has_only_float32() {
+        use d2q_framework::layers::PrecisionChoice;
+        let mut reference: ActorCriticConfig = toml::from_str("actor_precision = \"bf16\"\ntarget_precision = \"auto\"").unwrap();
+        reference.resolve_precisions_to_f32(Device::Cpu);
+        assert_eq!(reference.precision, PrecisionChoice::F32);
+        assert_eq!(reference.target_precision, Some(PrecisionChoice::F32));
+        assert_eq!(reference.actor_precision, Some(PrecisionChoice::Bf16), "an explicit bf16 stays, for validate to refuse");
     }
 
     #[test]

@@ -28,6 +28,7 @@ use std::path::Path;
 use anyhow::Context;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
+use d2q_framework::layers::PrecisionChoice;
 use d2q_framework::optimizer::Adam;
 use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings};
 use rand::SeedableRng;
@@ -113,7 +114,8 @@ impl<'de> Deserialize<'de> for TargetEntropy {
 pub struct SacConfig {
     /// The keys every actor-critic algorithm reads, with SB3's SAC defaults: `hidden = [256,
     /// 256]`, `critic = "mlp"`, `lr = 3e-4` (actor, critics and `alpha`), `batch_size = 256`,
-    /// `buffer_size = 1000000`, `replay_buffer = "uniform"`, `precision = "f32"`, `gamma =
+    /// `buffer_size = 1000000`, `replay_buffer = "uniform"`, `precision = "f32"` (not
+    /// `"auto"`: SAC has not had the learning check in bf16 that TD3 and D2Q had), `gamma =
     /// 0.99`, `tau = 0.005`, and `exploration_noise = 0`: SAC explores by sampling its policy;
     /// a positive value adds Gaussian noise of that std on top, as SB3's `action_noise` does.
     #[serde(flatten)]
@@ -127,7 +129,14 @@ pub struct SacConfig {
 
 impl Default for SacConfig {
     fn default() -> Self {
-        let common = ActorCriticConfig { hidden: vec![256, 256], lr: 3e-4, batch_size: 256, exploration_noise: 0.0, ..ActorCriticConfig::default() };
+        let common = ActorCriticConfig {
+            hidden: vec![256, 256],
+            lr: 3e-4,
+            batch_size: 256,
+            exploration_noise: 0.0,
+            precision: PrecisionChoice::F32,
+            ..ActorCriticConfig::default()
+        };
         Self { common, ent_coef: EntCoef::Auto { init: 1.0 }, target_entropy: TargetEntropy::Auto }
     }
 }
@@ -386,6 +395,7 @@ algorithm_plugin!(
     "SAC (Haarnoja et al. 2018) as Stable-Baselines3's: squashed Gaussian policy, twin critics, learned entropy coefficient",
     critics: 2,
     bounds: [ActorCriticConfig::BOUNDS],
+    precisions: ActorCriticConfig::resolve_precisions,
     build: Sac::new,
 );
 

@@ -125,6 +125,7 @@ algorithm_plugin!(
     "TD3 (Fujimoto et al. 2018): twin critics, clipped double Q, delayed policy updates",
     critics: 2,
     bounds: [ActorCriticConfig::BOUNDS, TwinDelayedConfig::BOUNDS],
+    precisions: ActorCriticConfig::resolve_precisions,
     build: Td3::new,
 );
 

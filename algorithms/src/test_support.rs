@@ -6,9 +6,16 @@ use tch::{Device, Kind, Tensor};
 use d2q_framework::Batch;
 
 /// An algorithm's config parsed from `[agent]` keys in TOML (`"tau = 0.5\nhidden = [8]"`),
-/// every other key at its default: how the tests set hyperparameters, as a user would.
+/// every other key at its default: how the tests set hyperparameters, as a user would. One
+/// exception: `precision` is `"f32"` unless the keys set it, so that the numbers the tests
+/// compute by hand in float32 hold on machines where the default `"auto"` means bf16.
 pub fn config<T: serde::de::DeserializeOwned + serde::Serialize + Default>(keys: &str) -> T {
-    d2q_framework::config::parse_section(&toml::from_str(keys).expect("TOML keys")).expect("a valid config")
+    let mut table: toml::Table = toml::from_str(keys).expect("TOML keys");
+    let has_precision = toml::Table::try_from(T::default()).expect("a config serialises to a table").contains_key("precision");
+    if has_precision && !table.contains_key("precision") {
+        table.insert("precision".into(), "f32".into());
+    }
+    d2q_framework::config::parse_section(&table).expect("a valid config")
 }
 
 /// A `[n, 1]` float tensor.

@@ -7,10 +7,13 @@ use std::path::Path;
 
 use common::{assert_one_line_error, d2q, words};
 
-/// A short InvertedPendulum-v5 run (its final checkpoint kept), trained into `dir/run`.
+/// A short TD3 run on InvertedPendulum-v5 (its final checkpoint kept), trained into `dir/run`
+/// in float32 on every machine: the video test compares native and Gymnasium episodes of this
+/// policy step for step, which holds for its float32 weights (a policy trained in bf16, as
+/// `"auto"` gives on AMX, ended its first episode one step apart between the two).
 fn trained(dir: &Path) {
     let out = d2q(
-        &words("train --algo td3 --env InvertedPendulum-v5 --steps 2000 --run-dir run --quiet --set start_steps=1000 --set eval_every=1000 --set agent.hidden=[32,32]"),
+        &words("train --algo td3 --env InvertedPendulum-v5 --steps 2000 --run-dir run --quiet --set start_steps=1000 --set eval_every=1000 --set agent.hidden=[32,32] --set agent.precision=f32"),
         dir,
     );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
