@@ -7,10 +7,13 @@ Each argument is a glob of run directories (each with its eval.csv). For the fin
 evaluation) and the max average return (the highest mean of 10 consecutive evaluations, as
 `d2q report` computes it), prints each cell's mean ± population std and the p-value: the share of
 all ways to split the pooled runs into two groups of the same sizes whose difference of means is at
-least the observed one. Used for docs/results.md; needs only Python's standard library.
+least the observed one; and the 95% percentile-bootstrap interval of the difference of means (A
+minus B; 100,000 resamples of each cell with replacement, seed 0), also as a share of B's mean.
+Used for docs/results.md; needs only Python's standard library.
 """
 import csv
 import glob
+import random
 import sys
 from itertools import combinations
 from statistics import mean, pstdev
@@ -39,6 +42,14 @@ def p_value(a, b):
     return hits / splits
 
 
+def bootstrap_interval(a, b, resamples=100_000, level=0.95, seed=0):
+    """The percentile-bootstrap interval of mean(a) - mean(b), each cell resampled on its own."""
+    rng = random.Random(seed)
+    diffs = sorted(mean(rng.choices(a, k=len(a))) - mean(rng.choices(b, k=len(b))) for _ in range(resamples))
+    tail = (1 - level) / 2
+    return diffs[int(tail * resamples)], diffs[int((1 - tail) * resamples) - 1]
+
+
 def main():
     if len(sys.argv) != 3:
         sys.exit("usage: python3 benches/permutation_test.py 'RUN_DIR_GLOB_A' 'RUN_DIR_GLOB_B'")
@@ -49,7 +60,12 @@ def main():
     curves = [[returns(run) for run in runs] for runs in cells]
     for name, metric in [("final return", lambda r: r[-1]), ("max average return", max_average)]:
         a, b = ([metric(c) for c in cell] for cell in curves)
-        print(f"{name}: {mean(a):.0f} ± {pstdev(a):.0f} (n={len(a)}) against {mean(b):.0f} ± {pstdev(b):.0f} (n={len(b)}): two-sided p = {p_value(a, b):.3f}")
+        low, high = bootstrap_interval(a, b)
+        share = f" ({low / mean(b):+.0%} to {high / mean(b):+.0%})" if mean(b) > 0 else ""
+        print(
+            f"{name}: {mean(a):.0f} ± {pstdev(a):.0f} (n={len(a)}) against {mean(b):.0f} ± {pstdev(b):.0f} (n={len(b)}): "
+            f"difference {mean(a) - mean(b):+.0f}, two-sided p = {p_value(a, b):.3f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]{share}"
+        )
 
 
 if __name__ == "__main__":
