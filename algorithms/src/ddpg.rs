@@ -28,8 +28,8 @@ use crate::networks;
 pub struct DdpgConfig {
     /// `hidden`, `critic`, `lr`, `batch_size`, `buffer_size`, `replay_buffer`, `precision`,
     /// `gamma`, `tau`, `exploration_noise` (Gaussian, as the TD3 paper's DDPG). `precision`
-    /// defaults to `"f32"`, not `"auto"`: DDPG has not had the learning check in bf16 that TD3
-    /// and D2Q had (docs/results.md).
+    /// defaults to `"f32"` even if the shared default becomes `"auto"`: DDPG has not had TD3's
+    /// and D2Q's learning check in bf16 (docs/results.md).
     #[serde(flatten)]
     pub common: ActorCriticConfig,
 }

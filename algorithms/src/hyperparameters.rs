@@ -35,7 +35,8 @@ pub struct ActorCriticConfig {
     /// products with float32 weights, gradients, optimizer and outputs; much faster on CPUs with
     /// AMX, see docs/performance.md), or `"auto"`: bf16 on a CPU with AMX-BF16 or AVX512-BF16,
     /// f32 on other CPUs and with `device = "cuda"`, settled where the config is resolved (by
-    /// `d2q train`, or by `d2q sweep` for all its runs) and recorded as the one used.
+    /// `d2q train`, or by `d2q sweep` for all its runs) and recorded as the one used. `"f32"`
+    /// stays the default until bf16's learning is checked on a CPU with AMX (docs/results.md).
     pub precision: PrecisionChoice,
     /// `precision` for the online actor's pass in the policy update only (acting is float32
     /// always). Default: `precision`. With `critic_precision` and `target_precision`, what an

@@ -114,8 +114,9 @@ impl<'de> Deserialize<'de> for TargetEntropy {
 pub struct SacConfig {
     /// The keys every actor-critic algorithm reads, with SB3's SAC defaults: `hidden = [256,
     /// 256]`, `critic = "mlp"`, `lr = 3e-4` (actor, critics and `alpha`), `batch_size = 256`,
-    /// `buffer_size = 1000000`, `replay_buffer = "uniform"`, `precision = "f32"` (not
-    /// `"auto"`: SAC has not had the learning check in bf16 that TD3 and D2Q had), `gamma =
+    /// `buffer_size = 1000000`, `replay_buffer = "uniform"`, `precision = "f32"` (even if
+    /// the shared default becomes `"auto"`: SAC has not had TD3's and D2Q's learning check in
+    /// bf16), `gamma =
     /// 0.99`, `tau = 0.005`, and `exploration_noise = 0`: SAC explores by sampling its policy;
     /// a positive value adds Gaussian noise of that std on top, as SB3's `action_noise` does.
     #[serde(flatten)]

@@ -461,7 +461,7 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
         .output()
         .expect("python runs");
     let reference = String::from_utf8_lossy(&reference.stdout);
-    assert!(reference.contains("max average return: 111 ± 1 (n=3) against 101 ± 1 (n=3): two-sided p = 0.1"), "{reference}");
+    assert!(reference.contains("max average return: 111 ± 1 (n=3) against 101 ± 1 (n=3): difference +10, two-sided p = 0.1"), "{reference}");
 
     // Bad input: one line, nothing written. A pooled row still averages one config but for the
     // pooled keys: a run that also differs in a key outside the grid is refused.
