@@ -7,9 +7,10 @@ bfloat16 instructions) left only its per-seed max average returns, quoted in doc
 and repeated below; its runs were not committed. The ablation's all-float32 and all-bf16 corners
 (this AMD EPYC, no bfloat16 instructions, 10 evaluation episodes) are read from
 docs/results/bf16-ablation. Prints each comparison's difference of means and its two-sided
-permutation p-value (Monte Carlo, 200,000 seeded relabellings): bf16 against float32 within each
-study, each precision across the two studies, and the interaction, the difference of the two
-within-study differences, with precision labels relabelled within each study. Needs only Python's
+permutation p-value: exact (permutation_test.py's) for bf16 against float32 within each study and
+for each precision across the two studies; for the interaction, the difference of the two
+within-study differences, Monte Carlo over 200,000 seeded relabellings of the precision labels
+within each study. Needs only Python's
 standard library.
 """
 import glob
@@ -19,7 +20,7 @@ import sys
 from statistics import mean, pstdev
 
 sys.path.insert(0, os.path.dirname(__file__))
-from permutation_test import max_average, returns  # noqa: E402
+from permutation_test import max_average, p_value, returns  # noqa: E402
 
 EARLIER_F32 = [433, 822, 495, 593, 838, 594, 455, 774, 573]
 EARLIER_BF16 = [533, 459, 338, 380, 605, 411, 732, 455, 537]
@@ -32,14 +33,6 @@ def corner(precision):
     if len(runs) < 2:
         sys.exit(f"error: {CORNER.format(precision)} matches {len(runs)} runs; run this from the repository root")
     return [max_average(returns(run)) for run in runs]
-
-
-def p_two_groups(a, b, seed=0):
-    rng, pooled, observed, hits = random.Random(seed), a + b, abs(mean(a) - mean(b)), 0
-    for _ in range(RELABELLINGS):
-        rng.shuffle(pooled)
-        hits += abs(mean(pooled[: len(a)]) - mean(pooled[len(a) :])) >= observed - 1e-9
-    return hits / RELABELLINGS
 
 
 def interaction(earlier_bf16, earlier_f32, here_bf16, here_f32):
@@ -66,7 +59,7 @@ def main():
         ("float32: EPYC - earlier", here_f32, EARLIER_F32),
         ("bf16: EPYC - earlier", here_bf16, EARLIER_BF16),
     ]:
-        print(f"{name}: {mean(a) - mean(b):+.0f}, p = {p_two_groups(a, b):.4f}")
+        print(f"{name}: {mean(a) - mean(b):+.0f}, p = {p_value(a, b):.4f}")
     print(f"interaction (EPYC's bf16 effect - the earlier one): {interaction(EARLIER_BF16, EARLIER_F32, here_bf16, here_f32):+.0f}, "
           f"p = {p_interaction(EARLIER_BF16, EARLIER_F32, here_bf16, here_f32):.4f}")
 
