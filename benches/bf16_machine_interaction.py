@@ -1,67 +1,97 @@
-"""Does bf16's effect on TD3 depend on the machine? The earlier nine-seed study against the ablation's corners.
+"""Does bf16's effect on TD3 depend on the machine? TD3 on Hopper-v5, bf16 against float32, on three CPUs.
 
     .venv/bin/python benches/bf16_machine_interaction.py
 
-The earlier study (TD3, Hopper-v5, 100k steps, 5 evaluation episodes, an older binary on a CPU with
-bfloat16 instructions) left only its per-seed max average returns, quoted in docs/performance.md
-and repeated below; its runs were not committed. The ablation's all-float32 and all-bf16 corners
-(this AMD EPYC, no bfloat16 instructions, 10 evaluation episodes) are read from
-docs/results/bf16-ablation. Prints each comparison's difference of means and its two-sided
-permutation p-value: exact (permutation_test.py's) for bf16 against float32 within each study and
-for each precision across the two studies; for the interaction, the difference of the two
-within-study differences, Monte Carlo over 200,000 seeded relabellings of the precision labels
-within each study. Needs only Python's
-standard library.
+The studies (TD3, Hopper-v5, 100k steps, max average return):
+- earlier: an older binary on an Intel Xeon with AMX and AVX512-BF16, 5 evaluation episodes. It
+  left only its per-seed max average returns, quoted in docs/performance.md and repeated below; its
+  runs were not committed. (That binary trains bf16 byte for byte as today's does:
+  docs/results/bf16-binary-check.)
+- EPYC: the bf16 ablation's all-float32 and all-bf16 corners (AMD EPYC, no bfloat16 instructions,
+  10 evaluation episodes), read from docs/results/bf16-ablation.
+- Xeon: configs/results/bf16-td3-hopper-xeon.toml (Intel Xeon with AVX-512, no bfloat16
+  instructions, 10 evaluation episodes), read from docs/results/bf16-td3-hopper-xeon once each of
+  its cells holds 2 finished runs.
+
+Prints each cell's mean ± std; within each study bf16 minus float32 with its exact two-sided
+permutation p-value (permutation_test.py's); across each pair of studies the difference of each
+precision (exact) and the interaction, the difference of the two within-study differences (Monte
+Carlo over 200,000 seeded relabellings of the precision labels within each study); and the pooled
+effect of bf16 over all studies, relabelled within each study. Needs only Python's standard
+library.
 """
 import glob
 import os
 import random
 import sys
+from itertools import combinations
 from statistics import mean, pstdev
 
 sys.path.insert(0, os.path.dirname(__file__))
 from permutation_test import max_average, p_value, returns  # noqa: E402
 
-EARLIER_F32 = [433, 822, 495, 593, 838, 594, 455, 774, 573]
-EARLIER_BF16 = [533, 459, 338, 380, 605, 411, 732, 455, 537]
-CORNER = "docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*"
+EARLIER = {"f32": [433, 822, 495, 593, 838, 594, 455, 774, 573], "bf16": [533, 459, 338, 380, 605, 411, 732, 455, 537]}
+EPYC = "docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*"
+XEON = "docs/results/bf16-td3-hopper-xeon/runs/precision{0}_seed*"
 RELABELLINGS = 200_000
 
 
-def corner(precision):
-    runs = sorted(glob.glob(CORNER.format(precision)))
-    if len(runs) < 2:
-        sys.exit(f"error: {CORNER.format(precision)} matches {len(runs)} runs; run this from the repository root")
+def finished_runs(pattern, precision):
+    """The max average returns of the runs matching pattern whose eval.csv reached 100k steps."""
+    runs = [run for run in sorted(glob.glob(pattern.format(precision))) if open(f"{run}/eval.csv").read().splitlines()[-1].startswith("100000,")]
     return [max_average(returns(run)) for run in runs]
 
 
-def interaction(earlier_bf16, earlier_f32, here_bf16, here_f32):
-    return (mean(here_bf16) - mean(here_f32)) - (mean(earlier_bf16) - mean(earlier_f32))
+def studies():
+    found = [("earlier", EARLIER)]
+    for name, pattern in [("EPYC", EPYC), ("Xeon", XEON)]:
+        cells = {precision: finished_runs(pattern, precision) for precision in ("f32", "bf16")}
+        if name == "EPYC" and min(map(len, cells.values())) < 2:
+            sys.exit(f"error: {pattern.format('*')} holds fewer than 2 finished runs per precision; run this from the repository root")
+        if min(map(len, cells.values())) >= 2:
+            found.append((name, cells))
+    return found
 
 
-def p_interaction(eb, ef, hb, hf, seed=1):
-    rng, observed, hits = random.Random(seed), abs(interaction(eb, ef, hb, hf)), 0
-    earlier, here = eb + ef, hb + hf
+def effect(cells):
+    return mean(cells["bf16"]) - mean(cells["f32"])
+
+
+def p_relabelled(statistic, studies_cells, seed=1):
+    """Two-sided Monte Carlo p of statistic(list of cells), precision labels shuffled within each study."""
+    rng, observed, hits = random.Random(seed), abs(statistic(studies_cells)), 0
+    pools = [(cells["bf16"] + cells["f32"], len(cells["bf16"])) for cells in studies_cells]
     for _ in range(RELABELLINGS):
-        rng.shuffle(earlier)
-        rng.shuffle(here)
-        hits += abs(interaction(earlier[: len(eb)], earlier[len(eb) :], here[: len(hb)], here[len(hb) :])) >= observed - 1e-9
+        shuffled = []
+        for pool, n_bf16 in pools:
+            rng.shuffle(pool)
+            shuffled.append({"bf16": pool[:n_bf16], "f32": pool[n_bf16:]})
+        hits += abs(statistic(shuffled)) >= observed - 1e-9
     return hits / RELABELLINGS
 
 
+def pooled_effect(studies_cells):
+    bf16 = [v for cells in studies_cells for v in cells["bf16"]]
+    f32 = [v for cells in studies_cells for v in cells["f32"]]
+    return mean(bf16) - mean(f32)
+
+
 def main():
-    here_f32, here_bf16 = corner("f32"), corner("bf16")
-    for name, values in [("earlier, float32", EARLIER_F32), ("earlier, bf16", EARLIER_BF16), ("EPYC corner, float32", here_f32), ("EPYC corner, bf16", here_bf16)]:
-        print(f"{name}: {mean(values):.0f} ± {pstdev(values):.0f} (n={len(values)})")
-    for name, a, b in [
-        ("earlier: bf16 - float32", EARLIER_BF16, EARLIER_F32),
-        ("EPYC: bf16 - float32", here_bf16, here_f32),
-        ("float32: EPYC - earlier", here_f32, EARLIER_F32),
-        ("bf16: EPYC - earlier", here_bf16, EARLIER_BF16),
-    ]:
-        print(f"{name}: {mean(a) - mean(b):+.0f}, p = {p_value(a, b):.4f}")
-    print(f"interaction (EPYC's bf16 effect - the earlier one): {interaction(EARLIER_BF16, EARLIER_F32, here_bf16, here_f32):+.0f}, "
-          f"p = {p_interaction(EARLIER_BF16, EARLIER_F32, here_bf16, here_f32):.4f}")
+    found = studies()
+    for name, cells in found:
+        for precision in ("f32", "bf16"):
+            values = cells[precision]
+            print(f"{name}, {precision}: {mean(values):.0f} ± {pstdev(values):.0f} (n={len(values)})")
+    for name, cells in found:
+        print(f"{name}: bf16 - float32: {effect(cells):+.0f}, p = {p_value(cells['bf16'], cells['f32']):.4f}")
+    for (a_name, a), (b_name, b) in combinations(found, 2):
+        for precision in ("f32", "bf16"):
+            print(f"{precision}: {b_name} - {a_name}: {mean(b[precision]) - mean(a[precision]):+.0f}, p = {p_value(b[precision], a[precision]):.4f}")
+        print(f"interaction ({b_name}'s bf16 effect - {a_name}'s): {effect(b) - effect(a):+.0f}, "
+              f"p = {p_relabelled(lambda s: effect(s[1]) - effect(s[0]), [a, b]):.4f}")
+    cells = [cells for _, cells in found]
+    print(f"pooled over {', '.join(name for name, _ in found)}: bf16 - float32: {pooled_effect(cells):+.0f}, "
+          f"p = {p_relabelled(pooled_effect, cells):.4f} (relabelled within each study)")
 
 
 if __name__ == "__main__":
