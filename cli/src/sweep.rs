@@ -219,7 +219,7 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
             };
             println!("{}  {what}", run.name);
         }
-        println!("{} runs in {}: {} to train, {} finished", runs.len(), dir.display(), to_train.len(), runs.len() - to_train.len());
+        println!("{} in {}: {} to train, {} finished", count_runs(runs.len()), dir.display(), to_train.len(), runs.len() - to_train.len());
         return Ok(());
     }
 
@@ -257,13 +257,13 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     };
     if interrupt.load(Ordering::SeqCst) {
         let left = manifest.runs.iter().filter(|r| r.status == RunStatus::Pending).count();
-        anyhow::bail!("sweep {} interrupted: {trained} runs trained now, {left} left; run the same command again to resume them", dir.display());
+        anyhow::bail!("sweep {} interrupted: {} trained now, {left} left; run the same command again to resume them", dir.display(), count_runs(trained));
     }
     let failed: Vec<&ManifestRun> = manifest.runs.iter().filter(|r| r.status == RunStatus::Failed).collect();
     println!(
-        "sweep {}: {} runs: {} trained now, {} already finished, {} failed; tables: d2q report {}; plots: d2q plot {}",
+        "sweep {}: {}: {} trained now, {} already finished, {} failed; tables: d2q report {}; plots: d2q plot {}",
         dir.display(),
-        runs.len(),
+        count_runs(runs.len()),
         trained,
         runs.len() - to_train.len(),
         failed.len(),
@@ -291,6 +291,11 @@ struct Job {
     started: Instant,
     /// Whether the sweep's interruption was passed on to this run.
     stopped: bool,
+}
+
+/// "1 run", "4 runs": a count of runs for the summary lines.
+fn count_runs(n: usize) -> String {
+    if n == 1 { "1 run".to_string() } else { format!("{n} runs") }
 }
 
 /// How the runs of a sweep are trained.
@@ -586,5 +591,17 @@ impl LiveView {
 
     pub(crate) fn finish(&self) {
         self.total.finish_and_clear();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::count_runs;
+
+    #[test]
+    fn a_count_of_one_run_is_singular() {
+        assert_eq!(count_runs(0), "0 runs");
+        assert_eq!(count_runs(1), "1 run");
+        assert_eq!(count_runs(4), "4 runs");
     }
 }

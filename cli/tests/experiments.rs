@@ -572,7 +572,7 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
     assert_eq!(fs::read_dir(run.join("checkpoints")).map_or(0, |files| files.count()), 0, "no checkpoint written");
 
     let printed = stdout(&d2q(&args, dir.path()));
-    assert!(printed.contains("runs: 1 trained now, 0 already finished, 0 failed"), "{printed}");
+    assert!(printed.contains("sweep sw: 1 run: 1 trained now, 0 already finished, 0 failed"), "{printed}");
     let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
     assert!(log.contains("writes no checkpoints") && !log.contains("resuming "), "trained from the start: {log}");
     let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
