@@ -32,6 +32,7 @@ pub mod api {
 pub mod run {
     pub mod atomic_write;
     pub mod config;
+    pub mod machine;
     pub mod policy_evaluation;
     pub mod run_dir;
     pub mod trainer;

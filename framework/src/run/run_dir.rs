@@ -5,6 +5,7 @@
 //!   config.toml     every setting the run used, defaults included (re-run it with --config)
 //!   metrics.jsonl   one JSON object per line: "train" (averaged update metrics) and "eval" rows
 //!   eval.csv        step, return_mean, return_std, length_mean
+//!   machine.log     one line per start or resume: the step, d2q's version and the CPU (`machine.rs`)
 //!   events.out.tfevents.<time>.d2q   the same scalars for TensorBoard (`tensorboard --logdir runs/`)
 //!   *.safetensors   final weights of every network
 //!   checkpoints/step-<step>.ckpt   the newest checkpoints (see `checkpoint.rs`), for --resume
@@ -25,7 +26,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::api::checkpoint::Checkpoints;
 use crate::run::atomic_write::write_atomically;
+use crate::run::machine;
 use event_file::{EventFile, EVENT_FILE_PREFIX};
+
+/// Where a run records the machines it ran on.
+const MACHINE_LOG: &str = "machine.log";
 
 /// Files a run writes; an existing directory holding any of them is refused unless forced.
 const RUN_FILES: [&str; 3] = ["config.toml", "metrics.jsonl", "eval.csv"];
@@ -86,6 +91,8 @@ impl RunDir {
         };
         fs::write(path.join("config.toml"), config_toml).with_context(|| format!("cannot write {}/config.toml", path.display()))?;
         let metrics = create("metrics.jsonl")?;
+        // A forced run's machine.log starts again with it, as its other logs do.
+        drop(create(MACHINE_LOG)?);
         let mut eval = create("eval.csv")?;
         writeln!(eval, "step,return_mean,return_std,length_mean")?;
         let events = EventFile::create(path)?;
@@ -122,6 +129,14 @@ impl RunDir {
         let events_path = path.join(&lengths.events_file);
         let events = EventFile::append(events_path, open(&lengths.events_file, lengths.events)?);
         Ok(Self { path: path.to_owned(), metrics, eval, events })
+    }
+
+    /// Appends a line to `machine.log`: the step the run starts or resumes at and the machine it
+    /// runs on ([`machine::this_machine`]). Not cut back on resume: it is the run's history.
+    pub fn record_machine(&self, step: u64) -> anyhow::Result<()> {
+        let file = self.path.join(MACHINE_LOG);
+        let mut log = File::options().create(true).append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
+        writeln!(log, "step {step}: {}", machine::this_machine()).with_context(|| format!("cannot write {}", file.display()))
     }
 
     /// Flushes every log file and returns their lengths, for a checkpoint.
@@ -263,6 +278,23 @@ mod tests {
         let err = RunDir::reopen(&run, "steps = 3\n", &lengths).err().unwrap().to_string();
         assert!(err.contains("eval.csv has 5 bytes, fewer than"), "{err}");
         assert_eq!(fs::read_to_string(run.join("config.toml")).unwrap(), "steps = 2\n");
+    }
+
+    #[test]
+    fn machine_log_keeps_a_line_per_start_and_resume_until_a_forced_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
+        rd.record_machine(0).unwrap();
+        let lengths = rd.lengths().unwrap();
+        drop(rd);
+        RunDir::reopen(&run, "steps = 2\n", &lengths).unwrap().record_machine(5000).unwrap();
+        let log = fs::read_to_string(run.join("machine.log")).unwrap();
+        let steps: Vec<&str> = log.lines().map(|line| line.split_once(": d2q ").unwrap().0).collect();
+        assert_eq!(steps, ["step 0", "step 5000"], "{log}");
+        assert!(log.lines().all(|line| line.ends_with(&machine::this_machine())), "{log}");
+        drop(RunDir::create(&run, "steps = 3\n", true).unwrap());
+        assert_eq!(fs::read_to_string(run.join("machine.log")).unwrap(), "", "a forced run starts its own history");
     }
 
     fn event_files(dir: &Path) -> Vec<PathBuf> {

@@ -301,6 +301,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
             RunDir::reopen(run_dir, &run.to_toml(), &logs)?
         }
     };
+    dir.record_machine(trainer.progress.step)?;
     trainer.train(dir, options)
 }
 

@@ -1,0 +1,46 @@
+//! Which machine ran a run. The same binary, config and seed train to other numbers on another
+//! CPU (MKL and the bf16 kernels pick their code by its instruction set, so sums run in another
+//! order; docs/results.md), so `machine.log` in the run directory gets one line each time the
+//! run starts or resumes: a study that mixes machines can tell which runs trained where.
+
+/// The instruction-set flags that change what a run computes: MKL's float32 kernels differ
+/// between AVX2 and AVX-512, and bf16 products run natively only with `avx512_bf16` or
+/// `amx_bf16`.
+const NUMERIC_FLAGS: [&str; 4] = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"];
+
+/// The CPU as one line, from a `/proc/cpuinfo` text: its model name, how many logical CPUs it
+/// lists, and which of [`NUMERIC_FLAGS`] its first `flags` line has.
+pub fn describe_cpu(cpuinfo: &str) -> String {
+    let field = |key: &str| cpuinfo.lines().find_map(|line| line.split_once(':').filter(|(k, _)| k.trim() == key).map(|(_, v)| v.trim()));
+    let model = field("model name").unwrap_or("unknown CPU");
+    let cpus = cpuinfo.lines().filter(|line| line.split_once(':').is_some_and(|(k, _)| k.trim() == "processor")).count();
+    let flags: Vec<&str> = field("flags").map_or(Vec::new(), |all| NUMERIC_FLAGS.into_iter().filter(|f| all.split_whitespace().any(|g| g == *f)).collect());
+    let flags = if flags.is_empty() { "none of avx2, avx512f, avx512_bf16, amx_bf16".to_string() } else { flags.join(" ") };
+    let plural = if cpus == 1 { "" } else { "s" };
+    format!("{model}, {cpus} logical CPU{plural}, flags: {flags}")
+}
+
+/// This machine's line for `machine.log`: d2q's version and [`describe_cpu`] of its
+/// `/proc/cpuinfo` (or the architecture alone where there is none).
+pub fn this_machine() -> String {
+    let cpu = match std::fs::read_to_string("/proc/cpuinfo") {
+        Ok(cpuinfo) => describe_cpu(&cpuinfo),
+        Err(_) => format!("{} CPU (no /proc/cpuinfo)", std::env::consts::ARCH),
+    };
+    format!("d2q {}, {cpu}", env!("CARGO_PKG_VERSION"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::describe_cpu;
+
+    #[test]
+    fn a_cpu_is_described_by_its_model_count_and_numeric_flags() {
+        let two_xeons = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Processor @ 2.00GHz\nflags\t\t: fpu avx2 avx512f avx512bw\n\n\
+                         processor\t: 1\nmodel name\t: Intel(R) Xeon(R) Processor @ 2.00GHz\nflags\t\t: fpu avx2 avx512f avx512bw\n";
+        assert_eq!(describe_cpu(two_xeons), "Intel(R) Xeon(R) Processor @ 2.00GHz, 2 logical CPUs, flags: avx2 avx512f");
+        let sapphire_rapids = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n";
+        assert_eq!(describe_cpu(sapphire_rapids), "Intel(R) Xeon(R) Platinum 8480+, 1 logical CPU, flags: avx2 avx512f avx512_bf16 amx_bf16");
+        assert_eq!(describe_cpu("flags\t: fpu amx_bf16x\n"), "unknown CPU, 0 logical CPUs, flags: none of avx2, avx512f, avx512_bf16, amx_bf16");
+    }
+}
