@@ -87,8 +87,12 @@ pub fn cpu_has_bf16_products() -> bool {
 
 /// Whether the first `flags` line of a `/proc/cpuinfo` text lists `amx_bf16` or `avx512_bf16`.
 pub fn cpuinfo_has_bf16_products(cpuinfo: &str) -> bool {
-    let flags = cpuinfo.lines().find_map(|line| line.split_once(':').filter(|(key, _)| key.trim() == "flags").map(|(_, flags)| flags));
-    flags.is_some_and(|flags| flags.split_whitespace().any(|flag| flag == "amx_bf16" || flag == "avx512_bf16"))
+    cpuinfo_field(cpuinfo, "flags").is_some_and(|flags| flags.split_whitespace().any(|flag| flag == "amx_bf16" || flag == "avx512_bf16"))
+}
+
+/// The value of the first `key : value` line of a `/proc/cpuinfo` text (the first CPU's), trimmed.
+pub fn cpuinfo_field<'a>(cpuinfo: &'a str, key: &str) -> Option<&'a str> {
+    cpuinfo.lines().find_map(|line| line.split_once(':').filter(|(k, _)| k.trim() == key).map(|(_, value)| value.trim()))
 }
 
 /// A linear layer `y = x W^T + b`, initialised exactly as PyTorch's `nn.Linear` (and so as the

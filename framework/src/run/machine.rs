@@ -3,6 +3,8 @@
 //! order; docs/results.md), so `machine.log` in the run directory gets one line each time the
 //! run starts or resumes: a study that mixes machines can tell which runs trained where.
 
+use crate::nn::layers::cpuinfo_field;
+
 /// The instruction-set flags that change what a run computes: MKL's float32 kernels differ
 /// between AVX2 and AVX-512, and bf16 products run natively only with `avx512_bf16` or
 /// `amx_bf16`.
@@ -11,11 +13,11 @@ const NUMERIC_FLAGS: [&str; 4] = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"];
 /// The CPU as one line, from a `/proc/cpuinfo` text: its model name, how many logical CPUs it
 /// lists, and which of [`NUMERIC_FLAGS`] its first `flags` line has.
 pub fn describe_cpu(cpuinfo: &str) -> String {
-    let field = |key: &str| cpuinfo.lines().find_map(|line| line.split_once(':').filter(|(k, _)| k.trim() == key).map(|(_, v)| v.trim()));
-    let model = field("model name").unwrap_or("unknown CPU");
+    let model = cpuinfo_field(cpuinfo, "model name").unwrap_or("unknown CPU");
     let cpus = cpuinfo.lines().filter(|line| line.split_once(':').is_some_and(|(k, _)| k.trim() == "processor")).count();
-    let flags: Vec<&str> = field("flags").map_or(Vec::new(), |all| NUMERIC_FLAGS.into_iter().filter(|f| all.split_whitespace().any(|g| g == *f)).collect());
-    let flags = if flags.is_empty() { "none of avx2, avx512f, avx512_bf16, amx_bf16".to_string() } else { flags.join(" ") };
+    let flags: Vec<&str> =
+        cpuinfo_field(cpuinfo, "flags").map_or(Vec::new(), |all| NUMERIC_FLAGS.into_iter().filter(|f| all.split_whitespace().any(|g| g == *f)).collect());
+    let flags = if flags.is_empty() { format!("none of {}", NUMERIC_FLAGS.join(", ")) } else { flags.join(" ") };
     let plural = if cpus == 1 { "" } else { "s" };
     format!("{model}, {cpus} logical CPU{plural}, flags: {flags}")
 }
