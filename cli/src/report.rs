@@ -206,6 +206,12 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     if let Some((baseline, comparisons)) = &versus {
         markdown += &comparison_markdown(&set, baseline, comparisons, args.runs.window);
     }
+    let machines = machines_by_kind(&set);
+    markdown += &machines_markdown(&set, &machines);
+    let recorded = machines.iter().filter(|m| !m.kinds.is_empty()).count();
+    if recorded > 1 {
+        eprintln!("note: the runs trained on {recorded} CPU kinds (machine.log); the report's Machines section says which cells ran where");
+    }
     let csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
     match &args.out {
         Some(out) => {
@@ -372,6 +378,62 @@ pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparis
     out
 }
 
+/// The runs that trained on one sequence of CPU kinds.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MachineGroup {
+    /// The kinds in the order the runs trained on them (one unless they resumed on another
+    /// kind); empty for runs without a `machine.log`.
+    pub kinds: Vec<String>,
+    /// `(label, env, runs)` per cell, in the table's order.
+    pub cells: Vec<(String, String, usize)>,
+}
+
+/// The report's runs grouped by the CPU kinds they trained on, in order of first appearance,
+/// the runs without a `machine.log` last.
+pub fn machines_by_kind(set: &RunSet) -> Vec<MachineGroup> {
+    let mut groups: Vec<MachineGroup> = Vec::new();
+    for cell in &set.cells {
+        for run in &cell.runs {
+            let index = match groups.iter().position(|g| g.kinds == run.record.machines) {
+                Some(index) => index,
+                None => {
+                    groups.push(MachineGroup { kinds: run.record.machines.clone(), cells: Vec::new() });
+                    groups.len() - 1
+                }
+            };
+            let cells = &mut groups[index].cells;
+            match cells.iter_mut().find(|(label, env, _)| *label == cell.label && *env == cell.env) {
+                Some((_, _, runs)) => *runs += 1,
+                None => cells.push((cell.label.clone(), cell.env.clone(), 1)),
+            }
+        }
+    }
+    groups.sort_by_key(|g| g.kinds.is_empty());
+    groups
+}
+
+/// The "Machines" section: which CPU kinds each cell's runs trained on. Empty when no run has a
+/// `machine.log` (runs from before d2q wrote one).
+pub fn machines_markdown(set: &RunSet, groups: &[MachineGroup]) -> String {
+    if groups.iter().all(|g| g.kinds.is_empty()) {
+        return String::new();
+    }
+    let mut out = "
+## Machines
+
+The CPU kinds the runs trained on (their `machine.log`): the same config and seed train to other numbers on another kind, \
+                   so cells compare like with like when their runs trained on the same kinds.\n\n| CPU | runs | cells |\n|---|---|---|\n"
+        .to_owned();
+    for group in groups {
+        let cpu = if group.kinds.is_empty() { "not recorded (trained before d2q wrote machine.log)".to_owned() } else { group.kinds.join(", then ") };
+        let runs: usize = group.cells.iter().map(|(_, _, n)| n).sum();
+        let cells: Vec<String> =
+            group.cells.iter().map(|(label, env, n)| if set.envs.len() == 1 { format!("{label}: {n}") } else { format!("{label} on {env}: {n}") }).collect();
+        out += &format!("| {cpu} | {runs} | {} |\n", cells.join("; "));
+    }
+    out
+}
+
 /// Quotes a CSV field that holds a comma, a quote or a line break.
 fn csv_field(text: &str) -> String {
     if text.contains([',', '"', '\n']) {
@@ -424,5 +486,40 @@ mod tests {
         assert_eq!(threshold_for(&parsed[1..], "Ant-v5"), None);
         assert!(parse_threshold("Hopper-v5=lots").unwrap_err().contains("ENV=RETURN"));
         assert!(parse_threshold("nan").is_err());
+    }
+
+    fn run_on(label: &str, machines: &[&str]) -> crate::run_set::LabelledRun {
+        let record = crate::run_record::RunRecord {
+            dir: PathBuf::from(label),
+            config: d2q_framework::config::RunConfig::default(),
+            curve: vec![(0, 1.0)],
+            machines: machines.iter().map(|m| m.to_string()).collect(),
+        };
+        crate::run_set::LabelledRun { record, label: label.into(), point: Vec::new(), pooled: Vec::new() }
+    }
+
+    #[test]
+    fn the_machines_section_groups_runs_by_the_cpu_kinds_they_trained_on() {
+        let (xeon, epyc) = ("Xeon, flags: avx2 avx512f", "EPYC, flags: avx2");
+        let cell = |label: &str, runs| Cell { label: label.into(), env: "Hopper-v5".into(), runs };
+        let cells = vec![
+            cell("f32", vec![run_on("f32", &[]), run_on("f32", &[xeon]), run_on("f32", &[xeon])]),
+            cell("bf16", vec![run_on("bf16", &[xeon, epyc]), run_on("bf16", &[xeon]), run_on("bf16", &[])]),
+        ];
+        let set = RunSet { labels: vec!["f32".into(), "bf16".into()], envs: vec!["Hopper-v5".into()], cells, skipped: 0 };
+        let groups = machines_by_kind(&set);
+        assert_eq!(groups.len(), 3);
+        assert_eq!(
+            groups[0],
+            MachineGroup { kinds: vec![xeon.into()], cells: vec![("f32".into(), "Hopper-v5".into(), 2), ("bf16".into(), "Hopper-v5".into(), 1)] }
+        );
+        assert_eq!(groups[2].kinds, Vec::<String>::new(), "runs without machine.log come last");
+        let text = machines_markdown(&set, &groups);
+        assert!(text.contains("| Xeon, flags: avx2 avx512f | 3 | f32: 2; bf16: 1 |\n"), "{text}");
+        assert!(text.contains("| Xeon, flags: avx2 avx512f, then EPYC, flags: avx2 | 1 | bf16: 1 |\n"), "{text}");
+        assert!(text.contains("| not recorded (trained before d2q wrote machine.log) | 2 | f32: 1; bf16: 1 |\n"), "{text}");
+
+        let unrecorded = RunSet { cells: vec![cell("f32", vec![run_on("f32", &[])])], ..set };
+        assert_eq!(machines_markdown(&unrecorded, &machines_by_kind(&unrecorded)), "", "no section without any machine.log");
     }
 }

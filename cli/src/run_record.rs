@@ -5,6 +5,7 @@ use std::fs;
 use std::path::{Path, PathBuf};
 
 use d2q_framework::config::RunConfig;
+use d2q_framework::run::machine;
 
 /// A run directory's `config.toml` and `eval.csv`.
 #[derive(Clone, Debug)]
@@ -15,6 +16,9 @@ pub struct RunRecord {
     pub config: RunConfig,
     /// `(step, return_mean)` of every evaluation written so far.
     pub curve: Vec<(u64, f64)>,
+    /// The CPU kinds it trained on, from `machine.log`, in the order it first ran on each (more
+    /// than one when it resumed on another kind); empty for a run from before d2q wrote that file.
+    pub machines: Vec<String>,
 }
 
 /// Whether `dir` holds the files of a run (it may be unfinished).
@@ -56,7 +60,8 @@ impl RunRecord {
                 expected.get(i).map_or("no further step".to_owned(), |s| format!("step {s}"))
             );
         }
-        Ok(Self { dir: dir.to_owned(), config, curve })
+        let machines = read_machine_log(&dir.join("machine.log"))?;
+        Ok(Self { dir: dir.to_owned(), config, curve, machines })
     }
 
     /// A run is finished when `eval.csv` holds every evaluation its config implies, the last at
@@ -106,6 +111,26 @@ pub fn config_differences(a: &RunConfig, b: &RunConfig, compared: impl Fn(&str) 
         .filter(|key| value(&a, key) != value(&b, key))
         .map(|key| format!("`{key}` ({} vs {})", show(value(&a, key)), show(value(&b, key))))
         .collect()
+}
+
+/// The distinct CPU kinds ([`machine::cpu_kind`]) of a `machine.log`, in order; empty when the
+/// file is missing.
+fn read_machine_log(path: &Path) -> anyhow::Result<Vec<String>> {
+    let text = match fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => anyhow::bail!("cannot read {}: {e}", path.display()),
+    };
+    let mut kinds: Vec<String> = Vec::new();
+    for (i, line) in text.lines().enumerate().filter(|(_, line)| !line.trim().is_empty()) {
+        let kind = machine::cpu_kind(line).ok_or_else(|| {
+            anyhow::anyhow!("{}: line {} is not `step N: d2q VERSION, CPU` as d2q writes it; restore the file or delete it", path.display(), i + 1)
+        })?;
+        if !kinds.contains(&kind) {
+            kinds.push(kind);
+        }
+    }
+    Ok(kinds)
 }
 
 /// `(step, return_mean)` rows of an `eval.csv` (header `step,return_mean,...`).
@@ -189,5 +214,21 @@ mod tests {
         fs::write(dir.path().join("config.toml"), "stepz = 3\n").unwrap();
         let err = RunRecord::read(dir.path()).unwrap_err().to_string();
         assert!(err.contains("not a d2q run config") && err.contains("stepz"), "{err}");
+    }
+
+    #[test]
+    fn machine_log_gives_the_cpu_kinds_a_run_trained_on_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        write_run(dir.path(), 300, 100, "0,-5,0,1\n");
+        assert!(RunRecord::read(dir.path()).unwrap().machines.is_empty(), "no machine.log: no kinds");
+        let xeon = "Intel(R) Xeon(R) Processor @ 2.00GHz, 2 logical CPUs, flags: avx2 avx512f";
+        let epyc = "AMD EPYC 7B13, 2 logical CPUs, flags: avx2";
+        let log = format!("step 0: d2q 0.1.0, {xeon}\nstep 100: d2q 0.1.0, {epyc}\n\nstep 200: d2q 0.1.0, {xeon}\n");
+        fs::write(dir.path().join("machine.log"), log).unwrap();
+        let machines = RunRecord::read(dir.path()).unwrap().machines;
+        assert_eq!(machines, ["Intel(R) Xeon(R) Processor @ 2.00GHz, flags: avx2 avx512f", "AMD EPYC 7B13, flags: avx2"]);
+        fs::write(dir.path().join("machine.log"), format!("step 0: d2q 0.1.0, {xeon}\ngarbage\n")).unwrap();
+        let err = RunRecord::read(dir.path()).unwrap_err().to_string();
+        assert!(err.contains("machine.log: line 2") && err.contains("delete it"), "{err}");
     }
 }

@@ -295,7 +295,11 @@ struct Job {
 
 /// "1 run", "4 runs": a count of runs for the summary lines.
 fn count_runs(n: usize) -> String {
-    if n == 1 { "1 run".to_string() } else { format!("{n} runs") }
+    if n == 1 {
+        "1 run".to_string()
+    } else {
+        format!("{n} runs")
+    }
 }
 
 /// How the runs of a sweep are trained.

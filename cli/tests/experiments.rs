@@ -121,6 +121,31 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     assert_one_line_error(&out, &["--fail-below", "ENV=RETURN"]);
 }
 
+#[test]
+fn report_says_which_cpu_kinds_each_cell_trained_on_and_notes_a_mix() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = synthetic_table(dir.path());
+    let xeon = "Intel(R) Xeon(R) Processor @ 2.00GHz, 2 logical CPUs, flags: avx2 avx512f";
+    for (run, cpu) in runs.iter().zip([xeon, xeon, "AMD EPYC 7B13, 2 logical CPUs, flags: avx2"]) {
+        fs::write(Path::new(run).join("machine.log"), format!("step 0: d2q 0.1.0, {cpu}\n")).unwrap();
+    }
+    let mut args: Vec<&str> = vec!["report"];
+    args.extend(runs.iter().map(String::as_str));
+    let out = d2q(&args, dir.path());
+    let markdown = stdout(&out);
+    assert!(markdown.contains("| Intel(R) Xeon(R) Processor @ 2.00GHz, flags: avx2 avx512f | 2 | d2q on Hopper-v5: 2 |"), "{markdown}");
+    assert!(markdown.contains("| AMD EPYC 7B13, flags: avx2 | 1 | d2q on Hopper-v5: 1 |"), "{markdown}");
+    assert!(
+        markdown.contains("| not recorded (trained before d2q wrote machine.log) | 6 | d2q on Hopper-v5: 2; td3 on Hopper-v5: 3; d2q on Reacher-v5: 1 |"),
+        "{markdown}"
+    );
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("note: the runs trained on 2 CPU kinds"), "{stderr}");
+
+    fs::write(Path::new(&runs[0]).join("machine.log"), "step 0: somewhere\n").unwrap();
+    assert_one_line_error(&d2q(&args, dir.path()), &["machine.log: line 1", "delete it"]);
+}
+
 /// Decodes a PNG: (width, height, number of distinct colours, whether `colour` occurs).
 fn png_facts(path: &Path, colour: [u8; 3]) -> (u32, u32, usize, bool) {
     let decoder = png::Decoder::new(std::io::BufReader::new(fs::File::open(path).unwrap()));

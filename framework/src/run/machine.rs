@@ -32,9 +32,23 @@ pub fn this_machine() -> String {
     format!("d2q {}, {cpu}", env!("CARGO_PKG_VERSION"))
 }
 
+/// The CPU kind a `machine.log` line names: its model and numeric flags, without the step, d2q's
+/// version or the CPU count, which change nothing a run computes. Runs of one kind train the
+/// same config and seed to the same numbers. `None` for a line not of the form
+/// `step N: d2q VERSION, CPU`.
+pub fn cpu_kind(line: &str) -> Option<String> {
+    let (step, machine) = line.split_once(": ")?;
+    step.strip_prefix("step ")?.parse::<u64>().ok()?;
+    let (_version, cpu) = machine.strip_prefix("d2q ")?.split_once(", ")?;
+    let Some((head, flags)) = cpu.rsplit_once(", flags: ") else { return Some(cpu.trim().to_owned()) };
+    let is_count = |count: &str| count.strip_suffix(" logical CPUs").or_else(|| count.strip_suffix(" logical CPU")).is_some_and(|n| n.parse::<usize>().is_ok());
+    let model = head.rsplit_once(", ").filter(|(_, count)| is_count(count)).map_or(head, |(model, _)| model);
+    Some(format!("{model}, flags: {}", flags.trim()))
+}
+
 #[cfg(test)]
 mod tests {
-    use super::describe_cpu;
+    use super::{cpu_kind, describe_cpu, this_machine};
 
     #[test]
     fn a_cpu_is_described_by_its_model_count_and_numeric_flags() {
@@ -44,5 +58,21 @@ mod tests {
         let sapphire_rapids = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n";
         assert_eq!(describe_cpu(sapphire_rapids), "Intel(R) Xeon(R) Platinum 8480+, 1 logical CPU, flags: avx2 avx512f avx512_bf16 amx_bf16");
         assert_eq!(describe_cpu("flags\t: fpu amx_bf16x\n"), "unknown CPU, 0 logical CPUs, flags: none of avx2, avx512f, avx512_bf16, amx_bf16");
+    }
+
+    #[test]
+    fn a_machine_log_line_gives_its_cpu_kind_without_step_version_or_count() {
+        let line = "step 55000: d2q 0.1.0, Intel(R) Xeon(R) Processor @ 2.00GHz, 2 logical CPUs, flags: avx2 avx512f";
+        assert_eq!(cpu_kind(line).as_deref(), Some("Intel(R) Xeon(R) Processor @ 2.00GHz, flags: avx2 avx512f"));
+        let other = "step 0: d2q 0.2.0, Intel(R) Xeon(R) Processor @ 2.00GHz, 16 logical CPUs, flags: avx2 avx512f";
+        assert_eq!(cpu_kind(other), cpu_kind(line), "the step, version and CPU count do not change the kind");
+        let one = "step 0: d2q 0.1.0, AMD EPYC 7B13, 1 logical CPU, flags: avx2";
+        assert_eq!(cpu_kind(one).as_deref(), Some("AMD EPYC 7B13, flags: avx2"));
+        assert_eq!(cpu_kind("step 0: d2q 0.1.0, aarch64 CPU (no /proc/cpuinfo)").as_deref(), Some("aarch64 CPU (no /proc/cpuinfo)"));
+        let this = cpu_kind(&format!("step 0: {}", this_machine())).expect("this machine's own line parses");
+        assert!(!this.contains("logical CPU") && !this.contains("d2q"), "{this}");
+        for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
+            assert_eq!(cpu_kind(bad), None, "{bad:?}");
+        }
     }
 }
