@@ -214,10 +214,15 @@ fn sweep_command(dir: &Path, out: &str, backend: &str, cluster: Option<&Cluster>
     command
 }
 
-/// Runs `command` to its end, killing it after three minutes.
+/// How long a sweep of these tests may take before it counts as hung. A guard, not a speed check:
+/// idle, each takes under a minute, but beside other training on a 2-core machine a 2-run sweep
+/// took over three minutes.
+const HANG_GUARD: Duration = Duration::from_secs(600);
+
+/// Runs `command` to its end, killing it after [`HANG_GUARD`].
 fn finish(command: &mut Command) -> Output {
     let child = command.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    wait_at_most(child, Duration::from_secs(180))
+    wait_at_most(child, HANG_GUARD)
 }
 
 fn wait_at_most(mut child: Child, limit: Duration) -> Output {
@@ -280,7 +285,7 @@ fn sweep_on_two_nodes(steps: u64) -> (Cluster, tempfile::TempDir, Child) {
 /// Asserts the sweep finished every run, and that Ray ran run `name` twice, the second time
 /// resuming it from a checkpoint, to the local backend's files.
 fn assert_retried_and_resumed(sweep: Child, dir: &Path, name: &str) {
-    let printed = assert_success(&wait_at_most(sweep, Duration::from_secs(180)));
+    let printed = assert_success(&wait_at_most(sweep, HANG_GUARD));
     assert!(printed.contains("4 runs: 4 trained now, 0 already finished, 0 failed"), "{printed}");
     let sweep_dir = dir.join("sw");
     assert_eq!(attempts(&sweep_dir, name), 2, "Ray ran the task again");
