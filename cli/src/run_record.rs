@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use d2q_framework::config::RunConfig;
 use d2q_framework::run::machine;
+use d2q_framework::run::run_dir::MACHINE_LOG;
 
 /// A run directory's `config.toml` and `eval.csv`.
 #[derive(Clone, Debug)]
@@ -60,7 +61,7 @@ impl RunRecord {
                 expected.get(i).map_or("no further step".to_owned(), |s| format!("step {s}"))
             );
         }
-        let machines = read_machine_log(&dir.join("machine.log"))?;
+        let machines = read_machine_log(&dir.join(MACHINE_LOG))?;
         Ok(Self { dir: dir.to_owned(), config, curve, machines })
     }
 

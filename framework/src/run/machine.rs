@@ -32,10 +32,16 @@ pub fn this_machine() -> String {
     format!("d2q {}, {cpu}", env!("CARGO_PKG_VERSION"))
 }
 
+/// The `machine.log` line of a run that starts or resumes at `step` on this machine:
+/// `step N: ` and [`this_machine`]. [`cpu_kind`] reads it back.
+pub fn log_line(step: u64) -> String {
+    format!("step {step}: {}", this_machine())
+}
+
 /// The CPU kind a `machine.log` line names: its model and numeric flags, without the step, d2q's
 /// version or the CPU count, which change nothing a run computes. Runs of one kind train the
 /// same config and seed to the same numbers. `None` for a line not of the form
-/// `step N: d2q VERSION, CPU`.
+/// `step N: d2q VERSION, CPU` ([`log_line`]).
 pub fn cpu_kind(line: &str) -> Option<String> {
     let (step, machine) = line.split_once(": ")?;
     step.strip_prefix("step ")?.parse::<u64>().ok()?;
@@ -48,7 +54,7 @@ pub fn cpu_kind(line: &str) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{cpu_kind, describe_cpu, this_machine};
+    use super::{cpu_kind, describe_cpu, log_line, this_machine};
 
     #[test]
     fn a_cpu_is_described_by_its_model_count_and_numeric_flags() {
@@ -69,8 +75,10 @@ mod tests {
         let one = "step 0: d2q 0.1.0, AMD EPYC 7B13, 1 logical CPU, flags: avx2";
         assert_eq!(cpu_kind(one).as_deref(), Some("AMD EPYC 7B13, flags: avx2"));
         assert_eq!(cpu_kind("step 0: d2q 0.1.0, aarch64 CPU (no /proc/cpuinfo)").as_deref(), Some("aarch64 CPU (no /proc/cpuinfo)"));
-        let this = cpu_kind(&format!("step 0: {}", this_machine())).expect("this machine's own line parses");
+        let this = cpu_kind(&log_line(0)).expect("this machine's own line parses");
         assert!(!this.contains("logical CPU") && !this.contains("d2q"), "{this}");
+        assert_eq!(cpu_kind(&log_line(123_000)), Some(this), "the step does not change the kind");
+        assert_eq!(log_line(7), format!("step 7: {}", this_machine()));
         for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
             assert_eq!(cpu_kind(bad), None, "{bad:?}");
         }

@@ -29,8 +29,8 @@ use crate::run::atomic_write::write_atomically;
 use crate::run::machine;
 use event_file::{EventFile, EVENT_FILE_PREFIX};
 
-/// Where a run records the machines it ran on.
-const MACHINE_LOG: &str = "machine.log";
+/// Where a run records the machines it ran on, one [`machine::log_line`] per start or resume.
+pub const MACHINE_LOG: &str = "machine.log";
 
 /// Files a run writes; an existing directory holding any of them is refused unless forced.
 const RUN_FILES: [&str; 3] = ["config.toml", "metrics.jsonl", "eval.csv"];
@@ -132,11 +132,11 @@ impl RunDir {
     }
 
     /// Appends a line to `machine.log`: the step the run starts or resumes at and the machine it
-    /// runs on ([`machine::this_machine`]). Not cut back on resume: it is the run's history.
+    /// runs on ([`machine::log_line`]). Not cut back on resume: it is the run's history.
     pub fn record_machine(&self, step: u64) -> anyhow::Result<()> {
         let file = self.path.join(MACHINE_LOG);
         let mut log = File::options().create(true).append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
-        writeln!(log, "step {step}: {}", machine::this_machine()).with_context(|| format!("cannot write {}", file.display()))
+        writeln!(log, "{}", machine::log_line(step)).with_context(|| format!("cannot write {}", file.display()))
     }
 
     /// Flushes every log file and returns their lengths, for a checkpoint.
@@ -289,12 +289,10 @@ mod tests {
         let lengths = rd.lengths().unwrap();
         drop(rd);
         RunDir::reopen(&run, "steps = 2\n", &lengths).unwrap().record_machine(5000).unwrap();
-        let log = fs::read_to_string(run.join("machine.log")).unwrap();
-        let steps: Vec<&str> = log.lines().map(|line| line.split_once(": d2q ").unwrap().0).collect();
-        assert_eq!(steps, ["step 0", "step 5000"], "{log}");
-        assert!(log.lines().all(|line| line.ends_with(&machine::this_machine())), "{log}");
+        let log = fs::read_to_string(run.join(MACHINE_LOG)).unwrap();
+        assert_eq!(log, format!("{}\n{}\n", machine::log_line(0), machine::log_line(5000)));
         drop(RunDir::create(&run, "steps = 3\n", true).unwrap());
-        assert_eq!(fs::read_to_string(run.join("machine.log")).unwrap(), "", "a forced run starts its own history");
+        assert_eq!(fs::read_to_string(run.join(MACHINE_LOG)).unwrap(), "", "a forced run starts its own history");
     }
 
     fn event_files(dir: &Path) -> Vec<PathBuf> {
