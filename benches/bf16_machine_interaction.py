@@ -13,11 +13,13 @@ The studies (TD3, Hopper-v5, 100k steps, max average return):
   instructions, 10 evaluation episodes), read from docs/results/bf16-td3-hopper-xeon once each of
   its cells holds 2 finished runs.
 
-Prints each cell's mean ± std; within each study bf16 minus float32 with its exact two-sided
+Prints each cell's mean ± std; within each study bf16 minus float32 with its two-sided
 permutation p-value (permutation_test.py's); across each pair of studies the difference of each
-precision (exact) and the interaction, the difference of the two within-study differences (Monte
+precision and the interaction, the difference of the two within-study differences (Monte
 Carlo over 200,000 seeded relabellings of the precision labels within each study); and the pooled
-effect of bf16 over all studies, relabelled within each study. Needs only Python's standard
+effect of bf16 over all studies, relabelled within each study, with its 95% bootstrap interval
+(each cell resampled within its study). p-values between two cells are exact up to a million
+splits, Monte Carlo beyond (permutation_test.py). Needs only Python's standard
 library.
 """
 import glob
@@ -28,12 +30,13 @@ from itertools import combinations
 from statistics import mean, pstdev
 
 sys.path.insert(0, os.path.dirname(__file__))
-from permutation_test import max_average, p_value, returns  # noqa: E402
+from permutation_test import bootstrap_interval, max_average, p_value, returns  # noqa: E402
 
 EARLIER = {"f32": [433, 822, 495, 593, 838, 594, 455, 774, 573], "bf16": [533, 459, 338, 380, 605, 411, 732, 455, 537]}
 EPYC = "docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*"
 XEON = "docs/results/bf16-td3-hopper-xeon/runs/precision{0}_seed*"
 RELABELLINGS = 200_000
+RESAMPLES = 100_000
 
 
 def finished_runs(pattern, precision):
@@ -76,6 +79,16 @@ def pooled_effect(studies_cells):
     return mean(bf16) - mean(f32)
 
 
+def pooled_interval(studies_cells, level=0.95, seed=0):
+    """The percentile-bootstrap interval of pooled_effect, each cell of each study resampled on its own."""
+    rng = random.Random(seed)
+    effects = sorted(
+        pooled_effect([{p: rng.choices(cells[p], k=len(cells[p])) for p in ("bf16", "f32")} for cells in studies_cells]) for _ in range(RESAMPLES)
+    )
+    tail = (1 - level) / 2
+    return effects[int(tail * RESAMPLES)], effects[int((1 - tail) * RESAMPLES) - 1]
+
+
 def main():
     found = studies()
     for name, cells in found:
@@ -83,15 +96,19 @@ def main():
             values = cells[precision]
             print(f"{name}, {precision}: {mean(values):.0f} ± {pstdev(values):.0f} (n={len(values)})")
     for name, cells in found:
-        print(f"{name}: bf16 - float32: {effect(cells):+.0f}, p = {p_value(cells['bf16'], cells['f32']):.4f}")
+        low, high = bootstrap_interval(cells["bf16"], cells["f32"])
+        print(f"{name}: bf16 - float32: {effect(cells):+.0f}, p = {p_value(cells['bf16'], cells['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
     for (a_name, a), (b_name, b) in combinations(found, 2):
         for precision in ("f32", "bf16"):
             print(f"{precision}: {b_name} - {a_name}: {mean(b[precision]) - mean(a[precision]):+.0f}, p = {p_value(b[precision], a[precision]):.4f}")
         print(f"interaction ({b_name}'s bf16 effect - {a_name}'s): {effect(b) - effect(a):+.0f}, "
               f"p = {p_relabelled(lambda s: effect(s[1]) - effect(s[0]), [a, b]):.4f}")
     cells = [cells for _, cells in found]
+    low, high = pooled_interval(cells)
+    f32_mean = mean(v for c in cells for v in c["f32"])
     print(f"pooled over {', '.join(name for name, _ in found)}: bf16 - float32: {pooled_effect(cells):+.0f}, "
-          f"p = {p_relabelled(pooled_effect, cells):.4f} (relabelled within each study)")
+          f"p = {p_relabelled(pooled_effect, cells):.4f} (relabelled within each study), "
+          f"95% bootstrap interval [{low:+.0f}, {high:+.0f}] ({low / f32_mean:+.0%} to {high / f32_mean:+.0%} of float32's {f32_mean:.0f})")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Exact two-sided permutation test of two cells' final and max average returns.
+"""Two-sided permutation test of two cells' final and max average returns.
 
     python3 benches/permutation_test.py 'docs/results/mujoco-100k/d2q/runs/td3_Hopper-v5_seed*' \
         'docs/results/mujoco-100k/d2q/runs/d2q_Hopper-v5_seed*'
@@ -7,7 +7,9 @@ Each argument is a glob of run directories (each with its eval.csv). For the fin
 evaluation) and the max average return (the highest mean of 10 consecutive evaluations, as
 `d2q report` computes it), prints each cell's mean ± population std and the p-value: the share of
 all ways to split the pooled runs into two groups of the same sizes whose difference of means is at
-least the observed one; and the 95% percentile-bootstrap interval of the difference of means (A
+least the observed one (every split when there are at most a million, as for 10 runs against 10;
+beyond, as for 20 against 20, 100,000 seeded random splits, `(1 + hits) / (1 + 100000)`, as
+`d2q report` counts them); and the 95% percentile-bootstrap interval of the difference of means (A
 minus B; 100,000 resamples of each cell with replacement, seed 0), also as a share of B's mean.
 Used for docs/results.md; needs only Python's standard library.
 """
@@ -16,9 +18,12 @@ import glob
 import random
 import sys
 from itertools import combinations
+from math import comb
 from statistics import mean, pstdev
 
 WINDOW = 10
+EXACT_SPLITS = 1_000_000
+RANDOM_SPLITS = 100_000
 
 
 def returns(run_dir):
@@ -31,15 +36,24 @@ def max_average(values):
     return max(mean(values[i:i + window]) for i in range(len(values) - window + 1))
 
 
-def p_value(a, b):
+def p_value(a, b, seed=0):
+    """Two-sided p of mean(a) - mean(b): over every split of the pooled runs into groups of a's and
+    b's sizes when there are at most EXACT_SPLITS, else over RANDOM_SPLITS seeded random ones
+    (counting the observed split once more, so the p is never 0)."""
     pooled, observed = a + b, abs(mean(a) - mean(b))
-    splits = hits = 0
-    for chosen in combinations(range(len(pooled)), len(a)):
-        left = [pooled[i] for i in chosen]
-        right = [pooled[i] for i in range(len(pooled)) if i not in chosen]
-        splits += 1
-        hits += abs(mean(left) - mean(right)) >= observed - 1e-9
-    return hits / splits
+    total_sum, n_a, n_b = sum(pooled), len(a), len(b)
+    exact = comb(len(pooled), n_a) <= EXACT_SPLITS
+    if exact:
+        splits = combinations(pooled, n_a)
+    else:
+        rng = random.Random(seed)
+        splits = (rng.sample(pooled, n_a) for _ in range(RANDOM_SPLITS))
+    total = hits = 0
+    for left in splits:
+        left_sum = sum(left)
+        total += 1
+        hits += abs(left_sum / n_a - (total_sum - left_sum) / n_b) >= observed - 1e-9
+    return hits / total if exact else (1 + hits) / (1 + total)
 
 
 def bootstrap_interval(a, b, resamples=100_000, level=0.95, seed=0):
