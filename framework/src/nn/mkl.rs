@@ -351,6 +351,36 @@ mod tests {
         }
     }
 
+    /// At the shapes a Hopper-v5 update multiplies (batch 100, the 400-300 critic, obs + act 14),
+    /// where MKL picks other kernels than at toy sizes and by CPU: MKL's bf16 product is the
+    /// float32 sum of the exact products of the rounded operands, to float32 summation error
+    /// (an output rounded to bfloat16 is 300 times further off: 3e-3 of the sum of |products|).
+    #[test]
+    fn bf16_products_at_the_networks_shapes_are_exact_products_summed_in_float32() {
+        let round = |v: &[f32]| v.iter().map(|&x| f32::from_bits((to_bf16(x) as u32) << 16)).collect::<Vec<f32>>();
+        for (m, n, k) in [(100, 400, 14), (100, 300, 400), (400, 300, 100), (100, 400, 300)] {
+            let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin() * 1.3).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11 + 1.0).cos() * 0.05).collect();
+            let (ra, rb) = (round(&a), round(&b));
+            for (transpose_a, transpose_b) in [(false, false), (true, false), (false, true)] {
+                let g = Gemm { transpose_a, transpose_b, m, n, k, beta: 0.0 };
+                let mut c = vec![0.0; m * n];
+                g.bf16(&bf16_vec(&a), &bf16_vec(&b), &mut c);
+                let at = |i: usize, p: usize| f64::from(if transpose_a { ra[p * m + i] } else { ra[i * k + p] });
+                let bt = |p: usize, j: usize| f64::from(if transpose_b { rb[j * k + p] } else { rb[p * n + j] });
+                let worst = (0..m * n)
+                    .map(|ij| {
+                        let (i, j) = (ij / n, ij % n);
+                        let exact: f64 = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
+                        let scale: f64 = (0..k).map(|p| (at(i, p) * bt(p, j)).abs()).sum();
+                        (f64::from(c[ij]) - exact).abs() / scale
+                    })
+                    .fold(0.0, f64::max);
+                assert!(worst < 1e-5, "{m}x{n}x{k} {transpose_a} {transpose_b}: error {worst:e} of the sum of |products|");
+            }
+        }
+    }
+
     #[test]
     // The exact decimal values of bfloat16 ties, spelled out.
     #[allow(clippy::excessive_precision)]
