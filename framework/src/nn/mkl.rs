@@ -325,10 +325,21 @@ pub fn tensor_from(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor {
 mod tests {
     use super::*;
 
+    /// The `k` float32 products that entry `ij` (row-major in `c`) of `g`'s product sums.
+    fn products<'a>(g: &'a Gemm, a: &'a [f32], b: &'a [f32], ij: usize) -> impl Iterator<Item = f32> + 'a {
+        let (i, j) = (ij / g.n, ij % g.n);
+        let at = move |p: usize| if g.transpose_a { a[p * g.m + i] } else { a[i * g.k + p] };
+        let bt = move |p: usize| if g.transpose_b { b[j * g.k + p] } else { b[p * g.n + j] };
+        (0..g.k).map(move |p| at(p) * bt(p))
+    }
+
     fn naive(g: &Gemm, a: &[f32], b: &[f32]) -> Vec<f32> {
-        let at = |i: usize, p: usize| if g.transpose_a { a[p * g.m + i] } else { a[i * g.k + p] };
-        let bt = |p: usize, j: usize| if g.transpose_b { b[j * g.k + p] } else { b[p * g.n + j] };
-        (0..g.m * g.n).map(|ij| (0..g.k).map(|p| at(ij / g.n, p) * bt(p, ij % g.n)).sum()).collect()
+        (0..g.m * g.n).map(|ij| products(g, a, b, ij).sum()).collect()
+    }
+
+    /// Each value rounded to bfloat16 and widened back to float32.
+    fn rounded(v: &[f32]) -> Vec<f32> {
+        v.iter().map(|&x| f32::from_bits((to_bf16(x) as u32) << 16)).collect()
     }
 
     #[test]
@@ -343,8 +354,7 @@ mod tests {
             g.f32(&a, &b, &mut c);
             assert!(c.iter().zip(&want).all(|(x, y)| (x - y).abs() < 1e-5), "f32 {transpose_a} {transpose_b}: {c:?} vs {want:?}");
             // bfloat16 operands: the same up to their rounding.
-            let round = |v: &[f32]| v.iter().map(|&x| f32::from_bits((to_bf16(x) as u32) << 16)).collect::<Vec<f32>>();
-            let want = naive(&g, &round(&a), &round(&b));
+            let want = naive(&g, &rounded(&a), &rounded(&b));
             let mut c = vec![1.0; m * n];
             Gemm { beta: 1.0, ..g }.bf16(&bf16_vec(&a), &bf16_vec(&b), &mut c);
             assert!(c.iter().zip(&want).all(|(x, y)| (x - 1.0 - y).abs() < 1e-5), "bf16 {transpose_a} {transpose_b}, beta 1: {c:?} vs {want:?}");
@@ -357,22 +367,19 @@ mod tests {
     /// (an output rounded to bfloat16 is 300 times further off: 3e-3 of the sum of |products|).
     #[test]
     fn bf16_products_at_the_networks_shapes_are_exact_products_summed_in_float32() {
-        let round = |v: &[f32]| v.iter().map(|&x| f32::from_bits((to_bf16(x) as u32) << 16)).collect::<Vec<f32>>();
         for (m, n, k) in [(100, 400, 14), (100, 300, 400), (400, 300, 100), (100, 400, 300)] {
             let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin() * 1.3).collect();
             let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11 + 1.0).cos() * 0.05).collect();
-            let (ra, rb) = (round(&a), round(&b));
+            let (ra, rb) = (rounded(&a), rounded(&b));
             for (transpose_a, transpose_b) in [(false, false), (true, false), (false, true)] {
                 let g = Gemm { transpose_a, transpose_b, m, n, k, beta: 0.0 };
                 let mut c = vec![0.0; m * n];
                 g.bf16(&bf16_vec(&a), &bf16_vec(&b), &mut c);
-                let at = |i: usize, p: usize| f64::from(if transpose_a { ra[p * m + i] } else { ra[i * k + p] });
-                let bt = |p: usize, j: usize| f64::from(if transpose_b { rb[j * k + p] } else { rb[p * n + j] });
+                // Products of bfloat16 values are exact in float32; their sums here, in float64.
                 let worst = (0..m * n)
                     .map(|ij| {
-                        let (i, j) = (ij / n, ij % n);
-                        let exact: f64 = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
-                        let scale: f64 = (0..k).map(|p| (at(i, p) * bt(p, j)).abs()).sum();
+                        let exact: f64 = products(&g, &ra, &rb, ij).map(f64::from).sum();
+                        let scale: f64 = products(&g, &ra, &rb, ij).map(|x| f64::from(x).abs()).sum();
                         (f64::from(c[ij]) - exact).abs() / scale
                     })
                     .fold(0.0, f64::max);
