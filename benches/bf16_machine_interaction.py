@@ -30,7 +30,7 @@ from itertools import combinations
 from statistics import mean, pstdev
 
 sys.path.insert(0, os.path.dirname(__file__))
-from permutation_test import bootstrap_interval, max_average, p_value, returns  # noqa: E402
+from permutation_test import bootstrap_interval, max_average, p_value, percentile_interval, returns  # noqa: E402
 
 EARLIER = {"f32": [433, 822, 495, 593, 838, 594, 455, 774, 573], "bf16": [533, 459, 338, 380, 605, 411, 732, 455, 537]}
 EPYC = "docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*"
@@ -82,11 +82,8 @@ def pooled_effect(studies_cells):
 def pooled_interval(studies_cells, level=0.95, seed=0):
     """The percentile-bootstrap interval of pooled_effect, each cell of each study resampled on its own."""
     rng = random.Random(seed)
-    effects = sorted(
-        pooled_effect([{p: rng.choices(cells[p], k=len(cells[p])) for p in ("bf16", "f32")} for cells in studies_cells]) for _ in range(RESAMPLES)
-    )
-    tail = (1 - level) / 2
-    return effects[int(tail * RESAMPLES)], effects[int((1 - tail) * RESAMPLES) - 1]
+    effects = [pooled_effect([{p: rng.choices(cells[p], k=len(cells[p])) for p in ("bf16", "f32")} for cells in studies_cells]) for _ in range(RESAMPLES)]
+    return percentile_interval(effects, level)
 
 
 def main():

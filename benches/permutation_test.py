@@ -59,9 +59,13 @@ def p_value(a, b, seed=0):
 def bootstrap_interval(a, b, resamples=100_000, level=0.95, seed=0):
     """The percentile-bootstrap interval of mean(a) - mean(b), each cell resampled on its own."""
     rng = random.Random(seed)
-    diffs = sorted(mean(rng.choices(a, k=len(a))) - mean(rng.choices(b, k=len(b))) for _ in range(resamples))
-    tail = (1 - level) / 2
-    return diffs[int(tail * resamples)], diffs[int((1 - tail) * resamples) - 1]
+    return percentile_interval([mean(rng.choices(a, k=len(a))) - mean(rng.choices(b, k=len(b))) for _ in range(resamples)], level)
+
+
+def percentile_interval(resampled, level=0.95):
+    """The central `level` interval of the resampled statistics (the percentile bootstrap's)."""
+    resampled, tail = sorted(resampled), (1 - level) / 2
+    return resampled[int(tail * len(resampled))], resampled[int((1 - tail) * len(resampled)) - 1]
 
 
 def main():
