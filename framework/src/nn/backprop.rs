@@ -284,18 +284,24 @@ impl Mlp {
     }
 }
 
-/// What the CPU pass keeps: plain buffers, `[members, batch, width]` row-major.
+/// What the CPU pass keeps, `[members, batch, width]` row-major. The float32 activations are
+/// the tensors the pass returns (features, `y`) and the caller's input itself, not copies.
 #[derive(Debug)]
 struct CpuTape {
     batch: usize,
-    /// Each layer's input in float32 (the first layer's may be one member shared by all).
-    inputs: Vec<Vec<f32>>,
+    /// Each layer's input, contiguous float32 (the first layer's may be one member shared by all).
+    inputs: Vec<Tensor>,
     /// The same in bfloat16, for bfloat16 layers (else empty).
     inputs_bf16: Vec<Vec<u16>>,
     /// Each bfloat16 layer's weights (the members passed) in bfloat16 (else empty).
     weights_bf16: Vec<Vec<u16>>,
     /// `y`, after the output activation.
-    output: Vec<f32>,
+    output: Tensor,
+}
+
+/// The elements of a tensor the CPU pass made or checked (contiguous float32 on the CPU).
+fn slice(t: &Tensor) -> &[f32] {
+    mkl::f32_slice(t).expect("a contiguous float32 CPU tensor")
 }
 
 /// One layer of the CPU pass: sizes and the parameters read in place.
@@ -393,19 +399,24 @@ impl Mlp {
         let batch = size[1] as usize;
         let layers = self.cpu_layers(float32);
         let last = layers.len() - 1;
-        let mut tape = CpuTape { batch, inputs: Vec::new(), inputs_bf16: Vec::new(), weights_bf16: Vec::new(), output: Vec::new() };
-        let mut h = mkl::f32_slice(x).expect("a contiguous float32 CPU input").to_vec();
+        let mut tape = CpuTape { batch, inputs: Vec::new(), inputs_bf16: Vec::new(), weights_bf16: Vec::new(), output: Tensor::new() };
+        // Each layer's output is written straight into a new tensor: the features and `y` the
+        // pass returns need no copy.
+        let mut h = x.shallow_clone();
         for (l, layer) in layers.iter().enumerate() {
             let weights = layer.weights(&self.members);
-            let (h_bf16, w_bf16) = if layer.bf16 { (mkl::bf16_vec(&h), mkl::bf16_vec(weights)) } else { (Vec::new(), Vec::new()) };
+            let (h_bf16, w_bf16) = if layer.bf16 { (mkl::bf16_vec(slice(&h)), mkl::bf16_vec(weights)) } else { (Vec::new(), Vec::new()) };
             let product = layer.forward_product(batch);
-            let mut z = if layer.bf16 {
-                product.many(members, |m| (member(&h_bf16, m, batch, layer.inputs), member(&w_bf16, m, layer.inputs, layer.outputs)))
+            let mut z = mkl::FreshTensor::new(&[members as i64, batch as i64, layer.outputs as i64]);
+            let out = z.elements();
+            if layer.bf16 {
+                product.many_into(members, |m| (member(&h_bf16, m, batch, layer.inputs), member(&w_bf16, m, layer.inputs, layer.outputs)), out);
             } else {
-                product.many(members, |m| (member(&h, m, batch, layer.inputs), member(weights, m, layer.inputs, layer.outputs)))
-            };
+                let h = slice(&h);
+                product.many_into(members, |m| (member(h, m, batch, layer.inputs), member(weights, m, layer.inputs, layer.outputs)), out);
+            }
             for m in 0..members {
-                let out = &mut z[m * batch * layer.outputs..(m + 1) * batch * layer.outputs];
+                let out = &mut out[m * batch * layer.outputs..(m + 1) * batch * layer.outputs];
                 let bias = &layer.bias[(first + m) * layer.outputs..(first + m + 1) * layer.outputs];
                 for row in out.chunks_exact_mut(layer.outputs) {
                     for (v, b) in row.iter_mut().zip(bias) {
@@ -416,6 +427,10 @@ impl Mlp {
                     }
                 }
             }
+            if l == last && self.activation == OutputActivation::Tanh {
+                out.iter_mut().for_each(|v| *v = v.tanh());
+            }
+            let z = z.into_tensor();
             if record || l == last {
                 tape.inputs.push(h);
                 tape.inputs_bf16.push(h_bf16);
@@ -423,15 +438,11 @@ impl Mlp {
             }
             h = z;
         }
-        if self.activation == OutputActivation::Tanh {
-            h.iter_mut().for_each(|v| *v = v.tanh());
-        }
-        let (out_width, feature_width) = (layers[last].outputs as i64, layers[last].inputs as i64);
-        let (members, batch) = (members as i64, batch as i64);
         let features = tape.inputs.last().expect("an output layer");
+        let feature_width = layers[last].inputs as i64;
         let output = MlpOutput {
-            y: Tensor::from_slice(&h).view([members, batch, out_width]),
-            features: Tensor::from_slice(features).view([features.len() as i64 / (batch * feature_width), batch, feature_width]),
+            y: h.shallow_clone(),
+            features: features.view([features.numel() as i64 / (batch as i64 * feature_width), batch as i64, feature_width]),
         };
         tape.output = h;
         (output, record.then_some(tape))
@@ -462,11 +473,11 @@ impl Mlp {
         let last = layers.len() - 1;
         let mut dz = mkl::f32_slice(dy).expect("a contiguous float32 gradient").to_vec();
         if self.activation == OutputActivation::Tanh {
-            dz.iter_mut().zip(&tape.output).for_each(|(d, y)| *d *= 1.0 - y * y);
+            dz.iter_mut().zip(slice(&tape.output)).for_each(|(d, y)| *d *= 1.0 - y * y);
         }
         let mut grads = Gradients::default();
         for (l, layer) in layers.iter().enumerate().rev() {
-            let (h, h_bf16, w_bf16) = (&tape.inputs[l], &tape.inputs_bf16[l], &tape.weights_bf16[l]);
+            let (h, h_bf16, w_bf16) = (slice(&tape.inputs[l]), &tape.inputs_bf16[l], &tape.weights_bf16[l]);
             let dz_bf16 = if layer.bf16 { mkl::bf16_vec(&dz) } else { Vec::new() };
             let rows = |m: usize| m * batch * layer.outputs..(m + 1) * batch * layer.outputs;
             if weights {
@@ -484,14 +495,16 @@ impl Mlp {
                         }
                     }
                 });
-                let db = mkl::tensor_from(&b.size(), |db| {
-                    db.fill(0.0);
-                    for (m, db) in db.chunks_exact_mut(layer.outputs).enumerate() {
-                        for row in dz[rows(m)].chunks_exact(layer.outputs) {
-                            db.iter_mut().zip(row).for_each(|(d, g)| *d += g);
-                        }
+                // Not through `tensor_from`'s closure: this loop must be compiled here, for AVX-512.
+                let mut db = mkl::FreshTensor::new(&b.size());
+                let sums = db.elements();
+                sums.fill(0.0);
+                for (m, sums) in sums.chunks_exact_mut(layer.outputs).enumerate() {
+                    for row in dz[rows(m)].chunks_exact(layer.outputs) {
+                        sums.iter_mut().zip(row).for_each(|(d, g)| *d += g);
                     }
-                });
+                }
+                let db = db.into_tensor();
                 grads.params.push((w.shallow_clone(), dw));
                 grads.params.push((b.shallow_clone(), db));
             }

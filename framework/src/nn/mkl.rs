@@ -100,19 +100,34 @@ impl Gemm {
     /// back in one new buffer, which is not zeroed first: every element is written (`beta` must
     /// be 0). `operands(i)` gives the i-th pair.
     pub fn many<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T])) -> Vec<f32> {
+        let mut c: Vec<f32> = Vec::with_capacity(count * self.m * self.n);
+        // SAFETY: the buffer has capacity for `count * m * n` floats.
+        unsafe { self.many_raw(count, operands, c.as_mut_ptr()) };
+        // SAFETY: products 0..count wrote every element.
+        unsafe { c.set_len(count * self.m * self.n) };
+        c
+    }
+
+    /// [`Gemm::many`] into `c` (`count * m * n` floats, whatever they hold: every one is
+    /// overwritten), such as a fresh tensor's memory from [`tensor_from`].
+    pub fn many_into<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: &mut [f32]) {
+        assert_eq!(c.len(), count * self.m * self.n, "many_into: the output holds {} floats, not {count} x {} x {}", c.len(), self.m, self.n);
+        // SAFETY: `c` holds `count * m * n` writable floats.
+        unsafe { self.many_raw(count, operands, c.as_mut_ptr()) }
+    }
+
+    /// # Safety
+    /// `c` must point to `count * m * n` writable floats.
+    unsafe fn many_raw<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: *mut f32) {
         assert_eq!(self.beta, 0.0, "a new buffer has nothing to add to");
         let len = self.m * self.n;
-        let mut c: Vec<f32> = Vec::with_capacity(count * len);
         for i in 0..count {
             let (a, b) = operands(i);
             self.check(a.len(), b.len(), len);
-            // SAFETY: the buffer has capacity for `count * len` floats; product i writes the
-            // `len` of them from offset `i * len` (beta 0: nothing is read there).
-            unsafe { T::product(self, a, b, c.as_mut_ptr().add(i * len)) };
+            // SAFETY: product i writes the `len` floats from offset `i * len` of the `count *
+            // len` the caller guarantees (beta 0: nothing is read there).
+            unsafe { T::product(self, a, b, c.add(i * len)) };
         }
-        // SAFETY: products 0..count wrote every element.
-        unsafe { c.set_len(count * len) };
-        c
     }
 
     /// # Safety
@@ -312,13 +327,38 @@ pub fn f32_slice(t: &Tensor) -> Option<&[f32]> {
 /// A new float32 CPU tensor of `shape` whose every element `fill` writes. Its memory is not
 /// zeroed first: the values `fill` sees are arbitrary floats until it writes them.
 pub fn tensor_from(shape: &[i64], fill: impl FnOnce(&mut [f32])) -> Tensor {
-    let t = Tensor::empty(shape, (Kind::Float, Device::Cpu));
-    let n = t.numel();
-    if n > 0 {
-        // SAFETY: a fresh, contiguous float32 CPU tensor of n elements that nothing else refers to.
-        fill(unsafe { std::slice::from_raw_parts_mut(t.data_ptr() as *mut f32, n) });
+    let mut fresh = FreshTensor::new(shape);
+    fill(fresh.elements());
+    fresh.into_tensor()
+}
+
+/// A new float32 CPU tensor that nothing else refers to until [`FreshTensor::into_tensor`], so
+/// its elements can be written as a plain slice: [`tensor_from`] without a closure, for loops
+/// that must be compiled in their caller (a closure is compiled on its own, without the
+/// caller's AVX-512).
+pub struct FreshTensor(Tensor);
+
+impl FreshTensor {
+    /// Of `shape`, not zeroed: its elements are arbitrary floats until written.
+    pub fn new(shape: &[i64]) -> Self {
+        Self(Tensor::empty(shape, (Kind::Float, Device::Cpu)))
     }
-    t
+
+    /// The elements, row-major.
+    pub fn elements(&mut self) -> &mut [f32] {
+        let n = self.0.numel();
+        if n == 0 {
+            return &mut [];
+        }
+        // SAFETY: a fresh, contiguous float32 CPU tensor of n elements, which no other handle
+        // refers to (it leaves only through `into_tensor`, which ends this borrow).
+        unsafe { std::slice::from_raw_parts_mut(self.0.data_ptr() as *mut f32, n) }
+    }
+
+    /// The tensor, once written.
+    pub fn into_tensor(self) -> Tensor {
+        self.0
+    }
 }
 
 #[cfg(test)]
@@ -359,6 +399,26 @@ mod tests {
             Gemm { beta: 1.0, ..g }.bf16(&bf16_vec(&a), &bf16_vec(&b), &mut c);
             assert!(c.iter().zip(&want).all(|(x, y)| (x - 1.0 - y).abs() < 1e-5), "bf16 {transpose_a} {transpose_b}, beta 1: {c:?} vs {want:?}");
         }
+    }
+
+    /// `many` and `many_into` write product i at offset `i m n`, into a new buffer or into a
+    /// fresh tensor's elements, whatever those held.
+    #[test]
+    fn many_products_land_back_to_back() {
+        let (m, n, k) = (3, 4, 5);
+        let g = Gemm { transpose_a: false, transpose_b: true, m, n, k, beta: 0.0 };
+        let a: Vec<f32> = (0..2 * m * k).map(|i| (i as f32 * 0.7).sin()).collect();
+        let b: Vec<f32> = (0..2 * n * k).map(|i| (i as f32 * 0.3).cos()).collect();
+        let pair = |i: usize| (&a[i * m * k..(i + 1) * m * k], &b[i * n * k..(i + 1) * n * k]);
+        let want: Vec<f32> = (0..2).flat_map(|i| naive(&g, pair(i).0, pair(i).1)).collect();
+        let close = |got: &[f32]| got.len() == want.len() && got.iter().zip(&want).all(|(x, y)| (x - y).abs() < 1e-5);
+        assert!(close(&g.many(2, pair)), "many");
+        let mut fresh = FreshTensor::new(&[2, m as i64, n as i64]);
+        fresh.elements().fill(f32::NAN);
+        g.many_into(2, pair, fresh.elements());
+        let t = fresh.into_tensor();
+        assert_eq!(t.size(), [2, m as i64, n as i64]);
+        assert!(close(f32_slice(&t).unwrap()), "many_into a fresh tensor");
     }
 
     /// At the shapes a Hopper-v5 update multiplies (batch 100, the 400-300 critic, obs + act 14),
