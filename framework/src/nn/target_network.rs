@@ -15,15 +15,37 @@ pub fn soft_update(target: &VarStore, online: &VarStore, tau: f64) {
             let o = online_vars.get(&name).unwrap_or_else(|| panic!("soft_update: no online variable named {name}"));
             // t += tau (o - t), in place so that views holding `t` see it: one pass in Rust on
             // the CPU, libtorch's lerp elsewhere.
-            let fused = crate::nn::optimizer::with_cpu_slices([&t, o], |[t, o]| {
-                let tau = tau as f32;
-                t.iter_mut().zip(o.iter()).for_each(|(t, o)| *t += tau * (o - *t));
-            });
+            let fused = crate::nn::optimizer::with_cpu_slices([&t, o], |[t, o]| polyak_kernel(t, o, tau as f32));
             if !fused {
                 let _ = t.lerp_(o, tau);
             }
         }
     });
+}
+
+/// `t += tau (o - t)` element by element, compiled for AVX-512 when the CPU has it (16 lanes; the
+/// default target has 4). The same arithmetic either way, so the same results.
+#[inline(never)]
+fn polyak_kernel(t: &mut [f32], o: &[f32], tau: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has the feature the function is compiled for.
+        #[allow(unsafe_code)]
+        return unsafe { polyak_kernel_avx512(t, o, tau) };
+    }
+    polyak_loop(t, o, tau);
+}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[target_feature(enable = "avx512f")]
+unsafe fn polyak_kernel_avx512(t: &mut [f32], o: &[f32], tau: f32) {
+    polyak_loop(t, o, tau);
+}
+
+#[inline(always)]
+fn polyak_loop(t: &mut [f32], o: &[f32], tau: f32) {
+    t.iter_mut().zip(o).for_each(|(t, o)| *t += tau * (o - *t));
 }
 
 /// Copies every variable of `online` into `target` (`soft_update` with tau = 1).
