@@ -1,4 +1,4 @@
-"""Does bf16's effect on TD3 depend on the machine? TD3 on Hopper-v5, bf16 against float32, on three CPUs.
+"""Does bf16's effect on TD3 depend on the machine? TD3 on Hopper-v5, bf16 against float32, on four CPUs.
 
     .venv/bin/python benches/bf16_machine_interaction.py
 
@@ -12,6 +12,13 @@ The studies (TD3, Hopper-v5, 100k steps, max average return):
 - Xeon: configs/results/bf16-td3-hopper-xeon.toml (Intel Xeon with AVX-512, no bfloat16
   instructions, 10 evaluation episodes), read from docs/results/bf16-td3-hopper-xeon once each of
   its cells holds 2 finished runs.
+- AMX: configs/results/bf16-td3-hopper-amx.toml (an Intel Xeon with AMX-BF16 and AVX512-BF16, the
+  kind of CPU where `precision = "auto"` picks bf16, 10 evaluation episodes), read from
+  docs/results/bf16-td3-hopper-amx likewise. Its float32 runs are the Xeon study's, byte for byte
+  (the same MKL float32 kernels on both Intel CPUs; the script checks each seed's eval.csv), so it
+  is not an independent study: it adds bf16 runs whose products are summed by AMX instead of MKL's
+  emulation. It is compared with the Xeon seed by seed and left out of the pooled effect and the
+  interactions.
 
 Prints each cell's mean ± std; within each study bf16 minus float32 with its two-sided
 permutation p-value (permutation_test.py's); across each pair of studies the difference of each
@@ -35,6 +42,7 @@ from permutation_test import bootstrap_interval, max_average, p_value, percentil
 EARLIER = {"f32": [433, 822, 495, 593, 838, 594, 455, 774, 573], "bf16": [533, 459, 338, 380, 605, 411, 732, 455, 537]}
 EPYC = "docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*"
 XEON = "docs/results/bf16-td3-hopper-xeon/runs/precision{0}_seed*"
+AMX = "docs/results/bf16-td3-hopper-amx/runs/precision{0}_seed*"
 RELABELLINGS = 200_000
 RESAMPLES = 100_000
 
@@ -54,6 +62,33 @@ def studies():
         if min(map(len, cells.values())) >= 2:
             found.append((name, cells))
     return found
+
+
+def amx_against_xeon():
+    """The AMX study beside the Xeon's on the seeds both finished: how many float32 runs are the
+    same bytes, each precision's mean, bf16 - float32 within each, and AMX's bf16 against the Xeon's."""
+    def finished(pattern, precision):
+        runs = {run.rsplit("seed", 1)[1]: run for run in glob.glob(pattern.format(precision))}
+        return {seed: run for seed, run in runs.items() if open(f"{run}/eval.csv").read().splitlines()[-1].startswith("100000,")}
+
+    amx = {p: finished(AMX, p) for p in ("f32", "bf16")}
+    xeon = {p: finished(XEON, p) for p in ("f32", "bf16")}
+    seeds = sorted(set(amx["f32"]) & set(amx["bf16"]) & set(xeon["f32"]) & set(xeon["bf16"]), key=int)
+    if len(seeds) < 2:
+        return
+    same = sum(open(f"{amx['f32'][s]}/eval.csv").read() == open(f"{xeon['f32'][s]}/eval.csv").read() for s in seeds)
+    print(f"AMX against Xeon, seeds {seeds[0]} to {seeds[-1]} ({len(seeds)}): float32 eval.csv byte-identical for {same} of {len(seeds)} seeds")
+    cells = {name: {p: [max_average(returns(study[p][s])) for s in seeds] for p in ("f32", "bf16")} for name, study in [("AMX", amx), ("Xeon", xeon)]}
+    for name, c in cells.items():
+        low, high = bootstrap_interval(c["bf16"], c["f32"])
+        print(f"  {name}: float32 {mean(c['f32']):.0f} ± {pstdev(c['f32']):.0f}, bf16 {mean(c['bf16']):.0f} ± {pstdev(c['bf16']):.0f}; "
+              f"bf16 - float32 {effect(c):+.0f}, p = {p_value(c['bf16'], c['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
+    a, x = cells["AMX"]["bf16"], cells["Xeon"]["bf16"]
+    print(f"  bf16: AMX - Xeon: {mean(a) - mean(x):+.0f}, p = {p_value(a, x):.4f}")
+    both = a + x
+    low, high = bootstrap_interval(both, cells["Xeon"]["f32"])
+    print(f"  both machines' bf16 ({len(both)} runs) - float32: {mean(both) - mean(cells['Xeon']['f32']):+.0f}, "
+          f"p = {p_value(both, cells['Xeon']['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
 
 
 def effect(cells):
@@ -106,6 +141,7 @@ def main():
     print(f"pooled over {', '.join(name for name, _ in found)}: bf16 - float32: {pooled_effect(cells):+.0f}, "
           f"p = {p_relabelled(pooled_effect, cells):.4f} (relabelled within each study), "
           f"95% bootstrap interval [{low:+.0f}, {high:+.0f}] ({low / f32_mean:+.0%} to {high / f32_mean:+.0%} of float32's {f32_mean:.0f})")
+    amx_against_xeon()
 
 
 if __name__ == "__main__":
