@@ -109,7 +109,7 @@ impl Gemm {
     }
 
     /// [`Gemm::many`] into `c` (`count * m * n` floats, whatever they hold: every one is
-    /// overwritten), such as a fresh tensor's memory from [`tensor_from`].
+    /// overwritten), such as a [`FreshTensor`]'s elements.
     pub fn many_into<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: &mut [f32]) {
         assert_eq!(c.len(), count * self.m * self.n, "many_into: the output holds {} floats, not {count} x {} x {}", c.len(), self.m, self.n);
         // SAFETY: `c` holds `count * m * n` writable floats.
