@@ -47,9 +47,14 @@ RELABELLINGS = 200_000
 RESAMPLES = 100_000
 
 
+def finished(run):
+    """Whether the run's eval.csv reached 100k steps."""
+    return open(f"{run}/eval.csv").read().splitlines()[-1].startswith("100000,")
+
+
 def finished_runs(pattern, precision):
     """The max average returns of the runs matching pattern whose eval.csv reached 100k steps."""
-    runs = [run for run in sorted(glob.glob(pattern.format(precision))) if open(f"{run}/eval.csv").read().splitlines()[-1].startswith("100000,")]
+    runs = [run for run in sorted(glob.glob(pattern.format(precision))) if finished(run)]
     return [max_average(returns(run)) for run in runs]
 
 
@@ -67,12 +72,11 @@ def studies():
 def amx_against_xeon():
     """The AMX study beside the Xeon's on the seeds both finished: how many float32 runs are the
     same bytes, each precision's mean, bf16 - float32 within each, and AMX's bf16 against the Xeon's."""
-    def finished(pattern, precision):
-        runs = {run.rsplit("seed", 1)[1]: run for run in glob.glob(pattern.format(precision))}
-        return {seed: run for seed, run in runs.items() if open(f"{run}/eval.csv").read().splitlines()[-1].startswith("100000,")}
+    def by_seed(pattern, precision):
+        return {run.rsplit("seed", 1)[1]: run for run in glob.glob(pattern.format(precision)) if finished(run)}
 
-    amx = {p: finished(AMX, p) for p in ("f32", "bf16")}
-    xeon = {p: finished(XEON, p) for p in ("f32", "bf16")}
+    amx = {p: by_seed(AMX, p) for p in ("f32", "bf16")}
+    xeon = {p: by_seed(XEON, p) for p in ("f32", "bf16")}
     seeds = sorted(set(amx["f32"]) & set(amx["bf16"]) & set(xeon["f32"]) & set(xeon["bf16"]), key=int)
     if len(seeds) < 2:
         return
