@@ -6,6 +6,10 @@
 //! share the evaluation protocol (`steps`, `eval_every`, `eval_episodes`) and `env_options`.
 //! Anything else is refused with the two runs that disagree.
 //!
+//! A label names a sweep's grid point by its grid keys, and gains the settings outside the grid
+//! in which its cell differs from another cell of the same algorithm in its column, so a cell
+//! of one sweep never reads like a cell of another that fixed other values in its config.
+//!
 //! With `--by KEY`, rows are labelled by those grid keys alone and a row pools the grid points
 //! that differ only in the other grid keys (a factor's main effect over the rest of the grid);
 //! its runs may differ in those keys too, and each run keeps the rest of its point as its stratum.
@@ -13,7 +17,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::manifest::{point_label, short_key, Manifest, Setting};
-use crate::run_record::{config_differences, is_run_dir, RunRecord};
+use crate::run_record::{config_differences, config_leaves, is_run_dir, RunRecord};
 
 /// The runs `d2q plot` and `d2q report` read, and the smoothing window both apply.
 #[derive(Debug, clap::Args)]
@@ -173,7 +177,48 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
         set.skipped,
         dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
     );
+    // A pooled row's runs differ in the pooled keys by design; its label names only `--by`'s.
+    if by.is_empty() {
+        set = label_differences_outside_the_grid(set)?;
+    }
     Ok(set)
+}
+
+/// Appends to each cell's label the config values outside its grid point in which it differs
+/// from another cell of the same algorithm in its column where both set the key, and regroups
+/// the runs under the new labels. A sweep over `agent.target_precision` whose config fixes
+/// `precision = "bf16"` would otherwise read `target_precision=f32` beside another sweep's
+/// `precision=f32`; it reads `target_precision=f32 precision=bf16`. Keys a cell's seeds may
+/// differ in, the column's protocol, `env` and `algo` are never added.
+fn label_differences_outside_the_grid(set: RunSet) -> anyhow::Result<RunSet> {
+    let leaves: Vec<Vec<(String, toml::Value)>> = set.cells.iter().map(|c| config_leaves(&c.runs[0].record.config)).collect();
+    let value = |cell: usize, key: &str| leaves[cell].iter().find(|(k, _)| k == key).map(|(_, v)| v);
+    let never_added = |key: &str| PER_RUN_KEYS.contains(&key) || is_protocol_key(key) || matches!(key, "env" | "algo");
+    let mut added: Vec<Vec<Setting>> = vec![Vec::new(); set.cells.len()];
+    for (i, cell) in set.cells.iter().enumerate() {
+        let (point, algo) = (&cell.runs[0].point, &cell.runs[0].record.config.algo);
+        let rivals: Vec<usize> =
+            (0..set.cells.len()).filter(|&j| j != i && set.cells[j].env == cell.env && set.cells[j].runs[0].record.config.algo == *algo).collect();
+        for (key, own) in &leaves[i] {
+            if never_added(key) || point.iter().any(|s| s.key == *key) {
+                continue;
+            }
+            if rivals.iter().any(|&j| value(j, key).is_some_and(|theirs| theirs != own)) {
+                added[i].push(Setting { key: key.clone(), value: own.clone() });
+            }
+        }
+    }
+    if added.iter().all(Vec::is_empty) {
+        return Ok(set);
+    }
+    let mut regrouped = RunSet { labels: Vec::new(), envs: Vec::new(), cells: Vec::new(), skipped: set.skipped };
+    for (cell, added) in set.cells.into_iter().zip(added) {
+        let label = if added.is_empty() { cell.label } else { format!("{} {}", cell.label, point_label(&added)) };
+        for run in cell.runs {
+            add(&mut regrouped, LabelledRun { label: label.clone(), ..run })?;
+        }
+    }
+    Ok(regrouped)
 }
 
 /// The label of `point`'s `by` keys, and the settings of the other keys (`env` aside).

@@ -500,6 +500,51 @@ fn report_compares_rows_with_a_baseline_and_pools_grid_points_with_by() {
     assert_one_line_error(&report(&["--by", "gamma"]), &["--by gamma", "no grid value", "agent.lambda, agent.beta"]);
 }
 
+/// A sweep directory of TD3 on Hopper-v5 over one grid key, seeds 0 to 2: `agent` is the config's
+/// fixed `[agent]` table, and point `i`'s curves are flat at `levels[i]` + seed.
+fn one_key_sweep(dir: &Path, key: &str, values: &[&str], agent: &str, levels: &[f64]) {
+    let short = key.strip_prefix("agent.").unwrap();
+    let mut runs = Vec::new();
+    for seed in 0..3u64 {
+        for (value, level) in values.iter().zip(levels) {
+            let name = format!("{short}{value}_seed{seed}");
+            let agent = format!("[agent]\n{agent}{short} = \"{value}\"\n");
+            synthetic_run(&dir.join("runs").join(&name), "td3", "Hopper-v5", seed, &[level + seed as f64; 12], &agent);
+            runs.push(format!(
+                r#"{{"name":"{name}","point":[{{"key":"{key}","value":"{value}"}}],"seed":{seed},"run_dir":"runs/{name}","config":"runs/{name}/config.toml","status":"finished"}}"#
+            ));
+        }
+    }
+    let values = values.iter().map(|v| format!("\"{v}\"")).collect::<Vec<_>>().join(",");
+    let manifest = format!(r#"{{"format":1,"config":"c.toml","grid":[{{"key":"{key}","values":[{values}]}}],"seeds":[0,1,2],"runs":[{}]}}"#, runs.join(","));
+    fs::write(dir.join("sweep.json"), manifest).unwrap();
+}
+
+#[test]
+fn report_labels_name_what_a_sweep_fixed_outside_its_grid_where_cells_differ_in_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // Issue 20's layout: one sweep over `precision`, another over `target_precision` with
+    // `precision = "bf16"` fixed in its config.
+    one_key_sweep(&dir.path().join("plain"), "agent.precision", &["f32", "bf16"], "", &[100.0, 80.0]);
+    one_key_sweep(&dir.path().join("targets"), "agent.target_precision", &["f32"], "precision = \"bf16\"\n", &[90.0]);
+    let report = |dirs: &[&str]| {
+        let mut args = vec!["report"];
+        args.extend(dirs);
+        args.extend(["--baseline", "precision=f32", "--bootstrap-reps", "2000"]);
+        stdout(&d2q(&args, dir.path()))
+    };
+    let both = report(&["plain", "targets"]);
+    // {90, 91, 92} against {100, 101, 102}.
+    assert!(both.contains("| target_precision=f32 precision=bf16 | -10.00 (p=0.100"), "{both}");
+    assert!(both.contains("| precision=bf16 | -20.00 (p=0.100"), "the plain cells keep their labels: {both}");
+    assert!(!both.lines().any(|l| l.starts_with("| target_precision=f32 |")), "{both}");
+    // Alone, a sweep's cells differ only in their grid keys, and so do their labels.
+    let alone = report(&["plain"]);
+    assert!(alone.contains("| precision=bf16 | -20.00 (p=0.100"), "{alone}");
+    let targets = stdout(&d2q(&["report", "targets"], dir.path()));
+    assert!(targets.contains("| target_precision=f32 |"), "{targets}");
+}
+
 #[test]
 fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report() {
     let dir = tempfile::tempdir().unwrap();
