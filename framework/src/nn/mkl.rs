@@ -421,13 +421,21 @@ mod tests {
         assert!(close(f32_slice(&t).unwrap()), "many_into a fresh tensor");
     }
 
-    /// At the shapes a Hopper-v5 update multiplies (batch 100, the 400-300 critic, obs + act 14),
-    /// where MKL picks other kernels than at toy sizes and by CPU: MKL's bf16 product is the
-    /// float32 sum of the exact products of the rounded operands, to float32 summation error
-    /// (an output rounded to bfloat16 is 300 times further off: 3e-3 of the sum of |products|).
+    /// At every shape a Hopper-v5 run multiplies, where MKL picks other kernels than at toy sizes
+    /// and by CPU (the narrow output layers and one-row passes among them): MKL's bf16 product
+    /// is the float32 sum of the exact products of the rounded operands, to float32 summation
+    /// error (an output rounded to bfloat16 is 300 times further off: 3e-3 of the sum of
+    /// |products|).
     #[test]
     fn bf16_products_at_the_networks_shapes_are_exact_products_summed_in_float32() {
-        for (m, n, k) in [(100, 400, 14), (100, 300, 400), (400, 300, 100), (100, 400, 300)] {
+        // The critic (obs + act 14 -> 400 -> 300 -> 1) and the actor (obs 11 -> 400 -> 300 ->
+        // act 3), each layer's forward product, its input gradient and its weight gradient, over
+        // a batch of 100 (updates) and of 1 (acting).
+        let layers = [(14, 400), (400, 300), (300, 1), (11, 400), (300, 3)];
+        let shapes = layers.iter().flat_map(|&(inputs, outputs)| {
+            [100, 1].into_iter().flat_map(move |batch| [(batch, outputs, inputs), (batch, inputs, outputs), (outputs, inputs, batch)])
+        });
+        for (m, n, k) in shapes {
             let a: Vec<f32> = (0..m * k).map(|i| (i as f32 * 0.37).sin() * 1.3).collect();
             let b: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11 + 1.0).cos() * 0.05).collect();
             let (ra, rb) = (rounded(&a), rounded(&b));
