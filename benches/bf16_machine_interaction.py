@@ -1,48 +1,50 @@
-"""Does bf16's effect on TD3 depend on the machine? TD3 on Hopper-v5, bf16 against float32, on four CPUs.
+"""Does bf16's effect on TD3 depend on the machine? TD3 on Hopper-v5, bf16 against float32, on three CPUs.
 
     .venv/bin/python benches/bf16_machine_interaction.py
 
-The studies (TD3, Hopper-v5, 100k steps, max average return):
-- earlier: an older binary on an Intel Xeon with AMX and AVX512-BF16, 5 evaluation episodes. It
-  left only its per-seed max average returns, quoted in docs/performance.md and repeated below; its
-  runs were not committed. (That binary trains bf16 byte for byte as today's does:
-  docs/results/bf16-binary-check.)
-- EPYC: the bf16 ablation's all-float32 and all-bf16 corners (AMD EPYC, no bfloat16 instructions,
-  10 evaluation episodes), read from docs/results/bf16-ablation.
-- Xeon: configs/results/bf16-td3-hopper-xeon.toml (Intel Xeon with AVX-512, no bfloat16
-  instructions, 10 evaluation episodes), read from docs/results/bf16-td3-hopper-xeon once each of
-  its cells holds 2 finished runs.
-- AMX: configs/results/bf16-td3-hopper-amx.toml (an Intel Xeon with AMX-BF16 and AVX512-BF16, the
-  kind of CPU where `precision = "auto"` picks bf16, 10 evaluation episodes), read from
-  docs/results/bf16-td3-hopper-amx likewise. Its float32 runs are the Xeon study's, byte for byte
-  (the same MKL float32 kernels on both Intel CPUs; the script checks each seed's eval.csv), so it
-  is not an independent study: it adds bf16 runs whose products are summed by AMX instead of MKL's
-  emulation. It is compared with the Xeon seed by seed and left out of the pooled effect and the
-  interactions.
+The studies (TD3, Hopper-v5, 100k steps, 10 evaluation episodes, max average return):
+- EPYC: an AMD EPYC without bfloat16 instructions (bf16 through MKL's path for such CPUs). Seeds 0
+  to 9 are the bf16 ablation's all-float32 and all-bf16 corners (docs/results/bf16-ablation), seeds
+  10 on configs/results/bf16-td3-hopper-epyc.toml's (docs/results/bf16-td3-hopper-epyc).
+- AMX: configs/results/bf16-td3-hopper-amx.toml, an Intel Xeon with AMX-BF16 and AVX512-BF16 (the
+  kind of CPU where `precision = "auto"` picks bf16).
+- Xeon: configs/results/bf16-td3-hopper-xeon.toml, an Intel Xeon with AVX-512 and no bfloat16
+  instructions. Its float32 runs are the AMX study's, byte for byte (both Intel CPUs run MKL's same
+  float32 kernels; the script checks each seed's eval.csv), so it is not an independent study: it
+  adds bf16 runs whose products MKL's emulation sums where AMX's tiles sum the AMX study's. It is
+  compared with the AMX study seed by seed and left out of the interaction and the pooled effect.
+- earlier: the first study, an older binary on an Intel CPU with AMX, 5 evaluation episodes. It
+  left only its per-seed max average returns (docs/performance.md, repeated below). That binary
+  trains bf16 byte for byte as today's does (docs/results/bf16-binary-check), and float32 training
+  is unchanged too, so its runs are the AMX study's seeds 0 to 8 evaluated over 5 episodes instead
+  of 10: the script shows how closely the two agree seed by seed (independent runs of one seed do
+  not: a run is chaotic in its rounding, as the Xeon's bf16 against AMX's shows) and leaves it out
+  of the tests.
 
-Prints each cell's mean ± std; within each study bf16 minus float32 with its two-sided
-permutation p-value (permutation_test.py's); across each pair of studies the difference of each
-precision and the interaction, the difference of the two within-study differences (Monte
-Carlo over 200,000 seeded relabellings of the precision labels within each study); and the pooled
-effect of bf16 over all studies, relabelled within each study, with its 95% bootstrap interval
-(each cell resampled within its study). p-values between two cells are exact up to a million
-splits, Monte Carlo beyond (permutation_test.py). Needs only Python's standard
-library.
+Prints each study's cells (mean ± std); within each, bf16 minus float32 with its two-sided
+permutation p-value (permutation_test.py's: exact up to a million splits, Monte Carlo beyond) and
+95% bootstrap interval; the EPYC's two halves of seeds apart; between EPYC and AMX the difference
+of each precision and the interaction, the difference of the two within-study effects (Monte
+Carlo over 200,000 seeded relabellings of the precision labels within each study); the pooled
+effect of bf16 over EPYC and AMX, relabelled within each study, with its bootstrap interval; and
+the AMX study beside the Xeon's and the earlier one seed by seed. Needs only Python's standard
+library; run it from the repository root.
 """
 import glob
 import os
 import random
 import sys
-from itertools import combinations
-from statistics import mean, pstdev
+from statistics import correlation, mean, pstdev
 
 sys.path.insert(0, os.path.dirname(__file__))
 from permutation_test import bootstrap_interval, max_average, p_value, percentile_interval, returns  # noqa: E402
 
 EARLIER = {"f32": [433, 822, 495, 593, 838, 594, 455, 774, 573], "bf16": [533, 459, 338, 380, 605, 411, 732, 455, 537]}
-EPYC = "docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*"
-XEON = "docs/results/bf16-td3-hopper-xeon/runs/precision{0}_seed*"
-AMX = "docs/results/bf16-td3-hopper-amx/runs/precision{0}_seed*"
+EPYC = ["docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_critic-precision{0}_seed*",
+        "docs/results/bf16-td3-hopper-epyc/runs/precision{0}_seed*"]
+XEON = ["docs/results/bf16-td3-hopper-xeon/runs/precision{0}_seed*"]
+AMX = ["docs/results/bf16-td3-hopper-amx/runs/precision{0}_seed*"]
+PRECISIONS = ("f32", "bf16")
 RELABELLINGS = 200_000
 RESAMPLES = 100_000
 
@@ -52,51 +54,39 @@ def finished(run):
     return open(f"{run}/eval.csv").read().splitlines()[-1].startswith("100000,")
 
 
-def finished_runs(pattern, precision):
-    """The max average returns of the runs matching pattern whose eval.csv reached 100k steps."""
-    runs = [run for run in sorted(glob.glob(pattern.format(precision))) if finished(run)]
-    return [max_average(returns(run)) for run in runs]
+def by_seed(patterns, precision):
+    """The finished runs of one precision matching any of patterns, by seed (an int)."""
+    runs = {}
+    for pattern in patterns:
+        for run in glob.glob(pattern.format(precision)):
+            seed = int(run.rsplit("seed", 1)[1])
+            if seed in runs:
+                sys.exit(f"error: seed {seed} of {precision} is both {runs[seed]} and {run}; a study holds one run per seed")
+            if finished(run):
+                runs[seed] = run
+    return runs
 
 
-def studies():
-    found = [("earlier", EARLIER)]
-    for name, pattern in [("EPYC", EPYC), ("Xeon", XEON)]:
-        cells = {precision: finished_runs(pattern, precision) for precision in ("f32", "bf16")}
-        if name == "EPYC" and min(map(len, cells.values())) < 2:
-            sys.exit(f"error: {pattern.format('*')} holds fewer than 2 finished runs per precision; run this from the repository root")
-        if min(map(len, cells.values())) >= 2:
-            found.append((name, cells))
-    return found
-
-
-def amx_against_xeon():
-    """The AMX study beside the Xeon's on the seeds both finished: how many float32 runs are the
-    same bytes, each precision's mean, bf16 - float32 within each, and AMX's bf16 against the Xeon's."""
-    def by_seed(pattern, precision):
-        return {run.rsplit("seed", 1)[1]: run for run in glob.glob(pattern.format(precision)) if finished(run)}
-
-    amx = {p: by_seed(AMX, p) for p in ("f32", "bf16")}
-    xeon = {p: by_seed(XEON, p) for p in ("f32", "bf16")}
-    seeds = sorted(set(amx["f32"]) & set(amx["bf16"]) & set(xeon["f32"]) & set(xeon["bf16"]), key=int)
-    if len(seeds) < 2:
-        return
-    same = sum(open(f"{amx['f32'][s]}/eval.csv").read() == open(f"{xeon['f32'][s]}/eval.csv").read() for s in seeds)
-    print(f"AMX against Xeon, seeds {seeds[0]} to {seeds[-1]} ({len(seeds)}): float32 eval.csv byte-identical for {same} of {len(seeds)} seeds")
-    cells = {name: {p: [max_average(returns(study[p][s])) for s in seeds] for p in ("f32", "bf16")} for name, study in [("AMX", amx), ("Xeon", xeon)]}
-    for name, c in cells.items():
-        low, high = bootstrap_interval(c["bf16"], c["f32"])
-        print(f"  {name}: float32 {mean(c['f32']):.0f} ± {pstdev(c['f32']):.0f}, bf16 {mean(c['bf16']):.0f} ± {pstdev(c['bf16']):.0f}; "
-              f"bf16 - float32 {effect(c):+.0f}, p = {p_value(c['bf16'], c['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
-    a, x = cells["AMX"]["bf16"], cells["Xeon"]["bf16"]
-    print(f"  bf16: AMX - Xeon: {mean(a) - mean(x):+.0f}, p = {p_value(a, x):.4f}")
-    both = a + x
-    low, high = bootstrap_interval(both, cells["Xeon"]["f32"])
-    print(f"  both machines' bf16 ({len(both)} runs) - float32: {mean(both) - mean(cells['Xeon']['f32']):+.0f}, "
-          f"p = {p_value(both, cells['Xeon']['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
+def study(patterns, seeds=None):
+    """{precision: [max average return]} over the given seeds (default: every finished seed), by seed."""
+    runs = {p: by_seed(patterns, p) for p in PRECISIONS}
+    if seeds is None:
+        seeds = {p: sorted(runs[p]) for p in PRECISIONS}
+    else:
+        seeds = {p: seeds for p in PRECISIONS}
+    return {p: [max_average(returns(runs[p][s])) for s in seeds[p]] for p in PRECISIONS}
 
 
 def effect(cells):
     return mean(cells["bf16"]) - mean(cells["f32"])
+
+
+def describe(name, cells):
+    low, high = bootstrap_interval(cells["bf16"], cells["f32"])
+    sizes = "/".join(str(len(cells[p])) for p in PRECISIONS)
+    print(f"{name} (n = {sizes}): float32 {mean(cells['f32']):.0f} ± {pstdev(cells['f32']):.0f}, "
+          f"bf16 {mean(cells['bf16']):.0f} ± {pstdev(cells['bf16']):.0f}; bf16 - float32 {effect(cells):+.0f}, "
+          f"p = {p_value(cells['bf16'], cells['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
 
 
 def p_relabelled(statistic, studies_cells, seed=1):
@@ -121,31 +111,72 @@ def pooled_effect(studies_cells):
 def pooled_interval(studies_cells, level=0.95, seed=0):
     """The percentile-bootstrap interval of pooled_effect, each cell of each study resampled on its own."""
     rng = random.Random(seed)
-    effects = [pooled_effect([{p: rng.choices(cells[p], k=len(cells[p])) for p in ("bf16", "f32")} for cells in studies_cells]) for _ in range(RESAMPLES)]
+    effects = [pooled_effect([{p: rng.choices(cells[p], k=len(cells[p])) for p in PRECISIONS} for cells in studies_cells]) for _ in range(RESAMPLES)]
     return percentile_interval(effects, level)
 
 
-def main():
-    found = studies()
-    for name, cells in found:
-        for precision in ("f32", "bf16"):
-            values = cells[precision]
-            print(f"{name}, {precision}: {mean(values):.0f} ± {pstdev(values):.0f} (n={len(values)})")
-    for name, cells in found:
-        low, high = bootstrap_interval(cells["bf16"], cells["f32"])
-        print(f"{name}: bf16 - float32: {effect(cells):+.0f}, p = {p_value(cells['bf16'], cells['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
-    for (a_name, a), (b_name, b) in combinations(found, 2):
-        for precision in ("f32", "bf16"):
-            print(f"{precision}: {b_name} - {a_name}: {mean(b[precision]) - mean(a[precision]):+.0f}, p = {p_value(b[precision], a[precision]):.4f}")
-        print(f"interaction ({b_name}'s bf16 effect - {a_name}'s): {effect(b) - effect(a):+.0f}, "
-              f"p = {p_relabelled(lambda s: effect(s[1]) - effect(s[0]), [a, b]):.4f}")
-    cells = [cells for _, cells in found]
+def epyc_against_amx(epyc, amx):
+    for precision in PRECISIONS:
+        a, e = amx[precision], epyc[precision]
+        print(f"{precision}: AMX - EPYC: {mean(a) - mean(e):+.0f}, p = {p_value(a, e):.4f}")
+    print(f"interaction (AMX's bf16 effect - EPYC's): {effect(amx) - effect(epyc):+.0f}, "
+          f"p = {p_relabelled(lambda s: effect(s[1]) - effect(s[0]), [epyc, amx]):.4f}")
+    cells = [epyc, amx]
     low, high = pooled_interval(cells)
     f32_mean = mean(v for c in cells for v in c["f32"])
-    print(f"pooled over {', '.join(name for name, _ in found)}: bf16 - float32: {pooled_effect(cells):+.0f}, "
+    print(f"pooled over EPYC and AMX: bf16 - float32: {pooled_effect(cells):+.0f}, "
           f"p = {p_relabelled(pooled_effect, cells):.4f} (relabelled within each study), "
           f"95% bootstrap interval [{low:+.0f}, {high:+.0f}] ({low / f32_mean:+.0%} to {high / f32_mean:+.0%} of float32's {f32_mean:.0f})")
+
+
+def amx_against_xeon():
+    """The AMX study beside the Xeon's on the seeds both finished: how many float32 runs are the
+    same bytes, each precision's mean, bf16 - float32 within each, and AMX's bf16 against the Xeon's."""
+    amx = {p: by_seed(AMX, p) for p in PRECISIONS}
+    xeon = {p: by_seed(XEON, p) for p in PRECISIONS}
+    seeds = sorted(set(amx["f32"]) & set(amx["bf16"]) & set(xeon["f32"]) & set(xeon["bf16"]))
+    if len(seeds) < 2:
+        return
+    same = sum(open(f"{amx['f32'][s]}/eval.csv").read() == open(f"{xeon['f32'][s]}/eval.csv").read() for s in seeds)
+    print(f"AMX against Xeon, seeds {seeds[0]} to {seeds[-1]} ({len(seeds)}): float32 eval.csv byte-identical for {same} of {len(seeds)} seeds")
+    cells = {"AMX": study(AMX, seeds), "Xeon": study(XEON, seeds)}
+    for name, c in cells.items():
+        describe(f"  {name}", c)
+    a, x = cells["AMX"]["bf16"], cells["Xeon"]["bf16"]
+    print(f"  bf16: AMX - Xeon: {mean(a) - mean(x):+.0f}, p = {p_value(a, x):.4f}; "
+          f"seed-by-seed correlation {correlation(a, x):+.2f} (the runs diverge: independent)")
+    both = a + x
+    low, high = bootstrap_interval(both, cells["Xeon"]["f32"])
+    print(f"  both machines' bf16 ({len(both)} runs) - float32: {mean(both) - mean(cells['Xeon']['f32']):+.0f}, "
+          f"p = {p_value(both, cells['Xeon']['f32']):.4f}, 95% bootstrap interval [{low:+.0f}, {high:+.0f}]")
+
+
+def earlier_against_amx():
+    """The earlier study's per-seed values beside the AMX study's same seeds: the same training runs
+    evaluated over 5 instead of 10 episodes agree closely; independent runs would not."""
+    seeds = list(range(len(EARLIER["f32"])))
+    amx = study(AMX, seeds)
+    for precision in PRECISIONS:
+        e, a = EARLIER[precision], amx[precision]
+        gap = mean(abs(x - y) for x, y in zip(e, a))
+        print(f"earlier against AMX, {precision}, seeds 0 to {seeds[-1]}: correlation {correlation(e, a):+.3f}, "
+              f"mean |difference| {gap:.0f} (means {mean(e):.0f} and {mean(a):.0f}): the same runs, not an independent study")
+
+
+def main():
+    epyc, amx = study(EPYC), study(AMX)
+    if min(len(epyc[p]) for p in PRECISIONS) < 2 or min(len(amx[p]) for p in PRECISIONS) < 2:
+        sys.exit("error: the EPYC and AMX studies need 2 finished runs per precision; run this from the repository root")
+    describe("EPYC", epyc)
+    seeds = sorted(set(by_seed(EPYC, "f32")) & set(by_seed(EPYC, "bf16")))
+    for half in (range(0, 10), range(10, 20)):
+        shared = [s for s in seeds if s in half]
+        if len(shared) >= 2:
+            describe(f"  EPYC seeds {shared[0]} to {shared[-1]}", study(EPYC, shared))
+    describe("AMX", amx)
+    epyc_against_amx(epyc, amx)
     amx_against_xeon()
+    earlier_against_amx()
 
 
 if __name__ == "__main__":
