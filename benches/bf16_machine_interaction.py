@@ -5,7 +5,7 @@
 The studies (TD3, Hopper-v5, 100k steps, 10 evaluation episodes, max average return):
 - EPYC: an AMD EPYC without bfloat16 instructions (bf16 through MKL's path for such CPUs). Seeds 0
   to 9 are the bf16 ablation's all-float32 and all-bf16 corners (docs/results/bf16-ablation), seeds
-  10 on configs/results/bf16-td3-hopper-epyc.toml's (docs/results/bf16-td3-hopper-epyc).
+  10 to 19 are configs/results/bf16-td3-hopper-epyc.toml's (docs/results/bf16-td3-hopper-epyc).
 - AMX: configs/results/bf16-td3-hopper-amx.toml, an Intel Xeon with AMX-BF16 and AVX512-BF16 (the
   kind of CPU where `precision = "auto"` picks bf16).
 - Xeon: configs/results/bf16-td3-hopper-xeon.toml, an Intel Xeon with AVX-512 and no bfloat16
