@@ -5,7 +5,7 @@
 The studies (TD3, Hopper-v5, 100k steps, 10 evaluation episodes, max average return):
 - EPYC: an AMD EPYC without bfloat16 instructions (bf16 through MKL's path for such CPUs). Seeds 0
   to 9 are the bf16 ablation's all-float32 and all-bf16 corners (docs/results/bf16-ablation), seeds
-  10 to 19 are configs/results/bf16-td3-hopper-epyc.toml's (docs/results/bf16-td3-hopper-epyc).
+  10 to 29 are configs/results/bf16-td3-hopper-epyc.toml's (docs/results/bf16-td3-hopper-epyc).
 - AMX: configs/results/bf16-td3-hopper-amx.toml, an Intel Xeon with AMX-BF16 and AVX512-BF16 (the
   kind of CPU where `precision = "auto"` picks bf16).
 - Xeon: configs/results/bf16-td3-hopper-xeon.toml, an Intel Xeon with AVX-512 and no bfloat16
@@ -23,10 +23,11 @@ The studies (TD3, Hopper-v5, 100k steps, 10 evaluation episodes, max average ret
 
 Prints each study's cells (mean ± std); within each, bf16 minus float32 with its two-sided
 permutation p-value (permutation_test.py's: exact up to a million splits, Monte Carlo beyond) and
-95% bootstrap interval; the EPYC's two halves of seeds apart; between EPYC and AMX the difference
-of each precision and the interaction, the difference of the two within-study effects (Monte
-Carlo over 200,000 seeded relabellings of the precision labels within each study); the pooled
-effect of bf16 over EPYC and AMX, relabelled within each study, with its bootstrap interval; and
+95% bootstrap interval; the EPYC's blocks of ten seeds apart (one sweep's each); between EPYC and
+AMX the difference of each precision and the interaction, the difference of the two within-study
+effects (Monte Carlo over 200,000 seeded relabellings of the precision labels within each study); the pooled
+effect of bf16 over EPYC and AMX, relabelled within each study, with its bootstrap interval; the
+same on only the seeds trained after each machine's first result (a replication); and
 the AMX study beside the Xeon's and the earlier one seed by seed. Needs only Python's standard
 library; run it from the repository root.
 """
@@ -120,13 +121,33 @@ def epyc_against_amx(epyc, amx):
         a, e = amx[precision], epyc[precision]
         print(f"{precision}: AMX - EPYC: {mean(a) - mean(e):+.0f}, p = {p_value(a, e):.4f}")
     print(f"interaction (AMX's bf16 effect - EPYC's): {effect(amx) - effect(epyc):+.0f}, "
-          f"p = {p_relabelled(lambda s: effect(s[1]) - effect(s[0]), [epyc, amx]):.4f}")
+          f"p = {interaction_p(epyc, amx):.4f}")
     cells = [epyc, amx]
     low, high = pooled_interval(cells)
     f32_mean = mean(v for c in cells for v in c["f32"])
     print(f"pooled over EPYC and AMX: bf16 - float32: {pooled_effect(cells):+.0f}, "
           f"p = {p_relabelled(pooled_effect, cells):.4f} (relabelled within each study), "
           f"95% bootstrap interval [{low:+.0f}, {high:+.0f}] ({low / f32_mean:+.0%} to {high / f32_mean:+.0%} of float32's {f32_mean:.0f})")
+
+
+def interaction_p(epyc, amx):
+    return p_relabelled(lambda s: effect(s[1]) - effect(s[0]), [epyc, amx])
+
+
+def replication():
+    """EPYC against AMX on only the seeds trained after each machine's first result was seen (the
+    EPYC's seeds 10 on, after the ablation's corners; the AMX's 9 on, after the earlier study's 0 to
+    8), so the question was not asked of the same runs that answer it."""
+    epyc_seeds = [s for s in sorted(set(by_seed(EPYC, "f32")) & set(by_seed(EPYC, "bf16"))) if s >= 10]
+    amx_seeds = [s for s in sorted(set(by_seed(AMX, "f32")) & set(by_seed(AMX, "bf16"))) if s >= 9]
+    if len(epyc_seeds) < 2 or len(amx_seeds) < 2:
+        return
+    epyc, amx = study(EPYC, epyc_seeds), study(AMX, amx_seeds)
+    print(f"replication, seeds trained after each machine's first result (EPYC {epyc_seeds[0]} to {epyc_seeds[-1]}, "
+          f"AMX {amx_seeds[0]} to {amx_seeds[-1]}):")
+    describe("  EPYC", epyc)
+    describe("  AMX", amx)
+    print(f"  interaction (AMX's bf16 effect - EPYC's): {effect(amx) - effect(epyc):+.0f}, p = {interaction_p(epyc, amx):.4f}")
 
 
 def amx_against_xeon():
@@ -169,12 +190,13 @@ def main():
         sys.exit("error: the EPYC and AMX studies need 2 finished runs per precision; run this from the repository root")
     describe("EPYC", epyc)
     seeds = sorted(set(by_seed(EPYC, "f32")) & set(by_seed(EPYC, "bf16")))
-    for half in (range(0, 10), range(10, 20)):
-        shared = [s for s in seeds if s in half]
+    for block in range(0, max(seeds) + 1, 10):  # each sweep's ten seeds apart
+        shared = [s for s in seeds if block <= s < block + 10]
         if len(shared) >= 2:
             describe(f"  EPYC seeds {shared[0]} to {shared[-1]}", study(EPYC, shared))
     describe("AMX", amx)
     epyc_against_amx(epyc, amx)
+    replication()
     amx_against_xeon()
     earlier_against_amx()
 
