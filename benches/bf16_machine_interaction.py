@@ -1,6 +1,6 @@
 """Does bf16's effect on TD3 depend on the machine? TD3 on Hopper-v5, bf16 against float32, on three CPUs.
 
-    .venv/bin/python benches/bf16_machine_interaction.py
+    .venv/bin/python benches/bf16_machine_interaction.py [--figure]
 
 The studies (TD3, Hopper-v5, 100k steps, 10 evaluation episodes, max average return):
 - EPYC: an AMD EPYC without bfloat16 instructions (bf16 through MKL's path for such CPUs). Seeds 0
@@ -28,7 +28,8 @@ AMX the difference of each precision and the interaction, the difference of the 
 effects (Monte Carlo over 200,000 seeded relabellings of the precision labels within each study); the pooled
 effect of bf16 over EPYC and AMX, relabelled within each study, with its bootstrap interval; the
 same on only the seeds trained after each machine's first result (a replication); and
-the AMX study beside the Xeon's and the earlier one seed by seed. Needs only Python's standard
+the AMX study beside the Xeon's and the earlier one seed by seed. `--figure` also draws every run
+of the EPYC, AMX and Xeon studies (and the AMX's float32-targets cell) as docs/figures/bf16-by-cpu.svg. Needs only Python's standard
 library; run it from the repository root.
 """
 import glob
@@ -45,6 +46,8 @@ EPYC = ["docs/results/bf16-ablation/runs/target-precision{0}_actor-precision{0}_
         "docs/results/bf16-td3-hopper-epyc/runs/precision{0}_seed*"]
 XEON = ["docs/results/bf16-td3-hopper-xeon/runs/precision{0}_seed*"]
 AMX = ["docs/results/bf16-td3-hopper-amx/runs/precision{0}_seed*"]
+AMX_F32_TARGETS = ["docs/results/bf16-f32-targets-amx/runs/target-precisionf32_seed*"]
+FIGURE = "docs/figures/bf16-by-cpu.svg"
 PRECISIONS = ("f32", "bf16")
 RELABELLINGS = 200_000
 RESAMPLES = 100_000
@@ -184,6 +187,62 @@ def earlier_against_amx():
               f"mean |difference| {gap:.0f} (means {mean(e):.0f} and {mean(a):.0f}): the same runs, not an independent study")
 
 
+def cell(patterns):
+    """Max average returns of the finished runs matching patterns (no precision in them), by seed."""
+    runs = by_seed(patterns, "")
+    return [max_average(returns(runs[s])) for s in sorted(runs)]
+
+
+def figure(path):
+    """Every run's max average return as a dot, by CPU and precision, with each cell's mean and the
+    95% bootstrap interval of that mean: an SVG written with the standard library only."""
+    amx_f32 = study(AMX)["f32"]
+    columns = [  # (CPU, cell, values, colour)
+        ("AMD EPYC", "float32", study(EPYC)["f32"], "#1f77b4"),
+        ("AMD EPYC", "bf16", study(EPYC)["bf16"], "#ff7f0e"),
+        ("Xeon, AMX", "float32", amx_f32, "#1f77b4"),
+        ("Xeon, AMX", "bf16", study(AMX)["bf16"], "#ff7f0e"),
+        ("Xeon, AMX", "bf16, f32 targets", cell(AMX_F32_TARGETS), "#9467bd"),
+        ("Xeon, no bf16", "bf16", study(XEON)["bf16"], "#ff7f0e"),
+    ]
+    width, height, left, top, bottom, step = 760, 420, 70, 60, 90, 110
+    top_value = 200 * (int(max(v for c in columns for v in c[2]) // 200) + 1)
+    y = lambda v: top + (height - top - bottom) * (1 - v / top_value)  # noqa: E731
+    out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" font-family="sans-serif" font-size="12">',
+           f'<rect width="{width}" height="{height}" fill="white"/>',
+           f'<text x="{width / 2}" y="22" text-anchor="middle" font-size="15">TD3 on Hopper-v5, 100k steps: max average return per seed, by CPU</text>',
+           f'<text x="{width / 2}" y="40" text-anchor="middle" fill="#555">bars: mean and its 95% bootstrap interval; '
+           "the Xeon without bf16 instructions trains float32 as the AMX Xeon does, byte for byte</text>"]
+    for v in range(0, top_value + 1, 200):
+        out.append(f'<line x1="{left}" x2="{width - 10}" y1="{y(v):.1f}" y2="{y(v):.1f}" stroke="#ddd"/>')
+        out.append(f'<text x="{left - 6}" y="{y(v) + 4:.1f}" text-anchor="end">{v}</text>')
+    rng = random.Random(0)
+    for i, (cpu, name, values, colour) in enumerate(columns):
+        x = left + step * (i + 0.6)
+        for j, v in enumerate(values):  # spread the dots sideways by seed so equal values stay apart
+            dx = ((j * 7) % 11 - 5) * 3
+            out.append(f'<circle cx="{x + dx:.1f}" cy="{y(v):.1f}" r="3.5" fill="{colour}" fill-opacity="0.55"/>')
+        low, high = percentile_interval([mean(rng.choices(values, k=len(values))) for _ in range(20_000)])
+        out.append(f'<line x1="{x + 30}" x2="{x + 30}" y1="{y(low):.1f}" y2="{y(high):.1f}" stroke="black" stroke-width="2"/>')
+        out.append(f'<line x1="{x - 22}" x2="{x + 36}" y1="{y(mean(values)):.1f}" y2="{y(mean(values)):.1f}" stroke="black" stroke-width="2"/>')
+        out.append(f'<text x="{x + 40}" y="{y(mean(values)) + 4:.1f}">{mean(values):.0f}</text>')
+        base = height - bottom + 18
+        out.append(f'<text x="{x}" y="{base}" text-anchor="middle">{name}</text>')
+        out.append(f'<text x="{x}" y="{base + 16}" text-anchor="middle" fill="#555">n = {len(values)}</text>')
+        if i == 0 or columns[i - 1][0] != cpu:
+            span = sum(1 for c in columns if c[0] == cpu)
+            centre = left + step * (i + 0.6 + (span - 1) / 2)
+            out.append(f'<text x="{centre}" y="{base + 38}" text-anchor="middle" font-weight="bold">{cpu}</text>')
+            if i:
+                out.append(f'<line x1="{x - step / 2}" x2="{x - step / 2}" y1="{top}" y2="{height - bottom + 50}" stroke="#999" stroke-dasharray="4 3"/>')
+    out.append(f'<text x="16" y="{(top + height - bottom) / 2}" transform="rotate(-90 16 {(top + height - bottom) / 2})" '
+               'text-anchor="middle">max average return (10 evaluations)</text>')
+    out.append('</svg>')
+    with open(path, "w") as f:
+        f.write("\n".join(out) + "\n")
+    print(f"wrote {path}: a dot per run, the mean as a bar with its 95% bootstrap interval")
+
+
 def main():
     epyc, amx = study(EPYC), study(AMX)
     if min(len(epyc[p]) for p in PRECISIONS) < 2 or min(len(amx[p]) for p in PRECISIONS) < 2:
@@ -199,6 +258,8 @@ def main():
     replication()
     amx_against_xeon()
     earlier_against_amx()
+    if "--figure" in sys.argv:
+        figure(FIGURE)
 
 
 if __name__ == "__main__":
