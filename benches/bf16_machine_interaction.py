@@ -14,7 +14,7 @@ The studies (TD3, Hopper-v5, 100k steps, 10 evaluation episodes, max average ret
   adds bf16 runs whose products MKL's emulation sums where AMX's tiles sum the AMX study's. It is
   compared with the AMX study seed by seed and left out of the interaction and the pooled effect.
 - earlier: the first study, an older binary on an Intel CPU with AMX, 5 evaluation episodes. It
-  left only its per-seed max average returns (docs/performance.md, repeated below). That binary
+  left only its per-seed max average returns (docs/results.md, repeated below). That binary
   trains bf16 byte for byte as today's does (docs/results/bf16-binary-check), and float32 training
   is unchanged too, so its runs are the AMX study's seeds 0 to 8 evaluated over 5 episodes instead
   of 10: the script shows how closely the two agree seed by seed (independent runs of one seed do
