@@ -71,6 +71,11 @@ def by_seed(patterns, precision):
     return runs
 
 
+def paired_seeds(patterns):
+    """The seeds whose runs of both precisions finished, in order."""
+    return sorted(set(by_seed(patterns, "f32")) & set(by_seed(patterns, "bf16")))
+
+
 def study(patterns, seeds=None):
     """{precision: [max average return]} over the given seeds (default: every finished seed), by seed."""
     runs = {p: by_seed(patterns, p) for p in PRECISIONS}
@@ -141,8 +146,8 @@ def replication():
     """EPYC against AMX on only the seeds trained after each machine's first result was seen (the
     EPYC's seeds 10 on, after the ablation's corners; the AMX's 9 on, after the earlier study's 0 to
     8), so the question was not asked of the same runs that answer it."""
-    epyc_seeds = [s for s in sorted(set(by_seed(EPYC, "f32")) & set(by_seed(EPYC, "bf16"))) if s >= 10]
-    amx_seeds = [s for s in sorted(set(by_seed(AMX, "f32")) & set(by_seed(AMX, "bf16"))) if s >= 9]
+    epyc_seeds = [s for s in paired_seeds(EPYC) if s >= 10]
+    amx_seeds = [s for s in paired_seeds(AMX) if s >= 9]
     if len(epyc_seeds) < 2 or len(amx_seeds) < 2:
         return
     epyc, amx = study(EPYC, epyc_seeds), study(AMX, amx_seeds)
@@ -193,15 +198,14 @@ def cell(patterns):
     return [max_average(returns(runs[s])) for s in sorted(runs)]
 
 
-def figure(path):
+def figure(path, epyc, amx):
     """Every run's max average return as a dot, by CPU and precision, with each cell's mean and the
     95% bootstrap interval of that mean: an SVG written with the standard library only."""
-    amx_f32 = study(AMX)["f32"]
     columns = [  # (CPU, cell, values, colour)
-        ("AMD EPYC", "float32", study(EPYC)["f32"], "#1f77b4"),
-        ("AMD EPYC", "bf16", study(EPYC)["bf16"], "#ff7f0e"),
-        ("Xeon, AMX", "float32", amx_f32, "#1f77b4"),
-        ("Xeon, AMX", "bf16", study(AMX)["bf16"], "#ff7f0e"),
+        ("AMD EPYC", "float32", epyc["f32"], "#1f77b4"),
+        ("AMD EPYC", "bf16", epyc["bf16"], "#ff7f0e"),
+        ("Xeon, AMX", "float32", amx["f32"], "#1f77b4"),
+        ("Xeon, AMX", "bf16", amx["bf16"], "#ff7f0e"),
         ("Xeon, AMX", "bf16, f32 targets", cell(AMX_F32_TARGETS), "#9467bd"),
         ("Xeon, no bf16", "bf16", study(XEON)["bf16"], "#ff7f0e"),
     ]
@@ -248,7 +252,7 @@ def main():
     if min(len(epyc[p]) for p in PRECISIONS) < 2 or min(len(amx[p]) for p in PRECISIONS) < 2:
         sys.exit("error: the EPYC and AMX studies need 2 finished runs per precision; run this from the repository root")
     describe("EPYC", epyc)
-    seeds = sorted(set(by_seed(EPYC, "f32")) & set(by_seed(EPYC, "bf16")))
+    seeds = paired_seeds(EPYC)
     for block in range(0, max(seeds) + 1, 10):  # each sweep's ten seeds apart
         shared = [s for s in seeds if block <= s < block + 10]
         if len(shared) >= 2:
@@ -259,7 +263,7 @@ def main():
     amx_against_xeon()
     earlier_against_amx()
     if "--figure" in sys.argv:
-        figure(FIGURE)
+        figure(FIGURE, epyc, amx)
 
 
 if __name__ == "__main__":
