@@ -6,7 +6,8 @@
 use std::path::Path;
 
 use d2q_framework::checkpoint::State;
-use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings, ValueEstimates};
+use tch::Tensor;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 
@@ -19,6 +20,14 @@ pub trait UpdateRule: Sized {
     fn common(&self) -> &ActorCriticConfig;
     /// One update from a sampled batch: the algorithm itself, in its file.
     fn update(agent: &mut ActorCriticAgent<Self>, batch: &Batch) -> Metrics;
+    /// The algorithm's value estimate `[n, 1]` of the pairs `(obs, action)`, the one its actor
+    /// maximises, and with twin critics both critics' values (for [`Agent::value_estimates`]).
+    /// Default: the first critic, what DDPG's and TD3's actors maximise.
+    fn values(agent: &ActorCriticAgent<Self>, obs: &Tensor, action: &Tensor) -> (Tensor, Option<[Tensor; 2]>) {
+        let q = agent.critics.online.forward(obs, action).q;
+        let twins = (q.size()[0] == 2).then(|| [q.get(0), q.get(1)]);
+        (q.get(0), twins)
+    }
     /// Stores the rule's own state for exact resumption (sections `agent/...`); none by default.
     fn checkpoint(&self, _state: &mut State) {}
     /// Restores what [`UpdateRule::checkpoint`] stored.
@@ -109,5 +118,10 @@ impl<R: UpdateRule> Agent for ActorCriticAgent<R> {
         // DDPG's checkpoints before the shared agent did not count updates (nothing reads them).
         self.updates = if state.contains("agent/updates") { state.json("agent/updates")? } else { 0 };
         self.rule.restore(state)
+    }
+
+    fn value_estimates(&mut self, obs: &[f32], actions: &[f32]) -> Option<ValueEstimates> {
+        let (gamma, twins) = (self.rule.common().gamma, self.critics.online.members() == 2);
+        Some(networks::value_estimates(obs, actions, self.act_dim, self.actor.vs.device(), gamma, twins, |obs, action| R::values(self, obs, action)))
     }
 }

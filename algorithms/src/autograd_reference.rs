@@ -29,7 +29,7 @@ use std::path::Path;
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::layers::{linear, Dense, Precision};
-use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings, ValueEstimates};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Serialize};
@@ -101,6 +101,20 @@ impl Common {
         let (lr, gamma, tau, exploration_noise) = (common.lr, common.gamma, common.tau, common.exploration_noise);
         let TwinDelayedConfig { policy_noise, noise_clip, policy_delay } = *twin_delayed;
         Self { lr, gamma, tau, exploration_noise, policy_noise, noise_clip, policy_delay, replay: common.replay_settings() }
+    }
+}
+
+/// D2Q's `beta` (Section 3.2) for a batch with features' cosine `corr` and values `q1`, `q2`,
+/// detached.
+fn reference_beta(rule: &Beta, corr: &Tensor, q1: &Tensor, q2: &Tensor) -> Tensor {
+    match rule {
+        Beta::Corr => corr.detach(),
+        Beta::Zero => Tensor::from(0f32),
+        Beta::Fixed(b) => Tensor::from(*b as f32),
+        Beta::Cov => tch::no_grad(|| {
+            let (d1, d2) = (q1 - q1.mean(Kind::Float), q2 - q2.mean(Kind::Float));
+            (&d1 * &d2).mean(Kind::Float) / (d1.square().mean(Kind::Float) + 1e-8)
+        }),
     }
 }
 
@@ -240,15 +254,7 @@ impl AutogradAgent {
         let [(q1, f1), (q2, f2)] = twin(&self.critics, &batch.obs, &batch.action);
         // Eq. (coveff) and Section 3.2.
         let corr = Tensor::cosine_similarity(&f1, &f2, 1, 1e-8).mean(Kind::Float);
-        let beta = match &beta_rule {
-            Beta::Corr => corr.detach(),
-            Beta::Zero => Tensor::from(0f32),
-            Beta::Fixed(b) => Tensor::from(*b as f32),
-            Beta::Cov => tch::no_grad(|| {
-                let (d1, d2) = (&q1 - q1.mean(Kind::Float), &q2 - q2.mean(Kind::Float));
-                (&d1 * &d2).mean(Kind::Float) / (d1.square().mean(Kind::Float) + 1e-8)
-            }),
-        };
+        let beta = reference_beta(&beta_rule, &corr, &q1, &q2);
         let expected = |q2: &Tensor, q2_target: &dyn Fn() -> Tensor| match expectation {
             Expectation::BatchMean => q2.mean(Kind::Float).detach(),
             _ => q2_target(),
@@ -343,6 +349,29 @@ impl Agent for AutogradAgent {
 
     fn can_resume(&self) -> bool {
         false
+    }
+
+    /// TD3's `q1`, or D2Q's `Q = q1 - beta (q2 - E[q2])` with `beta` and `E[q2]` computed as
+    /// its update does, over these pairs (the written-out agents' definitions, by autograd's
+    /// networks).
+    fn value_estimates(&mut self, obs: &[f32], actions: &[f32]) -> Option<ValueEstimates> {
+        let (device, act_dim) = (self.actor_vs.device(), self.act_dim as usize);
+        Some(networks::value_estimates(obs, actions, act_dim, device, self.common.gamma, true, |obs, action| {
+            let [(q1, f1), (q2, f2)] = twin(&self.critics, obs, action);
+            let q = match &self.algorithm {
+                Algorithm::Td3 => q1.shallow_clone(),
+                Algorithm::D2q(c) => {
+                    let corr = Tensor::cosine_similarity(&f1, &f2, 1, 1e-8).mean(Kind::Float);
+                    let beta = reference_beta(&c.beta, &corr, &q1, &q2);
+                    let expected = match c.expectation {
+                        Expectation::BatchMean => q2.mean(Kind::Float),
+                        _ => twin(&self.critics_target, obs, action)[1].0.shallow_clone(),
+                    };
+                    &q1 - beta * (&q2 - expected)
+                }
+            };
+            (q, Some([q1, q2]))
+        }))
     }
 }
 

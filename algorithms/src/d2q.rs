@@ -473,6 +473,17 @@ impl UpdateRule for D2qUpdate {
         metrics
     }
 
+    /// `Q = q1 - beta (q2 - E[q2])` (Eq. (dqlearning)) at the given pairs, `beta` and `E[q2]` as
+    /// an update computes them, over these pairs (with "corr", the features' cosine at them).
+    fn values(agent: &D2q, obs: &Tensor, action: &Tensor) -> (Tensor, Option<[Tensor; 2]>) {
+        let c = &agent.rule.config;
+        let out = agent.critics.online.forward(obs, action);
+        let (out1, out2) = (out.member(0), out.member(1));
+        let beta = beta_coefficient(&c.beta, &correlation(c.corr_features, &out1, &out2), &out1.q, &out2.q);
+        let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, obs, action).q);
+        (decorrelated_q(&out1.q, &out2.q, &expected, &beta), Some([out1.q, out2.q]))
+    }
+
     fn checkpoint(&self, state: &mut State) {
         state.put_json("agent/running_q2", &self.running_q2);
     }

@@ -15,7 +15,7 @@ use d2q_framework::backprop::Tape;
 use d2q_framework::critic::{build_ensemble, CriticConfig, CriticEnsemble, CriticOutput, CriticSpec, ExplicitCritic};
 use d2q_framework::optimizer::Adam;
 use d2q_framework::target_network::{hard_update, soft_update};
-use d2q_framework::{ActMode, AgentContext, ConfigError, Metrics};
+use d2q_framework::{ActMode, AgentContext, ConfigError, Metrics, ValueEstimates};
 use rand_distr::{Distribution, StandardNormal};
 use rand_pcg::Pcg64;
 use tch::nn::VarStore;
@@ -337,6 +337,32 @@ pub fn mse_gradient(q: &Tensor, y: &Tensor) -> Tensor {
 /// `q`: `-weight / batch` everywhere (an actor maximising the mean of `weight q`).
 pub fn negative_mean_gradient(weight: f64, batch: i64, device: Device) -> Tensor {
     Tensor::full([1, batch, 1], -weight / batch as f64, (Kind::Float, device))
+}
+
+/// [`d2q_framework::Agent::value_estimates`] for networks on `device`: the pairs
+/// `(obs[i], actions[i])` (row by row, `act_dim` numbers per action) as tensors `[n, obs_dim]`
+/// and `[n, act_dim]`, given to `values`, which returns the algorithm's estimate `[n, 1]` and,
+/// for an agent with `twins`, both critics' values; computed without gradient.
+pub fn value_estimates(
+    obs: &[f32],
+    actions: &[f32],
+    act_dim: usize,
+    device: Device,
+    gamma: f64,
+    twins: bool,
+    values: impl FnOnce(&Tensor, &Tensor) -> (Tensor, Option<[Tensor; 2]>),
+) -> ValueEstimates {
+    if actions.is_empty() {
+        return ValueEstimates { gamma, estimate: Vec::new(), twins: twins.then(|| [Vec::new(), Vec::new()]) };
+    }
+    let n = (actions.len() / act_dim) as i64;
+    let obs = Tensor::from_slice(obs).view([n, -1]).to_device(device);
+    let actions = Tensor::from_slice(actions).view([n, act_dim as i64]).to_device(device);
+    let (estimate, pair) = tch::no_grad(|| values(&obs, &actions));
+    let host = |t: &Tensor| -> Vec<f64> {
+        Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(Device::Cpu).flatten(0, -1)).expect("float32 values").into_iter().map(f64::from).collect()
+    };
+    ValueEstimates { gamma, estimate: host(&estimate), twins: pair.map(|[q1, q2]| [host(&q1), host(&q2)]) }
 }
 
 /// The single value of each named tensor, read in one copy: a read per value costs a libtorch op

@@ -30,7 +30,7 @@ use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::layers::PrecisionChoice;
 use d2q_framework::optimizer::Adam;
-use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings};
+use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings, ValueEstimates};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -387,6 +387,17 @@ impl Agent for Sac {
         self.rng = state.json("agent/noise_rng")?;
         self.updates = state.json("agent/updates")?;
         Ok(())
+    }
+
+    /// `min(q1, q2)`, the soft value the policy maximises. It counts the entropy bonus of the
+    /// steps after `(s, a)` (`- alpha log pi` in the target), which the evaluated returns of the
+    /// mean action lack: part of SAC's measured bias is this bonus, not an error.
+    fn value_estimates(&mut self, obs: &[f32], actions: &[f32]) -> Option<ValueEstimates> {
+        let device = self.actor_vs.device();
+        Some(networks::value_estimates(obs, actions, self.act_dim, device, self.config.common.gamma, true, |obs, action| {
+            let q = self.critics.online.forward(obs, action).q;
+            (q.min_dim(0, false).0, Some([q.get(0), q.get(1)]))
+        }))
     }
 }
 

@@ -32,8 +32,10 @@ pub mod api {
 pub mod run {
     pub mod atomic_write;
     pub mod config;
+    pub mod estimation_bias;
     pub mod machine;
     pub mod policy_evaluation;
+    pub mod resource_usage;
     pub mod run_dir;
     pub mod trainer;
 }
@@ -61,7 +63,7 @@ pub use api::{agent, checkpoint, critic, env, plugin_config, registry, replay_bu
 pub use nn::{backprop, layers, mkl, optimizer, target_network};
 pub use run::{config, policy_evaluation, run_dir, trainer};
 
-pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Metrics, ReplaySettings};
+pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Metrics, ReplaySettings, ValueEstimates};
 pub use api::config_error::ConfigError;
 pub use config::{Override, RunConfig};
 pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec};

@@ -19,6 +19,20 @@ pub enum ActMode {
     Deterministic,
 }
 
+/// An agent's own estimates of the value of state-action pairs, for measuring its estimation
+/// bias against the returns its policy actually collects ([`crate::run::estimation_bias`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ValueEstimates {
+    /// The discount the values are in (the agent's `gamma`): the returns they are compared
+    /// against are discounted by it.
+    pub gamma: f64,
+    /// The algorithm's value estimate of each pair, the one its actor maximises: DDPG's critic,
+    /// TD3's `q1`, D2Q's `Q = q1 - beta (q2 - E[q2])`, SAC's `min(q1, q2)`.
+    pub estimate: Vec<f64>,
+    /// Each twin critic's value of each pair, `[q1, q2]`, for an agent with two critics.
+    pub twins: Option<[Vec<f64>; 2]>,
+}
+
 /// What the trainer needs to know to feed an agent: the buffer it wants and the batch size.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ReplaySettings {
@@ -60,6 +74,13 @@ pub trait Agent {
     /// the start instead of failing on resume.
     fn can_resume(&self) -> bool {
         true
+    }
+    /// The agent's value estimates of the pairs `(obs[i], actions[i])` (`obs` holds `n x obs_dim`
+    /// numbers row by row, `actions` `n x act_dim` in `[-1, 1]`), from its online networks. It
+    /// must change nothing a later update or action depends on (no generator is drawn).
+    /// Default: `None`, an agent without value estimates; its evaluations then record no bias.
+    fn value_estimates(&mut self, _obs: &[f32], _actions: &[f32]) -> Option<ValueEstimates> {
+        None
     }
 }
 

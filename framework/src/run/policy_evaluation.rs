@@ -66,6 +66,22 @@ pub struct Episode {
     pub length: u64,
     /// The env's numeric info entries, each summed over the episode.
     pub info: Vec<(String, f64)>,
+    /// What the episode visited, for measuring the agent's estimation bias.
+    pub trajectory: Trajectory,
+}
+
+/// The states an episode visited, the actions taken there and the rewards they earned.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Trajectory {
+    /// The observation before each step, `length x obs_dim` numbers row by row.
+    pub obs: Vec<f32>,
+    /// The agent's action at each step, in `[-1, 1]`, `length x act_dim` numbers.
+    pub actions: Vec<f32>,
+    /// The reward of each step.
+    pub rewards: Vec<f64>,
+    /// Whether the episode ended by termination (its last state is terminal) rather than by a
+    /// time limit.
+    pub terminated: bool,
 }
 
 /// The episodes of one evaluation, and what was evaluated.
@@ -180,11 +196,17 @@ pub fn run_episode(
 ) -> anyhow::Result<Episode> {
     let mut obs = env.reset(seed)?;
     after_move(env)?;
-    let mut episode = Episode { ret: 0.0, length: 0, info: Vec::new() };
+    let mut episode = Episode { ret: 0.0, length: 0, info: Vec::new(), trajectory: Trajectory::default() };
     loop {
-        let action = agent.act(&to_f32(&obs), mode);
+        let observed = to_f32(&obs);
+        let action = agent.act(&observed, mode);
         let step = env.step(&env.action_space().from_unit(&action))?;
         after_move(env)?;
+        let trajectory = &mut episode.trajectory;
+        trajectory.obs.extend_from_slice(&observed);
+        trajectory.actions.extend_from_slice(&action);
+        trajectory.rewards.push(step.reward);
+        trajectory.terminated = step.terminated;
         episode.ret += step.reward;
         episode.length += 1;
         for (name, value) in step.info {

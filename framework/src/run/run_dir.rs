@@ -6,6 +6,7 @@
 //!   metrics.jsonl   one JSON object per line: "train" (averaged update metrics) and "eval" rows
 //!   eval.csv        step, return_mean, return_std, length_mean
 //!   machine.log     one line per start or resume: the step, d2q's version and the CPU (`machine.rs`)
+//!   resources.csv   memory, disk use and throughput every 10k steps (`resource_usage.rs`)
 //!   events.out.tfevents.<time>.d2q   the same scalars for TensorBoard (`tensorboard --logdir runs/`)
 //!   *.safetensors   final weights of every network
 //!   checkpoints/step-<step>.ckpt   the newest checkpoints (see `checkpoint.rs`), for --resume
@@ -26,7 +27,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::api::checkpoint::Checkpoints;
 use crate::run::atomic_write::write_atomically;
+use crate::run::estimation_bias::EstimationBias;
 use crate::run::machine;
+use crate::run::resource_usage::{ResourceSample, RESOURCES_FILE, RESOURCES_HEADER};
 use event_file::{EventFile, EVENT_FILE_PREFIX};
 
 /// Where a run records the machines it ran on, one [`machine::log_line`] per start or resume.
@@ -61,6 +64,20 @@ pub struct EvalResult {
     pub return_std: f64,
     /// Mean episode length.
     pub length_mean: f64,
+    /// The agent's estimation bias on the evaluation's episodes; `None` for an agent without
+    /// value estimates (and in checkpoints written before d2q measured it).
+    #[serde(default)]
+    pub bias: Option<EstimationBias>,
+}
+
+impl EvalResult {
+    /// The evaluation's named numbers in `eval.csv`'s column order after `step`; a bias value
+    /// that could not be measured is `None` (an empty field, a `null`-free JSON row).
+    pub fn columns(&self) -> Vec<(&'static str, Option<f64>)> {
+        let mut columns = vec![("return_mean", Some(self.return_mean)), ("return_std", Some(self.return_std)), ("length_mean", Some(self.length_mean))];
+        columns.extend(self.bias.iter().flat_map(EstimationBias::columns));
+        columns
+    }
 }
 
 /// An open run directory with its log files.
@@ -91,10 +108,13 @@ impl RunDir {
         };
         fs::write(path.join("config.toml"), config_toml).with_context(|| format!("cannot write {}/config.toml", path.display()))?;
         let metrics = create("metrics.jsonl")?;
-        // A forced run's machine.log starts again with it, as its other logs do.
+        // A forced run's machine.log and resources.csv start again with it, as its other logs do.
         drop(create(MACHINE_LOG)?);
-        let mut eval = create("eval.csv")?;
-        writeln!(eval, "step,return_mean,return_std,length_mean")?;
+        if force {
+            let _ = fs::remove_file(path.join(RESOURCES_FILE));
+        }
+        // The header comes with the first row, whose columns say what the agent measures.
+        let eval = create("eval.csv")?;
         let events = EventFile::create(path)?;
         Ok(Self { path: path.to_owned(), metrics, eval, events })
     }
@@ -137,6 +157,16 @@ impl RunDir {
         let file = self.path.join(MACHINE_LOG);
         let mut log = File::options().create(true).append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
         writeln!(log, "{}", machine::log_line(step)).with_context(|| format!("cannot write {}", file.display()))
+    }
+
+    /// Appends a row to `resources.csv` (creating it with its header), flushed at once so the
+    /// series survives a killed run. Not cut back on resume, as `machine.log` is not.
+    pub fn record_resources(&self, sample: &ResourceSample) -> anyhow::Result<()> {
+        let file = self.path.join(RESOURCES_FILE);
+        let new = !file.exists();
+        let mut log = File::options().create(true).append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
+        let header = if new { format!("{RESOURCES_HEADER}\n") } else { String::new() };
+        write!(log, "{header}{}\n", sample.csv_line()).with_context(|| format!("cannot write {}", file.display()))
     }
 
     /// Flushes every log file and returns their lengths, for a checkpoint.
@@ -197,14 +227,22 @@ impl RunDir {
     /// Appends an evaluation to `eval.csv` and `metrics.jsonl`, and flushes both so a crash
     /// never loses a finished evaluation.
     pub fn log_eval(&mut self, eval: &EvalResult) -> anyhow::Result<()> {
-        writeln!(self.eval, "{},{},{},{}", eval.step, eval.return_mean, eval.return_std, eval.length_mean)
-            .with_context(|| format!("cannot write {}/eval.csv", self.path.display()))?;
+        let columns = eval.columns();
+        let cannot = || format!("cannot write {}/eval.csv", self.path.display());
+        if self.eval.get_ref().metadata().with_context(cannot)?.len() == 0 && self.eval.buffer().is_empty() {
+            let names: Vec<&str> = columns.iter().map(|(name, _)| *name).collect();
+            writeln!(self.eval, "step,{}", names.join(",")).with_context(cannot)?;
+        }
+        let fields: Vec<String> = columns.iter().map(|(_, value)| value.map_or(String::new(), |v| v.to_string())).collect();
+        writeln!(self.eval, "{},{}", eval.step, fields.join(",")).with_context(cannot)?;
         let mut row = serde_json::Map::new();
         row.insert("kind".into(), "eval".into());
         row.insert("step".into(), eval.step.into());
-        row.insert("return_mean".into(), eval.return_mean.into());
-        row.insert("return_std".into(), eval.return_std.into());
-        row.insert("length_mean".into(), eval.length_mean.into());
+        for (name, value) in columns {
+            if let Some(value) = value {
+                row.insert(name.into(), value.into());
+            }
+        }
         self.log(&row)?;
         self.flush()
     }
@@ -238,7 +276,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let run = dir.path().join("r");
         let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
-        rd.log_eval(&EvalResult { step: 5, return_mean: -1.5, return_std: 0.5, length_mean: 200.0 }).unwrap();
+        rd.log_eval(&EvalResult { step: 5, return_mean: -1.5, return_std: 0.5, length_mean: 200.0, bias: None }).unwrap();
         drop(rd);
         let err = RunDir::create(&run, "steps = 2\n", false).err().unwrap().to_string();
         assert!(err.contains("already holds a run") && err.contains("--force"), "{err}");
@@ -255,7 +293,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let run = dir.path().join("r");
         let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
-        let eval = |step| EvalResult { step, return_mean: -1.0, return_std: 0.0, length_mean: 1.0 };
+        let eval = |step| EvalResult { step, return_mean: -1.0, return_std: 0.0, length_mean: 1.0, bias: None };
         rd.log_eval(&eval(0)).unwrap();
         let lengths = rd.lengths().unwrap();
         let before = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
@@ -295,6 +333,24 @@ mod tests {
         assert_eq!(fs::read_to_string(run.join(MACHINE_LOG)).unwrap(), "", "a forced run starts its own history");
     }
 
+    #[test]
+    fn resources_csv_gets_a_header_once_keeps_its_rows_on_resume_and_restarts_when_forced() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
+        let sample = |step| ResourceSample { step, steps_per_sec: None, rss_mib: Some(100.0), run_dir_mib: 1.0, checkpoint_write_s: None };
+        rd.record_resources(&sample(0)).unwrap();
+        let lengths = rd.lengths().unwrap();
+        rd.record_resources(&sample(10_000)).unwrap();
+        drop(rd);
+        RunDir::reopen(&run, "steps = 2\n", &lengths).unwrap().record_resources(&sample(0)).unwrap();
+        let text = fs::read_to_string(run.join(RESOURCES_FILE)).unwrap();
+        let steps: Vec<&str> = text.lines().map(|line| line.split(',').next().unwrap()).collect();
+        assert_eq!(steps, ["step", "0", "10000", "0"], "the stopped process's rows stay, the resumed one's follow");
+        drop(RunDir::create(&run, "steps = 3\n", true).unwrap());
+        assert!(!run.join(RESOURCES_FILE).exists(), "a forced run starts its own series");
+    }
+
     fn event_files(dir: &Path) -> Vec<PathBuf> {
         let mut files: Vec<PathBuf> =
             fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with(EVENT_FILE_PREFIX)).collect();
@@ -313,7 +369,7 @@ mod tests {
         row.insert("critic_loss".into(), 0.5.into());
         row.insert("info.x_velocity".into(), (-2.0).into());
         rd.log(&row).unwrap();
-        rd.log_eval(&EvalResult { step: 5000, return_mean: -150.25, return_std: 3.5, length_mean: 200.0 }).unwrap();
+        rd.log_eval(&EvalResult { step: 5000, return_mean: -150.25, return_std: 3.5, length_mean: 200.0, bias: None }).unwrap();
         drop(rd);
 
         let files = event_files(&run);

@@ -41,7 +41,9 @@ use crate::api::registry;
 use crate::api::replay_buffer::{ReplayBuffer, Transition};
 use crate::api::space::BoxSpace;
 use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
+use crate::run::estimation_bias::EstimationBias;
 use crate::run::policy_evaluation::run_episode;
+use crate::run::resource_usage::{dir_mib, resident_mib, ResourceSample, RESOURCES_EVERY};
 use crate::run::run_dir::{EvalResult, LogLengths, RunDir};
 
 /// Offset of the evaluation env's seed from the run seed (the TD3 reference's `seed + 100`).
@@ -177,20 +179,18 @@ pub(crate) fn to_f32(values: &[f64]) -> Vec<f32> {
     values.iter().map(|&v| v as f32).collect()
 }
 
-/// Runs `episodes` episodes of the deterministic policy, reseeding `env` with `seed` first.
+/// Runs `episodes` episodes of the deterministic policy, reseeding `env` with `seed` first, and
+/// measures the agent's estimation bias on the states they visit.
 pub fn evaluate(agent: &mut dyn Agent, env: &mut dyn Env, episodes: u64, seed: u64, step: u64) -> anyhow::Result<EvalResult> {
-    let mut returns = Vec::with_capacity(episodes as usize);
-    let mut lengths = Vec::with_capacity(episodes as usize);
+    let mut done = Vec::with_capacity(episodes as usize);
     for index in 0..episodes {
-        let episode = run_episode(agent, env, if index == 0 { Some(seed) } else { None }, ActMode::Deterministic, &mut |_| Ok(()))?;
-        returns.push(episode.ret);
-        lengths.push(episode.length as f64);
+        done.push(run_episode(agent, env, if index == 0 { Some(seed) } else { None }, ActMode::Deterministic, &mut |_| Ok(()))?);
     }
-
+    let bias = EstimationBias::measure(agent, &done);
     let n = episodes as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let std = (returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt();
-    Ok(EvalResult { step, return_mean: mean, return_std: std, length_mean: lengths.iter().sum::<f64>() / n })
+    let mean = done.iter().map(|e| e.ret).sum::<f64>() / n;
+    let std = (done.iter().map(|e| (e.ret - mean).powi(2)).sum::<f64>() / n).sqrt();
+    Ok(EvalResult { step, return_mean: mean, return_std: std, length_mean: done.iter().map(|e| e.length as f64).sum::<f64>() / n, bias })
 }
 
 fn progress_bar(steps: u64, show: bool) -> ProgressBar {
@@ -247,10 +247,12 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     let checkpoints = Checkpoints::new(run_dir, run.keep_checkpoints);
     // Read and check the checkpoint before anything is built or written, so that a bad one, or
     // a config that does not fit it, changes no file.
+    let reading = Instant::now();
     let resumed = match options.resume {
         true => Some(read_checkpoint(&checkpoints, run, run_dir)?),
         false => None,
     };
+    let read_secs = reading.elapsed().as_secs_f64();
 
     let env = build_env(&run.env, &run.env_options)?;
     let eval_env = build_env(&run.env, &run.env_options)?;
@@ -276,6 +278,8 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
         checkpoints,
         obs: Vec::new(),
         refill_to: 0,
+        last_sample: None,
+        checkpoint_write: None,
         progress: Progress {
             step: 0,
             episodes: 0,
@@ -297,7 +301,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
                 return Ok(TrainSummary { evals: trainer.progress.evals, steps_trained: 0, steps_per_sec: 0.0 });
             }
             let logs = trainer.progress.logs.clone().context("the checkpoint does not record the log files' lengths")?;
-            eprintln!("resuming {} at step {} of {}", run_dir.display(), trainer.progress.step, run.steps);
+            eprintln!("resuming {} at step {} of {} (checkpoint read in {read_secs:.2} s)", run_dir.display(), trainer.progress.step, run.steps);
             RunDir::reopen(run_dir, &run.to_toml(), &logs)?
         }
     };
@@ -365,6 +369,10 @@ struct Trainer<'a> {
     /// Updates wait until the buffer holds this many transitions: 0, except after resuming from
     /// a checkpoint without the buffer.
     refill_to: usize,
+    /// When and at which step this process last sampled its resources.
+    last_sample: Option<(Instant, u64)>,
+    /// The step of the newest checkpoint this process wrote and how long writing it took.
+    checkpoint_write: Option<(u64, f64)>,
     progress: Progress,
 }
 
@@ -424,6 +432,7 @@ impl Trainer<'_> {
             bar.set_message(format!("eval {:.1} @ {}", eval.return_mean, eval.step));
         }
         let (started, first_step) = (Instant::now(), self.progress.step);
+        self.sample_resources(&dir)?;
         let result = self.train_loop(&mut dir, options, &bar);
         bar.finish_and_clear();
         let flushed = dir.flush();
@@ -456,16 +465,31 @@ impl Trainer<'_> {
             }
             let interrupted = options.interrupt.as_ref().is_some_and(|flag| flag.load(Ordering::SeqCst)) || options.stop_after == Some(done);
             let scheduled = run.checkpoint_every > 0 && done.is_multiple_of(run.checkpoint_every);
-            if interrupted || scheduled || done == run.steps {
-                let checkpoint = if self.agent.can_resume() { Some(self.checkpoint(dir)?) } else { None };
-                if interrupted && done < run.steps {
-                    return Err(Interrupted { step: done, checkpoint, run_dir: self.run_dir.clone() }.into());
-                }
+            let checkpoint = match (interrupted || scheduled || done == run.steps) && self.agent.can_resume() {
+                true => Some(self.checkpoint(dir)?),
+                false => None,
+            };
+            if done.is_multiple_of(RESOURCES_EVERY) || done == run.steps || interrupted {
+                self.sample_resources(dir)?;
+            }
+            if interrupted && done < run.steps {
+                return Err(Interrupted { step: done, checkpoint, run_dir: self.run_dir.clone() }.into());
             }
             if done.is_multiple_of(100) || done == run.steps {
                 bar.set_position(done);
             }
         }
+        Ok(())
+    }
+
+    /// Appends this step's memory, disk use and throughput to `resources.csv`.
+    fn sample_resources(&mut self, dir: &RunDir) -> anyhow::Result<()> {
+        let step = self.progress.step;
+        let now = Instant::now();
+        let steps_per_sec = self.last_sample.filter(|&(_, at)| step > at).map(|(then, at)| (step - at) as f64 / now.duration_since(then).as_secs_f64().max(1e-9));
+        let checkpoint_write_s = self.checkpoint_write.filter(|&(at, _)| at == step).map(|(_, secs)| secs);
+        dir.record_resources(&ResourceSample { step, steps_per_sec, rss_mib: resident_mib(), run_dir_mib: dir_mib(&self.run_dir), checkpoint_write_s })?;
+        self.last_sample = Some((now, step));
         Ok(())
     }
 
@@ -543,6 +567,7 @@ impl Trainer<'_> {
 
     /// Writes a checkpoint of the current step.
     fn checkpoint(&mut self, dir: &mut RunDir) -> anyhow::Result<PathBuf> {
+        let writing = Instant::now();
         self.progress.logs = Some(dir.lengths()?);
         let mut state = State::new();
         state.put(CONFIG_SECTION, self.run.to_toml().into_bytes());
@@ -550,7 +575,9 @@ impl Trainer<'_> {
         state.put(OBS_SECTION, f32_bytes(&self.obs));
         self.agent.checkpoint(&mut state).context("checkpointing the agent")?;
         self.buffer.checkpoint(&mut state, self.run.checkpoint_buffer);
-        self.checkpoints.save(self.progress.step, &state)
+        let path = self.checkpoints.save(self.progress.step, &state)?;
+        self.checkpoint_write = Some((self.progress.step, writing.elapsed().as_secs_f64()));
+        Ok(path)
     }
 }
 
