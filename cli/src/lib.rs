@@ -9,6 +9,8 @@
 pub mod eval;
 pub mod gif_video;
 pub mod manifest;
+pub mod metric_report;
+pub mod metric_series;
 pub mod output_file;
 pub mod plot;
 pub mod report;

@@ -1,7 +1,8 @@
 //! `d2q plot`: learning curves like the paper's Figures 1 and 2 (one panel per env, one line per
 //! label: the mean over seeds of the smoothed evaluation curve, shaded ± std over seeds), and for
 //! sweeps over `agent.lambda` an ablation plot of the max average return against lambda (one
-//! line per remaining grid setting, such as beta), each to PNG and SVG.
+//! line per remaining grid setting, such as beta), each to PNG and SVG. With `--metric KEY`, the
+//! same curves of any logged metric instead of the return (the estimation bias, D2Q's `corr`).
 //!
 //! Text is drawn with DejaVu Sans, embedded in the binary (the `dejavu` crate), so plotting needs
 //! no system fonts or font libraries.
@@ -13,6 +14,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::manifest::{display_value, Setting, MANIFEST_FILE};
+use crate::metric_series;
 use crate::output_file;
 use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics;
@@ -32,6 +34,9 @@ pub struct PlotArgs {
     /// Draw every run's smoothed curve as a thin line under its label's mean, instead of the ± std band: when seeds split (some learn, some stay stuck) the band hides it.
     #[arg(long)]
     pub seeds: bool,
+    /// Plot this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, return_std, ...) or a metrics.jsonl key (corr, beta, q1_mean, critic_loss, ...), smoothed by --window over its logged values [default FILE: DIR/KEY].
+    #[arg(long, value_name = "KEY")]
+    pub metric: Option<String>,
 }
 
 /// Pixels of one panel.
@@ -97,13 +102,20 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
             Some("png" | "svg") => out.with_extension(""),
             _ => out.clone(),
         },
-        None => match args.runs.dirs.as_slice() {
-            [dir] if dir.join(MANIFEST_FILE).is_file() => dir.join("learning-curves"),
-            _ => PathBuf::from("learning-curves"),
-        },
+        None => {
+            let name = args.metric.as_deref().unwrap_or("learning-curves");
+            match args.runs.dirs.as_slice() {
+                [dir] if dir.join(MANIFEST_FILE).is_file() => dir.join(name),
+                _ => PathBuf::from(name),
+            }
+        }
     };
-    let mut figures = vec![(stem.clone(), learning_curves(&set, args.runs.window, args.seeds))];
-    if let Some(ablation) = lambda_ablation(&set, args.runs.window) {
+    let curves = match &args.metric {
+        Some(key) => metric_curves(&set, key, args.runs.window, args.seeds)?,
+        None => learning_curves(&set, args.runs.window, args.seeds),
+    };
+    let mut figures = vec![(stem.clone(), curves)];
+    if let Some(ablation) = lambda_ablation(&set, args.runs.window).filter(|_| args.metric.is_none()) {
         let name = format!("{}-lambda", stem.file_name().map_or("plot".into(), |n| n.to_string_lossy()));
         figures.push((stem.with_file_name(name), ablation));
     }
@@ -132,7 +144,14 @@ type CellCurves = (Vec<(f64, f64, f64)>, Vec<Vec<(f64, f64)>>);
 /// `each_run` every run's smoothed curve.
 fn cell_curve(cell: &Cell, window: usize, each_run: bool) -> CellCurves {
     let steps = cell.steps();
-    let smoothed: Vec<Vec<f64>> = cell.runs.iter().map(|r| statistics::trailing_average(&r.record.returns()[..steps.len()], window)).collect();
+    let returns: Vec<Vec<f64>> = cell.runs.iter().map(|r| r.record.returns()[..steps.len()].to_vec()).collect();
+    smoothed_curves(&steps, &returns, window, each_run)
+}
+
+/// Mean ± std over runs of each run's values at `steps`, smoothed by a trailing `window`, and
+/// with `each_run` every run's smoothed curve.
+fn smoothed_curves(steps: &[u64], runs: &[Vec<f64>], window: usize, each_run: bool) -> CellCurves {
+    let smoothed: Vec<Vec<f64>> = runs.iter().map(|values| statistics::trailing_average(values, window)).collect();
     let mean = steps
         .iter()
         .enumerate()
@@ -146,6 +165,28 @@ fn cell_curve(cell: &Cell, window: usize, each_run: bool) -> CellCurves {
         false => Vec::new(),
     };
     (mean, runs)
+}
+
+/// The figure of one logged metric ([`metric_series`]): a panel per env, a line per label over
+/// the steps all its runs logged the metric at; labels whose runs do not log it are left out.
+///
+/// # Errors
+/// When no run logs `key` (the message lists what they log), or a log cannot be read.
+pub fn metric_curves(set: &RunSet, key: &str, window: usize, each_run: bool) -> anyhow::Result<Figure> {
+    metric_series::ensure_logged(&set.cells, key)?;
+    let mut panels = Vec::new();
+    for env in &set.envs {
+        let mut lines = Vec::new();
+        for (colour, label) in set.labels.iter().enumerate() {
+            let Some(cell) = set.cell(label, env) else { continue };
+            let Some((steps, runs)) = metric_series::cell_series(cell, key)? else { continue };
+            let (points, runs_drawn) = smoothed_curves(&steps, &runs, window, each_run);
+            lines.push(Line { label: format!("{label} (n={})", runs.len()), colour, points, runs: runs_drawn });
+        }
+        panels.push(Panel { title: env.clone(), lines });
+    }
+    let y_label = if window > 1 { format!("{key} (average of the last {window} logged values)") } else { key.to_owned() };
+    Ok(Figure { panels, x_label: "environment steps".into(), y_label, x_is_steps: true })
 }
 
 /// The learning-curve figure: a panel per env, a line per label; with `each_run`, every run's

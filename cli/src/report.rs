@@ -20,6 +20,7 @@
 
 use std::path::PathBuf;
 
+use crate::metric_report;
 use crate::output_file;
 use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics::{self, Interval};
@@ -48,6 +49,9 @@ pub struct ReportArgs {
     /// Compare every row with the row labelled LABEL (as the tables show it, for example `td3` or `lambda=0`): the difference in mean max average return, a permutation test's p-value and the probability of improvement, per env.
     #[arg(long, value_name = "LABEL")]
     pub baseline: Option<String>,
+    /// Tabulate this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, ...) or a metrics.jsonl key (corr, beta, critic_loss, ...), its value at the end (mean of the last --window logged values) and its mean over training, each with a 95% interval.
+    #[arg(long, value_name = "KEY")]
+    pub metric: Option<String>,
 }
 
 /// A `--fail-below` threshold: for one env, or for every env without one of its own.
@@ -196,6 +200,9 @@ pub fn comparisons(set: &RunSet, baseline: &str, window: usize) -> anyhow::Resul
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
     let set = args.runs.load(args.unfinished)?;
+    if let Some(key) = &args.metric {
+        return report_metric(args, &set, key);
+    }
     let versus = match &args.baseline {
         Some(baseline) => Some((baseline.as_str(), comparisons(&set, baseline, args.runs.window)?)),
         None => None,
@@ -213,6 +220,23 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
         eprintln!("note: the runs trained on {recorded} CPU kinds (machine.log); the report's Machines section says which cells ran where");
     }
     let csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
+    write_report(args, markdown, csv)
+}
+
+/// `d2q report --metric KEY`.
+fn report_metric(args: &ReportArgs, set: &RunSet, key: &str) -> anyhow::Result<()> {
+    let window = args.runs.window;
+    let stats = metric_report::metric_stats(set, key, window, args.bootstrap_reps)?;
+    let versus = match &args.baseline {
+        Some(baseline) => Some((baseline.as_str(), metric_report::metric_comparisons(set, key, baseline, window)?)),
+        None => None,
+    };
+    let versus = versus.as_ref().map(|(b, c)| (*b, c.as_slice()));
+    write_report(args, metric_report::metric_markdown(set, key, &stats, window, versus), metric_report::metric_csv(&stats, versus))
+}
+
+/// Prints the report, or writes its Markdown and CSV files with `--out`.
+fn write_report(args: &ReportArgs, markdown: String, csv: String) -> anyhow::Result<()> {
     match &args.out {
         Some(out) => {
             let stem = match out.extension().and_then(|e| e.to_str()) {
@@ -435,7 +459,7 @@ The CPU kinds the runs trained on (their `machine.log`): the same config and see
 }
 
 /// Quotes a CSV field that holds a comma, a quote or a line break.
-fn csv_field(text: &str) -> String {
+pub(crate) fn csv_field(text: &str) -> String {
     if text.contains([',', '"', '\n']) {
         format!("\"{}\"", text.replace('"', "\"\""))
     } else {

@@ -313,3 +313,38 @@ fn device_cuda_without_a_gpu_falls_back_to_the_cpu_and_says_so() {
     assert!(config.contains("device = \"cuda\""), "the resolved config records the choice");
     assert_one_line_error(&d2q(&["train", "--set", "device=tpu"], dir.path()), &["--set device=tpu", "unknown variant `tpu`"]);
 }
+
+#[test]
+fn every_algorithm_records_its_estimation_bias_at_every_evaluation() {
+    // Hopper's early episodes terminate, so every visited state's return is exact and counts.
+    for (algo, twins) in [("td3", true), ("d2q", true), ("ddpg", false), ("sac", true), ("td3-autograd", true), ("d2q-autograd", true)] {
+        let dir = tempfile::tempdir().unwrap();
+        let line = format!(
+            "train --algo {algo} --env Hopper-v5 --steps 200 --run-dir run --quiet --set start_steps=100 --set eval_every=100 --set eval_episodes=2 --set agent.batch_size=32 --set agent.hidden=[16,16]"
+        );
+        let args = words(&line);
+        let out = d2q(&args, dir.path());
+        assert!(out.status.success(), "{algo}: {}", String::from_utf8_lossy(&out.stderr));
+        let eval = fs::read_to_string(dir.path().join("run/eval.csv")).unwrap();
+        let mut lines = eval.lines();
+        let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+        let mut expected = vec!["step", "return_mean", "return_std", "length_mean", "bias_states", "bias_mean", "bias_std", "bias_normalized"];
+        if twins {
+            expected.extend(["q1_bias", "q2_bias", "error_corr"]);
+        }
+        assert_eq!(header, expected, "{algo}");
+        let rows: Vec<Vec<f64>> = lines.map(|l| l.split(',').map(|f| f.parse().unwrap()).collect()).collect();
+        assert_eq!(rows.len(), 3, "{algo}: evaluations at 0, 100 and 200");
+        for row in &rows {
+            let (length_mean, states) = (row[3], row[4]);
+            assert_eq!(states, 2.0 * length_mean, "{algo}: both terminated episodes count whole: {row:?}");
+            assert!(row[5].is_finite() && row[6] >= 0.0, "{algo}: {row:?}");
+            if twins {
+                assert!((-1.0..=1.0).contains(&row[10]), "{algo}: error_corr is a correlation: {row:?}");
+            }
+        }
+        let metrics = fs::read_to_string(dir.path().join("run/metrics.jsonl")).unwrap();
+        let last_eval = metrics.lines().rfind(|l| l.contains("\"kind\":\"eval\"")).unwrap();
+        assert!(last_eval.contains("\"bias_mean\"") && last_eval.contains("\"bias_normalized\""), "{algo}: {last_eval}");
+    }
+}

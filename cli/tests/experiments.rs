@@ -648,3 +648,70 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
     let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
     assert_eq!(eval.lines().count(), 6, "header and steps 0, 1000, ..., 4000 once each: {eval}");
 }
+
+/// A run directory with a train metric (`corr`) in `metrics.jsonl` and the bias columns in
+/// `eval.csv`: `corr` ends at `corr_end`, `bias_mean` is `bias` throughout.
+fn run_with_metrics(dir: &Path, algo: &str, seed: u64, bias: f64, corr_end: f64) -> PathBuf {
+    let returns = [0.0, 1.0, 2.0];
+    synthetic_run(dir, algo, "Hopper-v5", seed, &returns, "");
+    let rows: String = (0..3).map(|i| format!("{},{},0,1,10,{bias},0.5,0.1\n", 5 * i, returns[i])).collect();
+    fs::write(dir.join("eval.csv"), format!("step,return_mean,return_std,length_mean,bias_states,bias_mean,bias_std,bias_normalized\n{rows}")).unwrap();
+    let metrics = format!("{{\"kind\":\"train\",\"step\":5,\"corr\":0.5}}\n{{\"kind\":\"train\",\"step\":10,\"corr\":{corr_end}}}\n");
+    fs::write(dir.join("metrics.jsonl"), metrics).unwrap();
+    dir.to_owned()
+}
+
+#[test]
+fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknown_key() {
+    let root = tempfile::tempdir().unwrap();
+    for (seed, (bias, corr)) in [(1.0, 0.1), (3.0, 0.3)].into_iter().enumerate() {
+        run_with_metrics(&root.path().join(format!("d2q-{seed}")), "d2q", seed as u64, bias, corr);
+    }
+    run_with_metrics(&root.path().join("td3-0"), "td3", 0, -2.0, 0.0);
+    let dir = root.path().to_str().unwrap();
+
+    // bias_mean: the mean of the last 2 values, then over the runs: d2q (1 + 3) / 2 = 2 ± 1.
+    let out = stdout(&d2q(&["report", dir, "--metric", "bias_mean", "--window", "2", "--bootstrap-reps", "100"], root.path()));
+    assert!(out.contains("## `bias_mean` at the end") && out.contains("## `bias_mean` over training"), "{out}");
+    assert!(out.contains("| d2q | 2.000 ± 1.000 [1.000, 3.000] (n=2) |"), "{out}");
+    assert!(out.contains("| td3 | -2.000 ± 0 [-2.000, -2.000] (n=1) |"), "{out}");
+    // corr, a train metric: at the end (window 1) d2q 0.2 ± 0.1; over training (0.5 + 0.1) / 2 and (0.5 + 0.3) / 2.
+    let out = stdout(&d2q(&["report", dir, "--metric", "corr", "--window", "1", "--bootstrap-reps", "100", "--csv"], root.path()));
+    let d2q_row = out.lines().find(|l| l.starts_with("d2q,")).unwrap();
+    let fields: Vec<f64> = d2q_row.split(',').skip(2).map(|f| f.parse().unwrap()).collect();
+    let close = |got: f64, want: f64| assert!((got - want).abs() < 1e-12, "{got} vs {want} in {d2q_row}");
+    close(fields[0], 2.0);
+    close(fields[1], 0.2);
+    close(fields[2], 0.1);
+    close(fields[5], 0.35);
+    // Against a baseline: d2q's end bias minus td3's.
+    let out = stdout(&d2q(&["report", dir, "--metric", "bias_mean", "--baseline", "td3", "--bootstrap-reps", "100"], root.path()));
+    assert!(out.contains("| d2q | +4.000 (p="), "{out}");
+
+    let out = d2q(&["plot", dir, "--metric", "corr", "--out", "corr-figure"], root.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(png_facts(&root.path().join("corr-figure.png"), [31, 119, 180]).3, "the first label's line is drawn");
+
+    let before = snapshot(root.path());
+    let out = d2q(&["report", dir, "--metric", "bias_man"], root.path());
+    assert_one_line_error(&out, &["--metric bias_man: no run logs `bias_man`", "return_mean", "bias_mean", "corr"]);
+    let out = d2q(&["plot", dir, "--metric", "bias_man"], root.path());
+    assert_one_line_error(&out, &["no run logs `bias_man`"]);
+    assert_eq!(snapshot(root.path()), before, "nothing written");
+}
+
+#[test]
+fn metrics_of_committed_result_folders_report_and_plot_old_ones_included() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    // A study from before the bias columns: eval.csv only, without metrics.jsonl.
+    let old = repo.join("docs/results/mujoco-100k/d2q");
+    let out = stdout(&d2q(&["report", old.to_str().unwrap(), "--metric", "return_std", "--bootstrap-reps", "100"], &repo));
+    assert!(out.contains("| d2q |") && out.contains("| td3 |") && out.contains("(n=5)"), "{out}");
+    let out = d2q(&["report", old.to_str().unwrap(), "--metric", "bias_mean"], &repo);
+    assert_one_line_error(&out, &["no run logs `bias_mean`", "the runs log: return_mean, return_std, length_mean"]);
+    let dir = tempfile::tempdir().unwrap();
+    let figure = dir.path().join("std");
+    let out = d2q(&["plot", old.to_str().unwrap(), "--metric", "length_mean", "--out", figure.to_str().unwrap()], &repo);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(figure.with_extension("svg").is_file());
+}

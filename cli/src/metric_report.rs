@@ -1,0 +1,241 @@
+//! `d2q report --metric KEY`: a table of any logged metric (the estimation bias, the critics'
+//! error correlation, D2Q's `corr` or `beta`, a loss) instead of the return tables.
+//!
+//! Per run, two numbers of the metric's series ([`metric_series`]): its value **at the end**, the
+//! mean of its last `--window` logged values, and its **mean over training**, of all of them. Per
+//! label and env, over the runs: mean ± std (population) and the 95% stratified-bootstrap interval
+//! of the mean (with `--by`, resampled within each pooled grid point, as the return tables' IQM
+//! is). With `--baseline`, each row's difference of the end value from the baseline's with a
+//! permutation test, labels exchanged within strata, Holm-adjusted over the table.
+
+use crate::metric_series;
+use crate::run_set::{Cell, RunSet};
+use crate::statistics::{self, Interval, PermutationTest, Stratum};
+
+/// Seed of the bootstrap and of the Monte Carlo permutation tests, fixed so a report is
+/// reproducible.
+const SEED: u64 = 0;
+
+/// One run's two numbers and its stratum.
+struct RunValues {
+    stratum: String,
+    end: f64,
+    training: f64,
+}
+
+/// One cell's numbers of the metric.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricStats {
+    /// Row label.
+    pub label: String,
+    /// Env.
+    pub env: String,
+    /// Runs of the cell that log the metric.
+    pub runs: usize,
+    /// Mean and std over runs of the value at the end, and the interval of its mean.
+    pub end: (f64, f64, Interval),
+    /// The same of the mean over training.
+    pub training: (f64, f64, Interval),
+}
+
+/// A row's end value against the baseline's on one env.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MetricComparison {
+    /// Row label.
+    pub label: String,
+    /// Env.
+    pub env: String,
+    /// The difference of mean end values and its permutation test.
+    pub test: PermutationTest,
+    /// `test.p_value`, Holm-adjusted over every comparison of the table.
+    pub p_holm: f64,
+}
+
+fn run_values(cell: &Cell, key: &str, window: usize) -> anyhow::Result<Vec<RunValues>> {
+    let mut values = Vec::new();
+    for run in &cell.runs {
+        let Some(points) = metric_series::read(&run.record.dir, key)? else { continue };
+        if points.is_empty() {
+            continue;
+        }
+        let series: Vec<f64> = points.iter().map(|&(_, v)| v).collect();
+        let (end, training) = metric_series::end_and_training_mean(&series, window);
+        values.push(RunValues { stratum: run.stratum(), end, training });
+    }
+    Ok(values)
+}
+
+fn by_stratum(runs: &[RunValues], value: impl Fn(&RunValues) -> f64) -> Vec<(String, Vec<f64>)> {
+    let mut strata: Vec<(String, Vec<f64>)> = Vec::new();
+    for run in runs {
+        match strata.iter_mut().find(|(s, _)| *s == run.stratum) {
+            Some((_, values)) => values.push(value(run)),
+            None => strata.push((run.stratum.clone(), vec![value(run)])),
+        }
+    }
+    strata
+}
+
+fn summary(runs: &[RunValues], value: impl Fn(&RunValues) -> f64 + Copy, reps: usize) -> (f64, f64, Interval) {
+    let strata: Vec<Vec<f64>> = by_stratum(runs, value).into_iter().map(|(_, v)| v).collect();
+    let all = strata.concat();
+    (statistics::mean(&all), statistics::std(&all), statistics::stratified_bootstrap(&strata, statistics::mean, reps, 0.95, SEED))
+}
+
+/// Every cell's numbers of `key`; cells whose runs do not log it are left out.
+///
+/// # Errors
+/// When no run logs `key` (naming what they log), or a log cannot be read.
+pub fn metric_stats(set: &RunSet, key: &str, window: usize, reps: usize) -> anyhow::Result<Vec<MetricStats>> {
+    metric_series::ensure_logged(&set.cells, key)?;
+    let mut stats = Vec::new();
+    for cell in &set.cells {
+        let runs = run_values(cell, key, window)?;
+        if runs.is_empty() {
+            continue;
+        }
+        stats.push(MetricStats {
+            label: cell.label.clone(),
+            env: cell.env.clone(),
+            runs: runs.len(),
+            end: summary(&runs, |r| r.end, reps),
+            training: summary(&runs, |r| r.training, reps),
+        });
+    }
+    Ok(stats)
+}
+
+/// Every row's end value against the `baseline` row's, env by env, where both log the metric and
+/// share a stratum.
+pub fn metric_comparisons(set: &RunSet, key: &str, baseline: &str, window: usize) -> anyhow::Result<Vec<MetricComparison>> {
+    anyhow::ensure!(
+        set.labels.iter().any(|l| l == baseline),
+        "--baseline {baseline}: no row has that label; the rows are: {}",
+        set.labels.iter().map(|l| format!("`{l}`")).collect::<Vec<_>>().join(", ")
+    );
+    let mut comparisons = Vec::new();
+    for cell in set.cells.iter().filter(|c| c.label != baseline) {
+        let Some(base) = set.cell(baseline, &cell.env) else { continue };
+        let (ours, theirs) = (by_stratum(&run_values(cell, key, window)?, |r| r.end), by_stratum(&run_values(base, key, window)?, |r| r.end));
+        let strata: Vec<Stratum> =
+            ours.iter().filter_map(|(name, a)| theirs.iter().find(|(n, _)| n == name).map(|(_, b)| Stratum { a: a.clone(), b: b.clone() })).collect();
+        if strata.is_empty() {
+            continue;
+        }
+        comparisons.push(MetricComparison { label: cell.label.clone(), env: cell.env.clone(), test: statistics::permutation_test(&strata, SEED), p_holm: f64::NAN });
+    }
+    let adjusted = statistics::holm_adjusted(&comparisons.iter().map(|c| c.test.p_value).collect::<Vec<_>>());
+    for (comparison, p_holm) in comparisons.iter_mut().zip(adjusted) {
+        comparison.p_holm = p_holm;
+    }
+    Ok(comparisons)
+}
+
+/// `value` with four significant digits (a correlation of 0.006 and a bias of -64 both read).
+pub fn significant(value: f64) -> String {
+    if !value.is_finite() || value == 0.0 {
+        return format!("{value}");
+    }
+    let decimals = (3 - value.abs().log10().floor() as i64).clamp(0, 8) as usize;
+    format!("{value:.decimals$}")
+}
+
+/// The metric's Markdown: a table of the end values and one of the means over training, and with
+/// comparisons the table against the baseline.
+pub fn metric_markdown(set: &RunSet, key: &str, stats: &[MetricStats], window: usize, versus: Option<(&str, &[MetricComparison])>) -> String {
+    let table = |part: fn(&MetricStats) -> &(f64, f64, Interval)| {
+        let mut out = format!("| | {} |\n|---|{}\n", set.envs.join(" | "), "---|".repeat(set.envs.len()));
+        for label in &set.labels {
+            let cells: Vec<String> = set
+                .envs
+                .iter()
+                .map(|env| match stats.iter().find(|s| s.label == *label && s.env == *env) {
+                    Some(s) => {
+                        let (mean, std, ci) = part(s);
+                        format!("{} ± {} [{}, {}] (n={})", significant(*mean), significant(*std), significant(ci.low), significant(ci.high), s.runs)
+                    }
+                    None => "–".to_owned(),
+                })
+                .collect();
+            out += &format!("| {label} | {} |\n", cells.join(" | "));
+        }
+        out
+    };
+    let mut out = format!(
+        "## `{key}` at the end\n\nEach run's mean of its last {window} logged values of `{key}`; mean ± std over the runs [95% bootstrap interval of the mean] (n runs). A dash: no run there logs `{key}`.\n\n"
+    );
+    out += &table(|s| &s.end);
+    out += &format!("\n## `{key}` over training\n\nEach run's mean of all its logged values of `{key}`; mean ± std over the runs [95% bootstrap interval of the mean].\n\n");
+    out += &table(|s| &s.training);
+    if let Some((baseline, comparisons)) = versus {
+        out += &format!(
+            "\n## `{key}` at the end against {baseline}\n\nEach row's mean end value minus `{baseline}`'s; p: two-sided permutation test, labels exchanged only within a stratum; Holm: adjusted over the {} comparisons.\n\n",
+            comparisons.len()
+        );
+        out += &format!("| | {} |\n|---|{}\n", set.envs.join(" | "), "---|".repeat(set.envs.len()));
+        for label in set.labels.iter().filter(|l| *l != baseline) {
+            let cells: Vec<String> = set
+                .envs
+                .iter()
+                .map(|env| match comparisons.iter().find(|c| c.label == *label && c.env == *env) {
+                    Some(c) => format!(
+                        "{}{} (p{}{:.3}, Holm {:.3})",
+                        if c.test.difference >= 0.0 { "+" } else { "" },
+                        significant(c.test.difference),
+                        if c.test.exact { "=" } else { "≈" },
+                        c.test.p_value,
+                        c.p_holm
+                    ),
+                    None => "–".to_owned(),
+                })
+                .collect();
+            out += &format!("| {label} | {} |\n", cells.join(" | "));
+        }
+    }
+    out
+}
+
+/// One CSV row per cell at full precision; with comparisons, the baseline, difference, p, whether
+/// p is exact, and Holm's p.
+pub fn metric_csv(stats: &[MetricStats], versus: Option<(&str, &[MetricComparison])>) -> String {
+    let mut out = "label,env,runs,end_mean,end_std,end_low,end_high,training_mean,training_std,training_low,training_high".to_owned();
+    out += if versus.is_some() { ",baseline,difference,p_value,p_exact,p_holm\n" } else { "\n" };
+    for s in stats {
+        let (e, t) = (&s.end, &s.training);
+        out += &format!(
+            "{},{},{},{},{},{},{},{},{},{},{}",
+            crate::report::csv_field(&s.label),
+            crate::report::csv_field(&s.env),
+            s.runs,
+            e.0,
+            e.1,
+            e.2.low,
+            e.2.high,
+            t.0,
+            t.1,
+            t.2.low,
+            t.2.high
+        );
+        if let Some((baseline, comparisons)) = versus {
+            out += &match comparisons.iter().find(|c| c.label == s.label && c.env == s.env) {
+                Some(c) => format!(",{},{},{},{},{}", crate::report::csv_field(baseline), c.test.difference, c.test.p_value, c.test.exact, c.p_holm),
+                None => format!(",{},,,,", crate::report::csv_field(baseline)),
+            };
+        }
+        out.push('\n');
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::significant;
+
+    #[test]
+    fn values_keep_four_significant_digits() {
+        assert_eq!(significant(0.006234), "0.006234");
+        assert_eq!(significant(-64.2637), "-64.26");
+        assert_eq!(significant(12345.6), "12346");
+        assert_eq!(significant(0.0), "0");
+    }
+}
