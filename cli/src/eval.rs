@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use d2q_framework::config::{self, Override, RunConfig};
 use d2q_framework::policy_evaluation::{evaluate_policy, EvalOptions, Evaluation, Film};
+use d2q_framework::run::estimation_bias::EstimationBias;
 
 use crate::gif_video::GifVideo;
 use crate::output_file::write_all_or_nothing;
@@ -104,6 +105,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         evaluation.weights,
         if args.explore { ", with exploration noise" } else { "" }
     );
+    if let Some(line) = evaluation.bias.as_ref().and_then(bias_line) {
+        println!("{line}");
+    }
     if let (Some(video), Some(path)) = (video, &args.video) {
         if let Some(why) = &evaluation.not_filmed {
             anyhow::bail!("no video written to {}: {why}", path.display());
@@ -113,6 +117,18 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         println!("{}: {frames} frames of {width}x{height} at {fps:.1} frames per second", path.display());
     }
     Ok(())
+}
+
+/// The estimation bias as one line: `Q - G` over the counted states, and for twin critics each
+/// critic's and their errors' correlation; `None` when no state counted.
+fn bias_line(bias: &EstimationBias) -> Option<String> {
+    let (mean, std) = (bias.mean?, bias.std?);
+    let relative = bias.normalized.map_or(String::new(), |n| format!(" ({:+.1}% of mean |G|)", 100.0 * n));
+    let twins = bias.twins.as_ref().map_or(String::new(), |t| {
+        let show = |v: Option<f64>| v.map_or("-".to_owned(), |v| format!("{v:+.2}"));
+        format!("; q1 {}, q2 {}, correlation of their errors {}", show(t.q1), show(t.q2), t.error_corr.map_or("-".to_owned(), |c| format!("{c:.3}")))
+    });
+    Some(format!("estimation bias Q - G: {mean:+.2} ± {std:.2} over {} states{relative}{twins}", bias.states))
 }
 
 /// `episode,return,length,<info names>`, one row per episode.

@@ -1,7 +1,8 @@
 //! Any logged metric of a run as a series over steps, for `d2q plot --metric` and
-//! `d2q report --metric`: an `eval.csv` column (`return_std`, `bias_mean`, `error_corr`, ...) or
-//! a key of `metrics.jsonl`'s rows (train rows: `corr`, `beta`, `q1_mean`, `critic_loss`, ...;
-//! eval rows carry the `eval.csv` columns too).
+//! `d2q report --metric`: an `eval.csv` column (`return_std`, `bias_mean`, `error_corr`, ...), a
+//! key of `metrics.jsonl`'s rows (train rows: `corr`, `beta`, `q1_mean`, `critic_loss`, ...;
+//! eval rows carry the `eval.csv` columns too), or a `resources.csv` column (`rss_mib`,
+//! `run_dir_mib`, `steps_per_sec`, `checkpoint_write_s`: what the run cost the machine).
 //!
 //! `eval.csv` is read first because result folders commit it while `metrics.jsonl` may be left
 //! out; a run with neither file's key simply has no series (an older run without the bias
@@ -9,6 +10,8 @@
 
 use std::fs;
 use std::path::Path;
+
+use d2q_framework::run::resource_usage::RESOURCES_FILE;
 
 use crate::run_set::Cell;
 use crate::statistics;
@@ -20,7 +23,10 @@ use crate::statistics;
 /// # Errors
 /// A file that exists but cannot be read, or a `metrics.jsonl` line that is not JSON.
 pub fn read(dir: &Path, key: &str) -> anyhow::Result<Option<Vec<(u64, f64)>>> {
-    if let Some(points) = from_eval_csv(dir, key)? {
+    if let Some(points) = from_csv(&dir.join("eval.csv"), key)? {
+        return Ok(Some(points));
+    }
+    if let Some(points) = from_csv(&dir.join(RESOURCES_FILE), key)? {
         return Ok(Some(points));
     }
     let Some(rows) = metrics_rows(dir)? else { return Ok(None) };
@@ -36,8 +42,8 @@ pub fn read(dir: &Path, key: &str) -> anyhow::Result<Option<Vec<(u64, f64)>>> {
     Ok(found.then_some(points))
 }
 
-/// Every metric `dir` logs: `eval.csv`'s columns after `step`, then `metrics.jsonl`'s other keys
-/// (without `kind` and `step`), each once.
+/// Every metric `dir` logs: `eval.csv`'s and `resources.csv`'s columns after `step`, then
+/// `metrics.jsonl`'s other keys (without `kind` and `step`), each once.
 pub fn logged_keys(dir: &Path) -> anyhow::Result<Vec<String>> {
     let mut keys: Vec<String> = Vec::new();
     let mut add = |key: &str| {
@@ -45,8 +51,10 @@ pub fn logged_keys(dir: &Path) -> anyhow::Result<Vec<String>> {
             keys.push(key.to_owned());
         }
     };
-    if let Some(header) = read_optional(&dir.join("eval.csv"))?.as_deref().and_then(|text| text.lines().next().map(str::to_owned)) {
-        header.split(',').for_each(|k| add(k.trim()));
+    for file in ["eval.csv", RESOURCES_FILE] {
+        if let Some(header) = read_optional(&dir.join(file))?.as_deref().and_then(|text| text.lines().next().map(str::to_owned)) {
+            header.split(',').for_each(|k| add(k.trim()));
+        }
     }
     for row in metrics_rows(dir)?.unwrap_or_default() {
         row.keys().for_each(|k| add(k));
@@ -100,20 +108,23 @@ pub fn end_and_training_mean(values: &[f64], window: usize) -> (f64, f64) {
     (statistics::mean(tail), statistics::mean(values))
 }
 
-fn from_eval_csv(dir: &Path, key: &str) -> anyhow::Result<Option<Vec<(u64, f64)>>> {
-    let path = dir.join("eval.csv");
-    let Some(text) = read_optional(&path)? else { return Ok(None) };
+/// `key`'s column of a CSV file with a `step` first column, one point per step: where a step
+/// repeats (the rows of a resumed process in `resources.csv`), its last row.
+fn from_csv(path: &Path, key: &str) -> anyhow::Result<Option<Vec<(u64, f64)>>> {
+    let Some(text) = read_optional(path)? else { return Ok(None) };
     let mut lines = text.lines();
     let header = lines.next().unwrap_or_default();
     let Some(column) = header.split(',').position(|k| k.trim() == key) else { return Ok(None) };
-    let points = lines
-        .filter_map(|line| {
-            let fields: Vec<&str> = line.split(',').collect();
-            let step = fields.first()?.trim().parse::<u64>().ok()?;
-            let value = fields.get(column)?.trim().parse::<f64>().ok().filter(|v| v.is_finite())?;
-            Some((step, value))
-        })
-        .collect();
+    let mut points: Vec<(u64, f64)> = Vec::new();
+    for line in lines {
+        let fields: Vec<&str> = line.split(',').collect();
+        let Some(step) = fields.first().and_then(|s| s.trim().parse::<u64>().ok()) else { continue };
+        points.retain(|&(s, _)| s != step);
+        if let Some(value) = fields.get(column).and_then(|v| v.trim().parse::<f64>().ok()).filter(|v| v.is_finite()) {
+            points.push((step, value));
+        }
+    }
+    points.sort_by_key(|&(step, _)| step);
     Ok(Some(points))
 }
 
@@ -183,6 +194,16 @@ mod tests {
         fs::write(dir.path().join("metrics.jsonl"), "{\"kind\nx\n{\"step\":1,\"corr\":1}\n").unwrap();
         let err = read(dir.path(), "corr").unwrap_err().to_string();
         assert!(err.contains("metrics.jsonl: line 1 is not a JSON object"), "{err}");
+    }
+
+    #[test]
+    fn resources_csv_columns_are_series_and_a_resumed_processs_rows_win() {
+        let dir = run("step,return_mean\n", None);
+        let resources = "step,steps_per_sec,rss_mib,run_dir_mib,checkpoint_write_s\n0,,100.0,0.0,\n10000,150.0,200.0,5.0,0.5\n20000,151.0,210.0,9.0,\n10000,,205.0,5.0,\n20000,149.0,211.0,9.0,\n";
+        fs::write(dir.path().join(RESOURCES_FILE), resources).unwrap();
+        assert_eq!(read(dir.path(), "rss_mib").unwrap(), Some(vec![(0, 100.0), (10_000, 205.0), (20_000, 211.0)]));
+        assert_eq!(read(dir.path(), "checkpoint_write_s").unwrap(), Some(vec![]), "the resumed rows have none");
+        assert!(logged_keys(dir.path()).unwrap().contains(&"run_dir_mib".to_owned()));
     }
 
     #[test]

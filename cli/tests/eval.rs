@@ -41,6 +41,12 @@ fn the_runs_own_settings_give_its_final_evaluation_and_the_weights_can_come_from
     assert_eq!(got.len(), 10);
     let mean = got.iter().sum::<f64>() / 10.0;
     assert!((mean - final_mean).abs() < 1e-9, "eval's mean {mean} against the run's final evaluation {final_mean}");
+    // The estimation bias, measured as the trainer's evaluations measure it.
+    let header: Vec<&str> = eval_csv.lines().next().unwrap().split(',').collect();
+    let last: Vec<&str> = eval_csv.lines().last().unwrap().split(',').collect();
+    let column = |name: &str| last[header.iter().position(|h| *h == name).unwrap()].parse::<f64>().unwrap();
+    let expected = format!("estimation bias Q - G: {:+.2} ± {:.2} over {} states", column("bias_mean"), column("bias_std"), column("bias_states"));
+    assert!(stdout.contains(&expected), "{expected} in {stdout}");
 
     // The final checkpoint holds the same agent; without the final weights it is the fallback.
     let checkpoint = "run/checkpoints/step-000000002000.ckpt";
