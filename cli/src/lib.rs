@@ -28,6 +28,7 @@ use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
 use d2q_framework::config::{self, Override};
+use d2q_framework::run::dir_lock::DirLock;
 use d2q_framework::run_dir::RunDir;
 use d2q_framework::trainer::{self, Interrupted, TrainOptions};
 
@@ -141,6 +142,8 @@ pub fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let resolved = config::load(config_file.as_deref(), &args.overrides())?;
     let run_dir = run_dir.unwrap_or_else(|| config::default_run_dir(&resolved.run));
     let run = &resolved.run;
+    // The trainer holds the run's lock; asking first keeps a refused writer to its one line.
+    drop(DirLock::acquire(&run_dir, "run directory")?);
     if args.resume.is_none() {
         RunDir::ensure_free(&run_dir, args.force)?;
         let memory = d2q_framework::api::memory::human(resolved.memory);

@@ -15,6 +15,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use d2q_framework::run::dir_lock::{DirLock, LOCK_FILE};
 use d2q_framework::checkpoint::Checkpoints;
 use d2q_framework::config::{Override, RunConfig};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -140,7 +141,7 @@ enum Found {
 /// from the config planned for it.
 fn survey(dir: &Path, runs: &[PlannedRun]) -> anyhow::Result<Vec<Found>> {
     let manifest = Manifest::read(dir)?;
-    if manifest.is_none() && dir.is_dir() && fs::read_dir(dir)?.next().is_some() {
+    if manifest.is_none() && dir.is_dir() && fs::read_dir(dir)?.flatten().any(|entry| entry.file_name() != LOCK_FILE) {
         anyhow::bail!("{} exists and is not a sweep directory (it has no sweep.json); choose another --out", dir.display());
     }
     let differ = |name: &str, what: &str, planned: &PlannedRun, found: &RunConfig| -> anyhow::Error {
@@ -201,6 +202,8 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     }
     let (axes, seeds, runs) = plan(args)?;
     let dir = args.out.clone().unwrap_or_else(|| default_sweep_dir(&args.config));
+    // One driver per sweep directory, taken before it is surveyed; a dry run only reads.
+    let _lock = if args.dry_run { None } else { Some(DirLock::acquire(&dir, "sweep directory")?) };
     let found = survey(&dir, &runs)?;
     let to_train: Vec<usize> = (0..runs.len()).filter(|&i| found[i] != Found::Finished).collect();
     // The cluster is checked before anything is written.

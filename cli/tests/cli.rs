@@ -183,8 +183,10 @@ fn td3_trains_on_a_bridged_gymnasium_pendulum() {
     let out = d2q(&args, dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let eval = fs::read_to_string(dir.path().join("run/eval.csv")).unwrap();
-    let rows: Vec<Vec<f64>> = eval.lines().skip(1).map(|l| l.split(',').map(|v| v.parse().unwrap()).collect()).collect();
+    let rows: Vec<Vec<f64>> = eval.lines().skip(1).map(|l| l.split(',').take(4).map(|v| v.parse().unwrap()).collect()).collect();
     assert_eq!(rows.iter().map(|r| r[0]).collect::<Vec<_>>(), [0.0, 200.0, 300.0], "{eval}");
+    // 200-step episodes cut by the time limit: no state has the 459 steps left its return needs.
+    assert!(eval.lines().skip(1).all(|l| l.ends_with(",0,,,,,,")), "the bias columns count no state: {eval}");
     for row in &rows {
         assert!((-2000.0..0.0).contains(&row[1]), "a Pendulum return is in (-2000, 0): {eval}");
         assert_eq!(row[3], 200.0, "episodes end at the 200-step time limit: {eval}");

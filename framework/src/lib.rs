@@ -32,6 +32,7 @@ pub mod api {
 pub mod run {
     pub mod atomic_write;
     pub mod config;
+    pub mod dir_lock;
     pub mod estimation_bias;
     pub mod machine;
     pub mod policy_evaluation;

@@ -54,7 +54,8 @@ pub fn write(dir: &Path, name: &str, text: &str) -> String {
     path.to_str().unwrap().to_owned()
 }
 
-/// Every file under `dir` with its bytes.
+/// Every file under `dir` with its bytes, but the lock files (`d2q.lock`: who last held a run's or
+/// a sweep's lock, rewritten by every writer that gets it, not a result).
 pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
     let mut files = BTreeMap::new();
     let mut stack = vec![dir.to_owned()];
@@ -63,7 +64,7 @@ pub fn snapshot(dir: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
             let path = entry.unwrap().path();
             if path.is_dir() {
                 stack.push(path);
-            } else {
+            } else if path.file_name().is_some_and(|name| name != d2q_framework::run::dir_lock::LOCK_FILE) {
                 files.insert(path.clone(), fs::read(&path).unwrap());
             }
         }

@@ -41,6 +41,7 @@ use crate::api::registry;
 use crate::api::replay_buffer::{ReplayBuffer, Transition};
 use crate::api::space::BoxSpace;
 use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
+use crate::run::dir_lock::DirLock;
 use crate::run::estimation_bias::EstimationBias;
 use crate::run::policy_evaluation::run_episode;
 use crate::run::resource_usage::{dir_mib, resident_mib, ResourceSample, RESOURCES_EVERY};
@@ -240,9 +241,13 @@ const OBS_SECTION: &str = "trainer/obs";
 /// # Errors
 /// [`Interrupted`] when stopped by `options.interrupt` or `options.stop_after`; otherwise a
 /// one-line message (a bad checkpoint, a config that changes what the resumed run trains, an
-/// env error, a diverged update). A resume that fails changes no file.
+/// env error, a diverged update, another process holding the run directory's lock
+/// ([`DirLock`])). A resume that fails changes no file.
 pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) -> anyhow::Result<TrainSummary> {
     let run = &config.run;
+    // One writer per run, before anything is read or written: a second `train` of this
+    // directory (a resume, a --force, a sweep's retry) is refused while this one lives.
+    let _lock = DirLock::acquire(run_dir, "run directory")?;
     tch::set_num_threads(run.threads as i32);
     let checkpoints = Checkpoints::new(run_dir, run.keep_checkpoints);
     // Read and check the checkpoint before anything is built or written, so that a bad one, or
