@@ -5,5 +5,6 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 "$root/setup/setup.sh"
-cargo build --release --quiet --manifest-path "$root/Cargo.toml" -p d2q-cli
+# Not --quiet: the first build takes minutes, and cargo's lines show that it is working.
+cargo build --release --manifest-path "$root/Cargo.toml" -p d2q-cli
 exec "$root/target/release/d2q" "$@"

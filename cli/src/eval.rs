@@ -3,7 +3,6 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use d2q_framework::config::{self, Override, RunConfig};
 use d2q_framework::policy_evaluation::{evaluate_policy, EvalOptions, Evaluation, Film};
 use d2q_framework::run::estimation_bias::EstimationBias;
@@ -68,7 +67,8 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if let Some(bad) = args.overrides.iter().find(|o| o.key != "env" && !o.key.starts_with("env_options.")) {
         anyhow::bail!("--set {}: d2q eval changes only the env (env, env_options.KEY); the agent is the trained one", bad.key);
     }
-    let trained: RunConfig = config::load(Some(&saved), &[]).with_context(|| format!("{}", saved.display()))?.run;
+    // The error names the file and line already; a plugin this binary lacks gets a hint.
+    let trained: RunConfig = config::load(Some(&saved), &[]).map_err(|e| plugin_hint(e.into(), &args.run_dir))?.run;
     let mut overrides = Vec::new();
     if let Some(env) = &args.env {
         overrides.push(Override::new("env", toml::Value::String(env.clone()), format!("--env {env}")));
@@ -117,6 +117,16 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         println!("{}: {frames} frames of {width}x{height} at {fps:.1} frames per second", path.display());
     }
     Ok(())
+}
+
+/// `err` with a hint when it names a plugin this binary does not have: a run trained by a binary
+/// with its own plugins (`d2q-layernorm`) is evaluated by that binary.
+fn plugin_hint(err: anyhow::Error, run_dir: &std::path::Path) -> anyhow::Error {
+    let text = err.to_string();
+    match ["unknown algorithm", "unknown critic", "unknown replay buffer", "unknown env"].iter().any(|what| text.contains(what)) {
+        true => anyhow::anyhow!("{text} (was {} trained by a binary with its own plugins? evaluate it with that binary: `<that binary> eval {}`)", run_dir.display(), run_dir.display()),
+        false => err,
+    }
 }
 
 /// The estimation bias as one line: `Q - G` over the counted states, and for twin critics each

@@ -558,8 +558,9 @@ impl LiveView {
         let multi = MultiProgress::with_draw_target(target);
         let total = multi.add(ProgressBar::new(total_steps));
         total.set_style(
-            ProgressStyle::with_template("sweep {bar:30.green/blue} {msg}  {human_pos}/{human_len} steps  {per_sec}  ETA {eta}")
+            ProgressStyle::with_template("sweep {bar:30.green/blue} {msg}  {human_pos}/{human_len} steps  {rate}  ETA {eta}")
                 .expect("the template is valid")
+                .with_key("rate", d2q_framework::trainer::steps_per_sec)
                 .progress_chars("=> "),
         );
         total.set_message(format!("0/{runs} runs"));

@@ -85,6 +85,15 @@ fn changed_envs_noise_and_bad_requests() {
     }
     let out = d2q(&words("eval run --checkpoint run/config.toml"), dir.path());
     assert_one_line_error(&out, &["run/config.toml"]);
+
+    // A run whose config names a plugin this binary lacks: the file once, and which binary to use.
+    let config = dir.path().join("run/config.toml");
+    let text = fs::read_to_string(&config).unwrap();
+    fs::write(&config, text.replace("critic = \"mlp\"", "critic = \"residual-mlp\"")).unwrap();
+    let out = d2q(&words("eval run --quiet"), dir.path());
+    assert_one_line_error(&out, &["unknown critic `residual-mlp`", "trained by a binary with its own plugins? evaluate it with that binary"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(stderr.matches("config.toml").count(), 1, "the file is named once: {stderr}");
 }
 
 /// The frames of a GIF file: (width, height, RGBA pixels) each.

@@ -197,11 +197,18 @@ pub fn evaluate(agent: &mut dyn Agent, env: &mut dyn Env, episodes: u64, seed: u
 fn progress_bar(steps: u64, show: bool) -> ProgressBar {
     let bar = ProgressBar::with_draw_target(Some(steps), if show { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
     bar.set_style(
-        ProgressStyle::with_template("{bar:30.cyan/blue} {human_pos}/{human_len} steps  {per_sec}  ETA {eta}  {msg}")
+        ProgressStyle::with_template("{bar:30.cyan/blue} {human_pos}/{human_len} steps  {rate}  ETA {eta}  {msg}")
             .expect("the template is valid")
+            .with_key("rate", steps_per_sec)
             .progress_chars("=> "),
     );
     bar
+}
+
+/// The `{rate}` of a progress bar: whole steps per second (`165 steps/s`; indicatif's own
+/// `{per_sec}` prints four decimals and a thousands comma, `1,036.9121/s`).
+pub fn steps_per_sec(state: &indicatif::ProgressState, out: &mut dyn std::fmt::Write) {
+    let _ = write!(out, "{:.0} steps/s", state.per_sec());
 }
 
 /// The trainer's own state between two steps: what a checkpoint holds besides the agent and
