@@ -94,6 +94,12 @@ fn changed_envs_noise_and_bad_requests() {
     assert_one_line_error(&out, &["unknown critic `residual-mlp`", "trained by a binary with its own plugins? evaluate it with that binary"]);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(stderr.matches("config.toml").count(), 1, "the file is named once: {stderr}");
+    // A plugin binary's run records the binary in machine.log; the error then names it.
+    let log = dir.path().join("run/machine.log");
+    let line = fs::read_to_string(&log).unwrap().replacen("step 0: d2q 0.1.0, ", "step 0: d2q 0.1.0 (binary d2q-residual), ", 1);
+    fs::write(&log, line).unwrap();
+    let out = d2q(&words("eval run --quiet"), dir.path());
+    assert_one_line_error(&out, &["unknown critic `residual-mlp`", "run was trained by `d2q-residual`, which has that plugin: `d2q-residual eval run`"]);
 }
 
 /// The frames of a GIF file: (width, height, RGBA pixels) each.

@@ -22,14 +22,31 @@ pub fn describe_cpu(cpuinfo: &str) -> String {
     format!("{model}, {cpus} logical CPU{plural}, flags: {flags}")
 }
 
-/// This machine's line for `machine.log`: d2q's version and [`describe_cpu`] of its
+/// This machine's line for `machine.log`: d2q's version, the binary when it is not `d2q` itself
+/// (a plugin binary: `d2q 0.1.0 (binary d2q-layernorm)`), and [`describe_cpu`] of its
 /// `/proc/cpuinfo` (or the architecture alone where there is none).
 pub fn this_machine() -> String {
     let cpu = match std::fs::read_to_string("/proc/cpuinfo") {
         Ok(cpuinfo) => describe_cpu(&cpuinfo),
         Err(_) => format!("{} CPU (no /proc/cpuinfo)", std::env::consts::ARCH),
     };
-    format!("d2q {}, {cpu}", env!("CARGO_PKG_VERSION"))
+    let binary = plugin_binary().map_or(String::new(), |name| format!(" (binary {name})"));
+    format!("d2q {}{binary}, {cpu}", env!("CARGO_PKG_VERSION"))
+}
+
+/// The name of the binary this process runs when it is not `d2q`: a plugin binary, whose runs
+/// need it (or another binary with the same plugins) to be read back.
+pub fn plugin_binary() -> Option<String> {
+    let name = std::env::current_exe().ok()?.file_stem()?.to_str()?.to_owned();
+    (name != "d2q").then_some(name)
+}
+
+/// The binary a `machine.log` line names (`d2q 0.1.0 (binary d2q-layernorm), ...`); `None` for
+/// a run of `d2q` itself.
+pub fn binary_of(line: &str) -> Option<&str> {
+    let (_, machine) = line.split_once(": ")?;
+    let (version, _) = machine.strip_prefix("d2q ")?.split_once(", ")?;
+    version.split_once(" (binary ")?.1.strip_suffix(')')
 }
 
 /// The `machine.log` line of a run that starts or resumes at `step` on this machine:
@@ -54,7 +71,7 @@ pub fn cpu_kind(line: &str) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{cpu_kind, describe_cpu, log_line, this_machine};
+    use super::{binary_of, cpu_kind, describe_cpu, log_line, this_machine};
 
     #[test]
     fn a_cpu_is_described_by_its_model_count_and_numeric_flags() {
@@ -79,6 +96,10 @@ mod tests {
         assert!(!this.contains("logical CPU") && !this.contains("d2q"), "{this}");
         assert_eq!(cpu_kind(&log_line(123_000)), Some(this), "the step does not change the kind");
         assert_eq!(log_line(7), format!("step 7: {}", this_machine()));
+        let plugin = "step 0: d2q 0.1.0 (binary d2q-layernorm), AMD EPYC 7B13, 2 logical CPUs, flags: avx2";
+        assert_eq!(cpu_kind(plugin), cpu_kind(one), "the binary does not change the kind");
+        assert_eq!(binary_of(plugin), Some("d2q-layernorm"));
+        assert_eq!(binary_of(one), None);
         for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
             assert_eq!(cpu_kind(bad), None, "{bad:?}");
         }

@@ -205,10 +205,10 @@ fn progress_bar(steps: u64, show: bool) -> ProgressBar {
     bar
 }
 
-/// The `{rate}` of a progress bar: whole steps per second (`165 steps/s`; indicatif's own
+/// The `{rate}` of a progress bar: steps per second to one decimal (`165.7 steps/s`; indicatif's own
 /// `{per_sec}` prints four decimals and a thousands comma, `1,036.9121/s`).
 pub fn steps_per_sec(state: &indicatif::ProgressState, out: &mut dyn std::fmt::Write) {
-    let _ = write!(out, "{:.0} steps/s", state.per_sec());
+    let _ = write!(out, "{:.1} steps/s", state.per_sec());
 }
 
 /// The trainer's own state between two steps: what a checkpoint holds besides the agent and
