@@ -37,6 +37,9 @@ pub struct EvalArgs {
     /// Write one row per episode (return, length, the env's info summed over the episode) to this CSV file
     #[arg(long, value_name = "FILE.csv")]
     pub out: Option<PathBuf>,
+    /// Write one row per step (episode, t, the observation, the agent's action in [-1, 1], reward, the discounted return G from there, whether G counts for the bias, and the agent's value estimates q, q1, q2) to this CSV file
+    #[arg(long, value_name = "FILE.csv")]
+    pub steps_out: Option<PathBuf>,
     /// Film the first episodes into this animated GIF (offscreen MuJoCo rendering on EGL; a gym: env renders through Gymnasium)
     #[arg(long, value_name = "FILE.gif")]
     pub video: Option<PathBuf>,
@@ -91,9 +94,14 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         sink,
     });
     let evaluation = evaluate_policy(&resolved, &trained, &args.run_dir, &options, film)?;
+    let mut files = Vec::new();
     if let Some(out) = &args.out {
-        write_all_or_nothing(&[(out.clone(), episodes_csv(&evaluation).into_bytes())])?;
+        files.push((out.clone(), episodes_csv(&evaluation).into_bytes()));
     }
+    if let Some(out) = &args.steps_out {
+        files.push((out.clone(), steps_csv(&evaluation).into_bytes()));
+    }
+    write_all_or_nothing(&files)?;
     let (ret, ret_std) = evaluation.mean_std(|e| e.ret);
     let (len, len_std) = evaluation.mean_std(|e| e.length as f64);
     println!(
@@ -105,7 +113,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         evaluation.weights,
         if args.explore { ", with exploration noise" } else { "" }
     );
-    if let Some(line) = evaluation.bias.as_ref().and_then(bias_line) {
+    if let Some(line) = evaluation.states.as_ref().and_then(|states| bias_line(&states.bias())) {
         println!("{line}");
     }
     if let (Some(video), Some(path)) = (video, &args.video) {
@@ -143,6 +151,47 @@ fn bias_line(bias: &EstimationBias) -> Option<String> {
         format!("; q1 {}, q2 {}, correlation of their errors {}", show(t.q1), show(t.q2), t.error_corr.map_or("-".to_owned(), |c| format!("{c:.3}")))
     });
     Some(format!("estimation bias Q - G: {mean:+.2} ± {std:.2} over {} states{relative}{twins}", bias.states))
+}
+
+/// `episode,t,obs_0..,action_0..,reward,return,counted[,q,q1,q2]`, one row per step: what the
+/// estimation bias is measured from, for analysis outside d2q (a return that does not count has
+/// its tail cut by a time limit).
+fn steps_csv(evaluation: &Evaluation) -> String {
+    let first = evaluation.episodes.iter().map(|e| &e.trajectory).find(|t| !t.rewards.is_empty());
+    let (obs_dim, act_dim) = first.map_or((0, 0), |t| (t.obs.len() / t.rewards.len(), t.actions.len() / t.rewards.len()));
+    let states = evaluation.states.as_ref();
+    let mut header: Vec<String> = vec!["episode".into(), "t".into()];
+    header.extend((0..obs_dim).map(|i| format!("obs_{i}")));
+    header.extend((0..act_dim).map(|i| format!("action_{i}")));
+    header.extend(["reward".into(), "return".into(), "counted".into()]);
+    if let Some(states) = states {
+        header.push("q".into());
+        if states.estimates.twins.is_some() {
+            header.extend(["q1".into(), "q2".into()]);
+        }
+    }
+    let mut csv = header.join(",") + "\n";
+    let mut row_index = 0;
+    for (episode, e) in evaluation.episodes.iter().enumerate() {
+        let trajectory = &e.trajectory;
+        for t in 0..trajectory.rewards.len() {
+            let mut row: Vec<String> = vec![episode.to_string(), t.to_string()];
+            row.extend(trajectory.obs[t * obs_dim..(t + 1) * obs_dim].iter().map(f32::to_string));
+            row.extend(trajectory.actions[t * act_dim..(t + 1) * act_dim].iter().map(f32::to_string));
+            row.push(trajectory.rewards[t].to_string());
+            if let Some(states) = states {
+                row.extend([states.returns[row_index].to_string(), states.counted[row_index].to_string(), states.estimates.estimate[row_index].to_string()]);
+                if let Some([q1, q2]) = &states.estimates.twins {
+                    row.extend([q1[row_index].to_string(), q2[row_index].to_string()]);
+                }
+            } else {
+                row.extend([String::new(), String::new()]);
+            }
+            csv += &(row.join(",") + "\n");
+            row_index += 1;
+        }
+    }
+    csv
 }
 
 /// `episode,return,length,<info names>`, one row per episode.

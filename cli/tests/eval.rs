@@ -171,3 +171,33 @@ fn a_video_films_the_policy_and_bad_video_requests_write_nothing() {
     assert_eq!(fs::read_to_string(dir.path().join("film.gif")).unwrap(), "earlier", "a refused request leaves the earlier file");
     assert!(!dir.path().join("film.mp4").exists());
 }
+
+#[test]
+fn steps_out_has_every_steps_values_and_the_python_snippet_rebuilds_the_networks_from_them() {
+    let dir = tempfile::tempdir().unwrap();
+    trained(dir.path());
+    let out = d2q(&words("eval run --quiet --episodes 2 --out episodes.csv --steps-out steps.csv"), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let steps = fs::read_to_string(dir.path().join("steps.csv")).unwrap();
+    let header: Vec<&str> = steps.lines().next().unwrap().split(',').collect();
+    let expected = ["episode", "t", "obs_0", "obs_1", "obs_2", "obs_3", "action_0", "reward", "return", "counted", "q", "q1", "q2"];
+    assert_eq!(header, expected);
+    let lengths: Vec<usize> = fs::read_to_string(dir.path().join("episodes.csv")).unwrap().lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    assert_eq!(steps.lines().count() - 1, lengths.iter().sum::<usize>(), "a row per step of every episode");
+    // TD3's estimate is q1; the last step's return is its reward.
+    let rows: Vec<Vec<&str>> = steps.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert!(rows.iter().all(|r| r[10] == r[11]), "q = q1 for TD3");
+    let last = rows.iter().rfind(|r| r[0] == "0").unwrap();
+    assert_eq!(last[7].parse::<f64>().unwrap(), last[8].parse::<f64>().unwrap(), "G of the last step is its reward");
+
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let snippet = std::process::Command::new(repo.join(".venv/bin/python"))
+        .arg(repo.join("examples/python/load_run.py"))
+        .args(["run", "steps.csv"])
+        .current_dir(dir.path())
+        .output()
+        .expect("the venv's python starts");
+    let printed = String::from_utf8_lossy(&snippet.stdout);
+    assert!(snippet.status.success(), "{printed}{}", String::from_utf8_lossy(&snippet.stderr));
+    assert!(printed.contains("the rebuilt networks match d2q's actions and Q values"), "{printed}");
+}

@@ -114,24 +114,7 @@ impl EstimationBias {
     /// Measures `agent`'s bias on the evaluation `episodes`; `None` for an agent without value
     /// estimates. One pass of its critics over every visited state.
     pub fn measure(agent: &mut dyn Agent, episodes: &[Episode]) -> Option<Self> {
-        let obs: Vec<f32> = episodes.iter().flat_map(|e| e.trajectory.obs.iter().copied()).collect();
-        let actions: Vec<f32> = episodes.iter().flat_map(|e| e.trajectory.actions.iter().copied()).collect();
-        let all = agent.value_estimates(&obs, &actions)?;
-        let mut counted = ValueEstimates { gamma: all.gamma, estimate: Vec::new(), twins: all.twins.as_ref().map(|_| [Vec::new(), Vec::new()]) };
-        let mut returns = Vec::new();
-        let mut start = 0;
-        for episode in episodes {
-            let rewards = &episode.trajectory.rewards;
-            let keep = start..start + counted_states(rewards.len(), episode.trajectory.terminated, all.gamma);
-            returns.extend_from_slice(&discounted_returns(rewards, all.gamma)[..keep.len()]);
-            counted.estimate.extend_from_slice(&all.estimate[keep.clone()]);
-            if let (Some(to), Some(from)) = (&mut counted.twins, &all.twins) {
-                to[0].extend_from_slice(&from[0][keep.clone()]);
-                to[1].extend_from_slice(&from[1][keep]);
-            }
-            start += rewards.len();
-        }
-        Some(Self::of(&counted, &returns))
+        StateValues::of(agent, episodes).map(|states| states.bias())
     }
 
     /// The named values an evaluation row gets (`eval.csv` columns and `metrics.jsonl` keys),
@@ -144,6 +127,48 @@ impl EstimationBias {
             columns.extend([("q1_bias", twins.q1), ("q2_bias", twins.q2), ("error_corr", twins.error_corr)]);
         }
         columns
+    }
+}
+
+/// Every state the evaluation episodes visited, in order: the agent's value estimates there,
+/// the discounted return collected from there, and whether that return counts (see the module
+/// doc's truncation rule). `d2q eval --steps-out` writes it row by row.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StateValues {
+    /// The agent's estimates of every visited `(s_t, a_t)`.
+    pub estimates: ValueEstimates,
+    /// `G_t` of every visited state.
+    pub returns: Vec<f64>,
+    /// Whether `G_t` counts: the episode terminated, or at least [`tail_steps`] steps were left.
+    pub counted: Vec<bool>,
+}
+
+impl StateValues {
+    /// One pass of `agent`'s critics over every state of `episodes`; `None` for an agent without
+    /// value estimates.
+    pub fn of(agent: &mut dyn Agent, episodes: &[Episode]) -> Option<Self> {
+        let obs: Vec<f32> = episodes.iter().flat_map(|e| e.trajectory.obs.iter().copied()).collect();
+        let actions: Vec<f32> = episodes.iter().flat_map(|e| e.trajectory.actions.iter().copied()).collect();
+        let estimates = agent.value_estimates(&obs, &actions)?;
+        let (mut returns, mut counted) = (Vec::new(), Vec::new());
+        for episode in episodes {
+            let rewards = &episode.trajectory.rewards;
+            let keep = counted_states(rewards.len(), episode.trajectory.terminated, estimates.gamma);
+            returns.extend(discounted_returns(rewards, estimates.gamma));
+            counted.extend((0..rewards.len()).map(|t| t < keep));
+        }
+        Some(Self { estimates, returns, counted })
+    }
+
+    /// The bias over the states that count.
+    pub fn bias(&self) -> EstimationBias {
+        let keep = |values: &[f64]| -> Vec<f64> { values.iter().zip(&self.counted).filter(|(_, &c)| c).map(|(&v, _)| v).collect() };
+        let counted = ValueEstimates {
+            gamma: self.estimates.gamma,
+            estimate: keep(&self.estimates.estimate),
+            twins: self.estimates.twins.as_ref().map(|[q1, q2]| [keep(q1), keep(q2)]),
+        };
+        EstimationBias::of(&counted, &keep(&self.returns))
     }
 }
 

@@ -15,7 +15,7 @@ use crate::api::agent::{ActMode, Agent};
 use crate::api::checkpoint::{Checkpoints, State};
 use crate::api::env::{Env, EnvError, Frame};
 use crate::run::config::{ResolvedConfig, RunConfig};
-use crate::run::estimation_bias::EstimationBias;
+use crate::run::estimation_bias::StateValues;
 use crate::run::trainer::{build_agent, build_env, to_f32, EVAL_SEED_OFFSET};
 
 /// What to evaluate and how.
@@ -96,9 +96,10 @@ pub struct Evaluation {
     pub episodes: Vec<Episode>,
     /// Why no frame was filmed although frames were asked for (the env cannot render).
     pub not_filmed: Option<String>,
-    /// The agent's estimation bias on the episodes' states, as the trainer's evaluations measure
-    /// it; `None` for an agent without value estimates, and when acting with exploration noise.
-    pub bias: Option<EstimationBias>,
+    /// The agent's value estimates and the returns of every state the episodes visited, from
+    /// which the trainer's evaluations measure the estimation bias ([`StateValues::bias`]);
+    /// `None` for an agent without value estimates, and when acting with exploration noise.
+    pub states: Option<StateValues>,
 }
 
 impl Evaluation {
@@ -185,8 +186,8 @@ pub fn evaluate_policy(
         episodes.push(episode);
     }
     bar.finish_and_clear();
-    let bias = if options.explore { None } else { EstimationBias::measure(agent.as_mut(), &episodes) };
-    Ok(Evaluation { weights, seed, episodes, not_filmed, bias })
+    let states = if options.explore { None } else { StateValues::of(agent.as_mut(), &episodes) };
+    Ok(Evaluation { weights, seed, episodes, not_filmed, states })
 }
 
 /// One episode of `agent` on `env` (reseeded with `seed` when given, else continuing its stream),
