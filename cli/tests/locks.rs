@@ -126,3 +126,28 @@ fn a_sweep_whose_driver_and_run_were_killed_runs_again_at_once() {
     let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
     assert!(log.contains("resuming "), "the killed run resumed from its checkpoint: {log}");
 }
+
+#[test]
+fn a_retried_sweep_task_waits_for_its_earlier_attempt_and_trains_nothing_twice() {
+    let dir = tempfile::tempdir().unwrap();
+    fs::write(dir.path().join("two.toml"), SWEEP).unwrap();
+    // A sweep directory with a run stopped at a checkpoint, as a lost Ray node leaves it.
+    let mut driver = spawn_d2q(&["sweep", "two.toml", "--jobs", "1", "--out", "sw", "--quiet"], dir.path());
+    let run = dir.path().join("sw/runs/seed0");
+    wait_for_checkpoint(&run, 500, &mut driver);
+    assert!(std::process::Command::new("kill").args(["-INT", &driver.id().to_string()]).status().unwrap().success());
+    driver.wait().unwrap();
+
+    // Ray's first attempt of the task, still training, and its retry on another node.
+    let mut first = spawn_d2q(&["sweep-run", "sw", "seed0"], dir.path());
+    wait_for_lock(&run, &mut first);
+    let retry = spawn_d2q(&["sweep-run", "sw", "seed0"], dir.path());
+    finished(first);
+    let out = retry.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("waiting for another process that trains seed0"), "the retry waited: {stderr}");
+    let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
+    let steps: Vec<&str> = eval.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(steps, ["0", "1000", "2000", "3000", "4000"], "every evaluation once");
+}
