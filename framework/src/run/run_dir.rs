@@ -85,6 +85,9 @@ pub struct RunDir {
     path: PathBuf,
     metrics: BufWriter<File>,
     eval: BufWriter<File>,
+    /// `eval.csv`'s columns after `step`, once its header is written: a run resumed from before
+    /// a column existed (the bias columns) keeps its header, and its rows keep to it.
+    eval_columns: Option<Vec<String>>,
     events: EventFile,
 }
 
@@ -116,7 +119,7 @@ impl RunDir {
         // The header comes with the first row, whose columns say what the agent measures.
         let eval = create("eval.csv")?;
         let events = EventFile::create(path)?;
-        Ok(Self { path: path.to_owned(), metrics, eval, events })
+        Ok(Self { path: path.to_owned(), metrics, eval, eval_columns: None, events })
     }
 
     /// Reopens the run in `path` to continue it from a checkpoint: cuts each log file back to
@@ -145,10 +148,13 @@ impl RunDir {
             Ok(handle)
         };
         let metrics = BufWriter::new(open("metrics.jsonl", lengths.metrics)?);
+        let eval_path = path.join("eval.csv");
+        let header = fs::read_to_string(&eval_path).with_context(|| format!("cannot read {}", eval_path.display()))?;
+        let eval_columns = header.lines().next().filter(|_| lengths.eval > 0).map(|line| line.split(',').skip(1).map(str::to_owned).collect());
         let eval = BufWriter::new(open("eval.csv", lengths.eval)?);
         let events_path = path.join(&lengths.events_file);
         let events = EventFile::append(events_path, open(&lengths.events_file, lengths.events)?);
-        Ok(Self { path: path.to_owned(), metrics, eval, events })
+        Ok(Self { path: path.to_owned(), metrics, eval, eval_columns, events })
     }
 
     /// Appends a line to `machine.log`: the step the run starts or resumes at and the machine it
@@ -229,11 +235,14 @@ impl RunDir {
     pub fn log_eval(&mut self, eval: &EvalResult) -> anyhow::Result<()> {
         let columns = eval.columns();
         let cannot = || format!("cannot write {}/eval.csv", self.path.display());
-        if self.eval.get_ref().metadata().with_context(cannot)?.len() == 0 && self.eval.buffer().is_empty() {
-            let names: Vec<&str> = columns.iter().map(|(name, _)| *name).collect();
+        if self.eval_columns.is_none() {
+            let names: Vec<String> = columns.iter().map(|(name, _)| (*name).to_owned()).collect();
             writeln!(self.eval, "step,{}", names.join(",")).with_context(cannot)?;
+            self.eval_columns = Some(names);
         }
-        let fields: Vec<String> = columns.iter().map(|(_, value)| value.map_or(String::new(), |v| v.to_string())).collect();
+        let header = self.eval_columns.as_deref().unwrap_or_default();
+        let value_of = |name: &str| columns.iter().find(|(n, _)| *n == name).and_then(|(_, v)| *v);
+        let fields: Vec<String> = header.iter().map(|name| value_of(name).map_or(String::new(), |v| v.to_string())).collect();
         writeln!(self.eval, "{},{}", eval.step, fields.join(",")).with_context(cannot)?;
         let mut row = serde_json::Map::new();
         row.insert("kind".into(), "eval".into());
@@ -316,6 +325,24 @@ mod tests {
         let err = RunDir::reopen(&run, "steps = 3\n", &lengths).err().unwrap().to_string();
         assert!(err.contains("eval.csv has 5 bytes, fewer than"), "{err}");
         assert_eq!(fs::read_to_string(run.join("config.toml")).unwrap(), "steps = 2\n");
+    }
+
+    #[test]
+    fn a_run_resumed_from_before_the_bias_columns_keeps_its_header() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("r");
+        let mut rd = RunDir::create(&run, "steps = 1\n", false).unwrap();
+        rd.log_eval(&EvalResult { step: 0, return_mean: -1.0, return_std: 0.0, length_mean: 1.0, bias: None }).unwrap();
+        let lengths = rd.lengths().unwrap();
+        drop(rd);
+        let bias = EstimationBias { states: 3, mean: Some(0.5), std: Some(0.25), normalized: Some(0.1), twins: None };
+        let mut rd = RunDir::reopen(&run, "steps = 2\n", &lengths).unwrap();
+        rd.log_eval(&EvalResult { step: 10, return_mean: -2.0, return_std: 0.0, length_mean: 1.0, bias: Some(bias) }).unwrap();
+        drop(rd);
+        let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
+        assert_eq!(eval, "step,return_mean,return_std,length_mean\n0,-1,0,1\n10,-2,0,1\n", "the old header's columns only");
+        let metrics = fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+        assert!(metrics.lines().last().unwrap().contains("\"bias_mean\":0.5"), "the bias still reaches metrics.jsonl: {metrics}");
     }
 
     #[test]
