@@ -109,6 +109,8 @@ fn twin_critics(c: &mut Criterion) {
     let plugin = &MlpCriticConfig {};
     let obs = Tensor::randn([100, 11], (Kind::Float, Device::Cpu));
     let act = Tensor::randn([100, 3], (Kind::Float, Device::Cpu));
+    let rng = d2q_framework::CriticRng::new(0);
+    let pass = d2q_framework::PassContext::new(d2q_framework::PassKind::Training, &rng);
     for precision in [Precision::F32, Precision::Bf16] {
         let spec = CriticSpec { obs_dim: 11, act_dim: 3, hidden: vec![400, 300], precision };
         let separate_vs = VarStore::new(Device::Cpu);
@@ -120,7 +122,7 @@ fn twin_critics(c: &mut Criterion) {
             let params: Vec<Tensor> = vs.trainable_variables();
             c.bench_function(&format!("twin_critics/{kind}/{name}/hopper"), |b| {
                 b.iter(|| {
-                    let q = critics.forward(&obs, &act).q;
+                    let q = critics.forward(&obs, &act, pass).q;
                     Tensor::run_backward(&[q.square().mean(Kind::Float)], &params, false, false)
                 })
             });
@@ -128,7 +130,7 @@ fn twin_critics(c: &mut Criterion) {
         let explicit = fused.explicit().expect("the mlp ensemble has written-out passes");
         c.bench_function(&format!("twin_critics/written-out/{name}/hopper"), |b| {
             b.iter(|| {
-                let (out, tape) = explicit.forward_recorded(0..2, &obs, &act);
+                let (out, tape) = explicit.forward_recorded(0..2, &obs, &act, pass);
                 let q = out.q.set_requires_grad(true);
                 let grad_q = Tensor::run_backward(&[q.square().mean(Kind::Float)], &[&q], false, false);
                 explicit.backward(0..2, &tape, &grad_q[0], None, true, false)

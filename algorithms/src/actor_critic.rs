@@ -6,7 +6,7 @@
 use std::path::Path;
 
 use d2q_framework::checkpoint::State;
-use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings, ValueEstimates};
+use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, PassKind, ReplaySettings, ValueEstimates};
 use tch::Tensor;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
@@ -24,7 +24,7 @@ pub trait UpdateRule: Sized {
     /// maximises, and with twin critics both critics' values (for [`Agent::value_estimates`]).
     /// Default: the first critic, what DDPG's and TD3's actors maximise.
     fn values(agent: &ActorCriticAgent<Self>, obs: &Tensor, action: &Tensor) -> (Tensor, Option<[Tensor; 2]>) {
-        let q = agent.critics.online.forward(obs, action).q;
+        let q = agent.critics.online.forward(obs, action, agent.critics.pass(PassKind::Evaluation)).q;
         let twins = (q.size()[0] == 2).then(|| [q.get(0), q.get(1)]);
         (q.get(0), twins)
     }
@@ -95,13 +95,14 @@ impl<R: UpdateRule> Agent for ActorCriticAgent<R> {
         networks::load_stores(dir, [&mut self.actor.vs, &mut self.critics.vs, &mut self.actor.target_vs, &mut self.critics.target_vs])
     }
 
-    /// Every network, both optimizers' moments and step counts, the noise generator, the
-    /// update count and the rule's own state.
+    /// Every network, both optimizers' moments and step counts, the noise and critic
+    /// generators, the update count and the rule's own state.
     fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
         networks::put_stores(state, [&self.actor.vs, &self.critics.vs, &self.actor.target_vs, &self.critics.target_vs])?;
         self.actor.opt.save_state(state, "agent/actor_adam")?;
         self.critics.opt.save_state(state, "agent/critic_adam")?;
         state.put_json("agent/noise_rng", &self.rng);
+        state.put_json("agent/critic_rng", &self.critics.rng);
         state.put_json("agent/updates", &self.updates);
         self.rule.checkpoint(state);
         Ok(())
@@ -115,6 +116,7 @@ impl<R: UpdateRule> Agent for ActorCriticAgent<R> {
         self.actor.opt.load_state(state, "agent/actor_adam")?;
         self.critics.opt.load_state(state, "agent/critic_adam")?;
         self.rng = state.json("agent/noise_rng")?;
+        networks::restore_critic_rng(state, &mut self.critics)?;
         // DDPG's checkpoints before the shared agent did not count updates (nothing reads them).
         self.updates = if state.contains("agent/updates") { state.json("agent/updates")? } else { 0 };
         self.rule.restore(state)

@@ -32,7 +32,7 @@
 use d2q_framework::checkpoint::State;
 use d2q_framework::config::{check_bounds, to_table, Bound};
 use d2q_framework::critic::CriticOutput;
-use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
+use d2q_framework::{AgentContext, Batch, ConfigError, Metrics, PassKind};
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 use tch::{Kind, Reduction, Tensor};
 
@@ -376,7 +376,7 @@ fn target_value(agent: &mut D2q, batch: &Batch, beta: &Tensor) -> Tensor {
     let noise = gaussian_tensor(&mut agent.rng, batch.obs.size()[0], agent.act_dim, c.twin_delayed.policy_noise, batch.obs.device());
     tch::no_grad(|| {
         let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, c.twin_delayed.noise_clip);
-        let q_next = agent.critics.target.forward(&batch.next_obs, &next_action).q;
+        let q_next = agent.critics.target.forward(&batch.next_obs, &next_action, agent.critics.pass(PassKind::Target)).q;
         let (q1_next, q2_next) = (q_next.get(0), q_next.get(1));
         // E[q2'(s', a')]: the target critic estimates itself here, so "target" gives Q' = q1'.
         let expected = agent.rule.expected_q2(&q2_next, || q2_next.shallow_clone());
@@ -391,13 +391,13 @@ fn target_value(agent: &mut D2q, batch: &Batch, beta: &Tensor) -> Tensor {
 fn actor_objective<'a>(rule: &D2qUpdate, pass: &mut ActorPass<'a>, critics: &'a CriticNetworks, beta: &Tensor, obs: &Tensor) -> (Tensor, Vec<Tensor>) {
     let per_sample = |weight: f64| networks::negative_mean_gradient(weight, obs.size()[0], obs.device());
     match rule.config.actor_objective {
-        ActorObjective::Q1 => (pass.critic(&*critics.online, 0..1).q.get(0), vec![per_sample(1.0)]),
+        ActorObjective::Q1 => (pass.critic(&*critics.online, 0..1, &critics.rng).q.get(0), vec![per_sample(1.0)]),
         ActorObjective::Q => {
-            let q_pi = pass.critic(&*critics.online, 0..2).q;
+            let q_pi = pass.critic(&*critics.online, 0..2, &critics.rng).q;
             let (q1_pi, q2_pi) = (q_pi.get(0), q_pi.get(1));
             // With "target", E[q2(s, pi(s))] = q2'(s, pi(s)): target weights stay fixed, the
             // gradient reaches the actor through the action.
-            let expected = rule.expected_q2(&q2_pi, || pass.critic(&*critics.target, 1..2).q.get(0));
+            let expected = rule.expected_q2(&q2_pi, || pass.critic(&*critics.target, 1..2, &critics.rng).q.get(0));
             // Q = q1 - beta q2 + beta E: weights 1 and -beta for the online critics, and beta
             // for q2' when it is E (the other estimators are constants).
             let b = beta.double_value(&[]);
@@ -433,7 +433,8 @@ impl UpdateRule for D2qUpdate {
         let actor_update = agent.updates.is_multiple_of(c.twin_delayed.policy_delay);
         let q_value = (actor_update || c.expectation != Expectation::Target).then(|| {
             tch::no_grad(|| {
-                let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, &batch.obs, &batch.action).q);
+                let target_pass = agent.critics.pass(PassKind::Target);
+                let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, &batch.obs, &batch.action, target_pass).q);
                 decorrelated_q(&out1.q, &out2.q, &expected, &beta).mean(Kind::Float)
             })
         });
@@ -477,10 +478,11 @@ impl UpdateRule for D2qUpdate {
     /// an update computes them, over these pairs (with "corr", the features' cosine at them).
     fn values(agent: &D2q, obs: &Tensor, action: &Tensor) -> (Tensor, Option<[Tensor; 2]>) {
         let c = &agent.rule.config;
-        let out = agent.critics.online.forward(obs, action);
+        let pass = agent.critics.pass(PassKind::Evaluation);
+        let out = agent.critics.online.forward(obs, action, pass);
         let (out1, out2) = (out.member(0), out.member(1));
         let beta = beta_coefficient(&c.beta, &correlation(c.corr_features, &out1, &out2), &out1.q, &out2.q);
-        let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, obs, action).q);
+        let expected = agent.rule.expected_q2(&out2.q, || agent.critics.target.forward_member(1, obs, action, pass).q);
         (decorrelated_q(&out1.q, &out2.q, &expected, &beta), Some([out1.q, out2.q]))
     }
 
@@ -563,7 +565,9 @@ mod tests {
         let (q1, q2) = hand_set_critics(vs);
         let s = column(&[1.0, 0.0, 1.0, 2.0]);
         let a = column(&[0.0, 1.0, 1.0, 1.0]);
-        (q1.forward(&s, &a), q2.forward(&s, &a))
+        let rng = d2q_framework::CriticRng::new(0);
+        let pass = d2q_framework::PassContext::new(PassKind::Training, &rng);
+        (q1.forward(&s, &a, pass), q2.forward(&s, &a, pass))
     }
 
     #[test]
@@ -685,13 +689,13 @@ mod tests {
         let mut agent = tiny("policy_delay = 1000");
         let batch = tiny_batch(3, 2);
         // Each member on its own (not the fused pass the update takes).
-        let critics = &agent.critics.online;
-        let (out1, out2) = (critics.forward_member(0, &batch.obs, &batch.action), critics.forward_member(1, &batch.obs, &batch.action));
+        let (critics, pass) = (&agent.critics.online, agent.critics.pass(PassKind::Training));
+        let (out1, out2) = (critics.forward_member(0, &batch.obs, &batch.action, pass), critics.forward_member(1, &batch.obs, &batch.action, pass));
         let corr = correlation(CorrFeatures::LastHidden, &out1, &out2).detach();
         let noise = Tensor::from_slice(&gaussian(&mut Pcg64::seed_from_u64(NOISE_SEED), 8, 0.2)).view([4, 2]);
         let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, 0.5);
-        let q1n = agent.critics.target.forward_member(0, &batch.next_obs, &next_action).q.detach();
-        let q2n = agent.critics.target.forward_member(1, &batch.next_obs, &next_action).q.detach();
+        let q1n = agent.critics.target.forward_member(0, &batch.next_obs, &next_action, pass).q.detach();
+        let q2n = agent.critics.target.forward_member(1, &batch.next_obs, &next_action, pass).q.detach();
         // expectation "target": Q' = q1' - beta (q2' - q2') = q1'
         let y = d2q_target(&batch.reward, &batch.terminated, &NextValues { q: q1n.shallow_clone(), q1: q1n, q2: q2n }, TargetMin::QAndQ2, 0.99);
         let want = CriticLoss::new(&out1.q.detach(), &out2.q.detach(), &y, &corr, 2.0);
@@ -746,7 +750,7 @@ mod tests {
     #[test]
     fn running_mean_of_q2_by_hand() {
         let mut agent = tiny("expectation = \"running-mean\"\nrunning_mean_rate = 0.25");
-        let q2_mean = |agent: &D2q, batch: &Batch| agent.critics.online.forward(&batch.obs, &batch.action).q.get(1).mean(Kind::Float).double_value(&[]);
+        let q2_mean = |agent: &D2q, batch: &Batch| agent.critics.online.forward(&batch.obs, &batch.action, agent.critics.pass(PassKind::Evaluation)).q.get(1).mean(Kind::Float).double_value(&[]);
         let (first, second) = (tiny_batch(3, 2), tiny_batch(3, 2));
         let m1 = q2_mean(&agent, &first);
         agent.update(&first);

@@ -13,7 +13,7 @@
 //! ```
 
 use d2q_framework::layers::PrecisionChoice;
-use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
+use d2q_framework::{AgentContext, Batch, ConfigError, Metrics, PassKind};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -78,11 +78,10 @@ impl UpdateRule for DdpgUpdate {
     fn update(agent: &mut Ddpg, batch: &Batch) -> Metrics {
         let c = &agent.rule.config.common;
         // One critic: member 0 of a one-member ensemble.
-        let q_target = &agent.critics.target;
-
         let target = tch::no_grad(|| {
             let next_action = agent.actor.target.forward(&batch.next_obs);
-            td_target(&batch.reward, &batch.terminated, &q_target.forward_member(0, &batch.next_obs, &next_action).q, c.gamma)
+            let q_next = agent.critics.target.forward_member(0, &batch.next_obs, &next_action, agent.critics.pass(PassKind::Target)).q;
+            td_target(&batch.reward, &batch.terminated, &q_next, c.gamma)
         });
         let pass = agent.critics.forward_for_step(&batch.obs, &batch.action);
         let q_value = pass.out.q.get(0);
@@ -92,7 +91,7 @@ impl UpdateRule for DdpgUpdate {
         agent.critics.step_with_gradients(pass, &grad_q, None);
 
         let mut pass = agent.actor.forward_for_step(&batch.obs);
-        let q_pi = pass.critic(&*agent.critics.online, 0..1).q;
+        let q_pi = pass.critic(&*agent.critics.online, 0..1, &agent.critics.rng).q;
         let actor_loss = tch::no_grad(|| -q_pi.mean(Kind::Float));
         agent.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
         agent.critics.soft_update(c.tau);
@@ -141,9 +140,10 @@ mod tests {
         let mut agent = tiny();
         assert_eq!(agent.critics.online.members(), 1);
         let batch = tiny_batch(3, 2);
-        let q_value = agent.critics.online.forward_member(0, &batch.obs, &batch.action).q.detach();
+        let pass = agent.critics.pass(PassKind::Training);
+        let q_value = agent.critics.online.forward_member(0, &batch.obs, &batch.action, pass).q.detach();
         let next_action = agent.actor.target.forward(&batch.next_obs);
-        let y = td_target(&batch.reward, &batch.terminated, &agent.critics.target.forward_member(0, &batch.next_obs, &next_action).q, 0.99).detach();
+        let y = td_target(&batch.reward, &batch.terminated, &agent.critics.target.forward_member(0, &batch.next_obs, &next_action, pass).q, 0.99).detach();
         let expected_loss = (&q_value - &y).square().mean(Kind::Float).double_value(&[]);
         let before = [&agent.actor.vs, &agent.critics.vs, &agent.actor.target_vs, &agent.critics.target_vs].map(snapshot);
 

@@ -12,7 +12,7 @@ use d2q_framework::checkpoint::State;
 use std::ops::Range;
 
 use d2q_framework::backprop::Tape;
-use d2q_framework::critic::{build_ensemble, CriticConfig, CriticEnsemble, CriticOutput, CriticSpec, ExplicitCritic};
+use d2q_framework::critic::{build_ensemble, CriticConfig, CriticEnsemble, CriticOutput, CriticRng, CriticSpec, ExplicitCritic, PassContext, PassKind};
 use d2q_framework::optimizer::Adam;
 use d2q_framework::target_network::{hard_update, soft_update};
 use d2q_framework::{ActMode, AgentContext, ConfigError, Metrics, ValueEstimates};
@@ -52,7 +52,23 @@ pub struct CriticNetworks {
     pub target: Box<dyn CriticEnsemble>,
     /// Adam over `vs`.
     pub opt: Adam,
+    /// The generator the critics draw from in their passes (dropout, noise): saved in
+    /// checkpoints (`agent/critic_rng`); the `mlp` critic never draws from it.
+    pub rng: CriticRng,
 }
+
+/// Restores the critics' generator from `agent/critic_rng`; checkpoints written before critics
+/// had one keep the freshly seeded generator (no critic of theirs drew from it).
+pub fn restore_critic_rng(state: &State, critics: &mut CriticNetworks) -> anyhow::Result<()> {
+    if state.contains("agent/critic_rng") {
+        critics.rng = state.json("agent/critic_rng")?;
+    }
+    Ok(())
+}
+
+/// Seed offset of the critics' generator (`seed ^ CRITIC_SEED`), so that it draws a stream of
+/// its own, apart from the noise generator's.
+pub const CRITIC_SEED: u64 = 0xC417_1C5E_ED00_0002;
 
 /// What to build: the hyperparameters that shape the networks.
 #[derive(Clone, Copy, Debug)]
@@ -102,7 +118,7 @@ pub fn build_critics(ctx: &AgentContext, spec: NetworkSpec<'_>) -> CriticNetwork
     let target = build_ensemble(spec.critic, &target_vs.root(), &critic_spec(spec.precision.targets), spec.critics);
     hard_update(&mut target_vs, &vs);
     target_vs.freeze();
-    CriticNetworks { opt: Adam::new(&vs, spec.lr), vs, target_vs, online, target }
+    CriticNetworks { opt: Adam::new(&vs, spec.lr), vs, target_vs, online, target, rng: CriticRng::new(ctx.seed ^ CRITIC_SEED) }
 }
 
 impl ActorNetworks {
@@ -133,14 +149,21 @@ impl CriticNetworks {
         soft_update(&self.target_vs, &self.vs, tau);
     }
 
-    /// Every online critic at `(obs, action)`, to build a loss from and then [`step`](Self::step).
+    /// A pass of `kind`, drawing from the critics' generator.
+    pub fn pass(&self, kind: PassKind) -> PassContext<'_> {
+        PassContext::new(kind, &self.rng)
+    }
+
+    /// Every online critic at `(obs, action)` in a [`PassKind::Training`] pass, to build a loss
+    /// from and then [`step`](Self::step).
     pub fn forward_for_step(&self, obs: &Tensor, action: &Tensor) -> CriticPass {
+        let pass = self.pass(PassKind::Training);
         match self.online.explicit() {
             Some(critic) => {
-                let (out, tape) = critic.forward_recorded(0..self.online.members(), obs, action);
+                let (out, tape) = critic.forward_recorded(0..self.online.members(), obs, action, pass);
                 CriticPass { out: leaves(out), tape: Some(tape) }
             }
-            None => CriticPass { out: self.online.forward(obs, action), tape: None },
+            None => CriticPass { out: self.online.forward(obs, action, pass), tape: None },
         }
     }
 
@@ -275,23 +298,24 @@ struct CriticEvaluation<'a> {
 }
 
 impl<'a> ActorPass<'a> {
-    /// Members `members` of `critics` at `(s, pi(s))`: `q` `[members, batch, 1]` and `features`
-    /// `[members, batch, f]`, through which the actor's loss reaches the actor. The critics'
-    /// parameters get no gradient.
-    pub fn critic(&mut self, critics: &'a dyn CriticEnsemble, members: Range<usize>) -> CriticOutput {
+    /// Members `members` of `critics` at `(s, pi(s))` in a [`PassKind::Actor`] pass drawing
+    /// from `rng`: `q` `[members, batch, 1]` and `features` `[members, batch, f]`, through which
+    /// the actor's loss reaches the actor. The critics' parameters get no gradient.
+    pub fn critic(&mut self, critics: &'a dyn CriticEnsemble, members: Range<usize>, rng: &CriticRng) -> CriticOutput {
+        let pass = PassContext::new(PassKind::Actor, rng);
         let out = match critics.explicit() {
             Some(critic) => {
-                let (out, tape) = critic.forward_recorded(members.clone(), &self.obs, &self.action);
+                let (out, tape) = critic.forward_recorded(members.clone(), &self.obs, &self.action, pass);
                 let out = leaves(out);
                 let kept = CriticOutput { q: out.q.shallow_clone(), features: out.features.shallow_clone() };
                 self.critics.push(CriticEvaluation { critic, members, tape, out: kept });
                 self.tracked.push(None);
                 return out;
             }
-            None if members.len() == critics.members() => critics.forward(&self.obs, &self.action),
+            None if members.len() == critics.members() => critics.forward(&self.obs, &self.action, pass),
             None => {
                 assert_eq!(members.len(), 1, "a critic ensemble evaluates all its members or one");
-                let out = critics.forward_member(members.start, &self.obs, &self.action);
+                let out = critics.forward_member(members.start, &self.obs, &self.action, pass);
                 CriticOutput { q: out.q.unsqueeze(0), features: out.features.unsqueeze(0) }
             }
         };
@@ -301,16 +325,23 @@ impl<'a> ActorPass<'a> {
 }
 
 /// For actors other than [`ActorNetworks`] (SAC's Gaussian policy): `objective(q)` of every
-/// online critic's `q` `[members, batch, 1]` at `(obs, action)`, and its gradient with respect to
-/// `action` `[batch, act_dim]`, through the critics' own backward pass where they have one, else
-/// autograd. The critics' parameters get no gradient, and `action`'s graph is not followed: the
-/// caller chains the gradient into its actor.
-pub fn critics_action_gradient(critics: &dyn CriticEnsemble, obs: &Tensor, action: &Tensor, objective: impl Fn(&Tensor) -> Tensor) -> (Tensor, Tensor) {
+/// online critic's `q` `[members, batch, 1]` at `(obs, action)` in a [`PassKind::Actor`] pass
+/// drawing from `rng`, and its gradient with respect to `action` `[batch, act_dim]`, through the
+/// critics' own backward pass where they have one, else autograd. The critics' parameters get no
+/// gradient, and `action`'s graph is not followed: the caller chains the gradient into its actor.
+pub fn critics_action_gradient(
+    critics: &dyn CriticEnsemble,
+    rng: &CriticRng,
+    obs: &Tensor,
+    action: &Tensor,
+    objective: impl Fn(&Tensor) -> Tensor,
+) -> (Tensor, Tensor) {
     let action = action.detach();
+    let pass = PassContext::new(PassKind::Actor, rng);
     match critics.explicit() {
         Some(critic) => {
             let members = 0..critics.members();
-            let (out, tape) = critic.forward_recorded(members.clone(), obs, &action);
+            let (out, tape) = critic.forward_recorded(members.clone(), obs, &action, pass);
             let q = out.q.set_requires_grad(true);
             let value = objective(&q);
             let grad_q = Tensor::run_backward(&[&value], &[&q], false, false).remove(0);
@@ -319,7 +350,7 @@ pub fn critics_action_gradient(critics: &dyn CriticEnsemble, obs: &Tensor, actio
         }
         None => {
             let action = action.set_requires_grad(true);
-            let value = objective(&critics.forward(obs, &action).q);
+            let value = objective(&critics.forward(obs, &action, pass).q);
             let grad = Tensor::run_backward(&[&value], &[&action], false, false).remove(0);
             (value.detach(), grad)
         }
@@ -468,7 +499,7 @@ mod tests {
                 var.copy_(&member_of(like_critics, name, member));
             }
         });
-        (actor, CriticNetworks { opt: Adam::new(&vs, 1e-2), vs, target_vs, online, target })
+        (actor, CriticNetworks { opt: Adam::new(&vs, 1e-2), vs, target_vs, online, target, rng: CriticRng::new(0) })
     }
 
     /// Member `member`'s weight or bias of the fused critics, laid out as a separate critic's.
@@ -492,7 +523,7 @@ mod tests {
         // rounding (not more) where it is bf16.
         let outputs = |(actor, critics): &(ActorNetworks, CriticNetworks)| {
             tch::no_grad(|| {
-                [actor.online.forward(&obs), actor.target.forward(&obs), critics.online.forward(&obs, &action).q, critics.target.forward(&obs, &action).q]
+                [actor.online.forward(&obs), actor.target.forward(&obs), critics.online.forward(&obs, &action, critics.pass(PassKind::Evaluation)).q, critics.target.forward(&obs, &action, critics.pass(PassKind::Target)).q]
             })
         };
         let want = outputs(&reference);
@@ -613,8 +644,8 @@ mod tests {
                     critics.step(pass, &loss);
                 }
                 let mut pass = actor.forward_for_step(&obs);
-                let q = pass.critic(&*critics.online, 0..2).q;
-                let q1 = pass.critic(&*critics.online, 0..1).q;
+                let q = pass.critic(&*critics.online, 0..2, &critics.rng).q;
+                let q1 = pass.critic(&*critics.online, 0..1, &critics.rng).q;
                 if hand {
                     actor.step_with_gradients(pass, &by_hand);
                 } else {

@@ -30,7 +30,7 @@ use d2q_framework::checkpoint::State;
 use d2q_framework::config::ensure;
 use d2q_framework::layers::PrecisionChoice;
 use d2q_framework::optimizer::Adam;
-use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, ReplaySettings, ValueEstimates};
+use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, PassKind, ReplaySettings, ValueEstimates};
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -281,7 +281,7 @@ impl Sac {
         let eps_next = gaussian_tensor(&mut self.rng, n, self.act_dim, 1.0, device);
         let target = tch::no_grad(|| {
             let (action_next, log_prob_next) = squashed_sample(&self.actor.forward(&batch.next_obs), &eps_next);
-            let q_next = self.critics.target.forward(&batch.next_obs, &action_next).q;
+            let q_next = self.critics.target.forward(&batch.next_obs, &action_next, self.critics.pass(PassKind::Target)).q;
             soft_target(&batch.reward, &batch.terminated, &q_next.min_dim(0, false).0, &log_prob_next, alpha, gamma)
         });
         let pass = self.critics.forward_for_step(&batch.obs, &batch.action);
@@ -293,7 +293,7 @@ impl Sac {
 
         // Policy: alpha log pi - min_i q_i at the same sample, on the critics just updated.
         let (neg_min_q, grad_action) =
-            networks::critics_action_gradient(&*self.critics.online, &batch.obs, &action_pi, |q| -q.min_dim(0, false).0.mean(Kind::Float));
+            networks::critics_action_gradient(&*self.critics.online, &self.critics.rng, &batch.obs, &action_pi, |q| -q.min_dim(0, false).0.mean(Kind::Float));
         let entropy_term = (&log_prob * alpha).mean(Kind::Float);
         let surrogate = &entropy_term + (&action_pi * &grad_action).sum(Kind::Float);
         let grad_out = Tensor::run_backward(&[&surrogate], &[&out], false, false).remove(0);
@@ -359,8 +359,8 @@ impl Agent for Sac {
         Ok(())
     }
 
-    /// Every network, `log alpha`, the three optimizers' moments and step counts, the noise
-    /// generator and the update count.
+    /// Every network, `log alpha`, the three optimizers' moments and step counts, the noise and
+    /// critic generators and the update count.
     fn checkpoint(&self, state: &mut State) -> anyhow::Result<()> {
         for (name, vs) in SECTIONS.iter().zip(self.stores()) {
             state.put_var_store(*name, vs)?;
@@ -371,6 +371,7 @@ impl Agent for Sac {
             opt.save_state(state, "agent/ent_coef_adam")?;
         }
         state.put_json("agent/noise_rng", &self.rng);
+        state.put_json("agent/critic_rng", &self.critics.rng);
         state.put_json("agent/updates", &self.updates);
         Ok(())
     }
@@ -385,6 +386,7 @@ impl Agent for Sac {
             opt.load_state(state, "agent/ent_coef_adam")?;
         }
         self.rng = state.json("agent/noise_rng")?;
+        networks::restore_critic_rng(state, &mut self.critics)?;
         self.updates = state.json("agent/updates")?;
         Ok(())
     }
@@ -395,7 +397,7 @@ impl Agent for Sac {
     fn value_estimates(&mut self, obs: &[f32], actions: &[f32]) -> Option<ValueEstimates> {
         let device = self.actor_vs.device();
         Some(networks::value_estimates(obs, actions, self.act_dim, device, self.config.common.gamma, true, |obs, action| {
-            let q = self.critics.online.forward(obs, action).q;
+            let q = self.critics.online.forward(obs, action, self.critics.pass(PassKind::Evaluation)).q;
             (q.min_dim(0, false).0, Some([q.get(0), q.get(1)]))
         }))
     }

@@ -20,7 +20,7 @@
 //! `noise_clip`) are fractions of the action range, exactly as the reference multiplies them by
 //! `max_action`.
 
-use d2q_framework::{AgentContext, Batch, ConfigError, Metrics};
+use d2q_framework::{AgentContext, Batch, ConfigError, Metrics, PassKind};
 use serde::{Deserialize, Serialize};
 use tch::{Kind, Reduction, Tensor};
 
@@ -85,13 +85,12 @@ impl UpdateRule for Td3Update {
 
     fn update(agent: &mut Td3, batch: &Batch) -> Metrics {
         let (c, td3) = (&agent.rule.config.common, &agent.rule.config.twin_delayed);
-        let critics_target = &agent.critics.target;
 
         let noise = gaussian_tensor(&mut agent.rng, batch.obs.size()[0], agent.act_dim, td3.policy_noise, batch.obs.device());
         let target = tch::no_grad(|| {
             let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, td3.noise_clip);
             // q1' and q2' in one pass of the fused twin critics: [2, batch, 1].
-            let q_next = critics_target.forward(&batch.next_obs, &next_action).q;
+            let q_next = agent.critics.target.forward(&batch.next_obs, &next_action, agent.critics.pass(PassKind::Target)).q;
             clipped_double_q_target(&batch.reward, &batch.terminated, &q_next.get(0), &q_next.get(1), c.gamma)
         });
 
@@ -107,7 +106,7 @@ impl UpdateRule for Td3Update {
 
         if agent.updates.is_multiple_of(td3.policy_delay) {
             let mut pass = agent.actor.forward_for_step(&batch.obs);
-            let q1_pi = pass.critic(&*agent.critics.online, 0..1).q;
+            let q1_pi = pass.critic(&*agent.critics.online, 0..1, &agent.critics.rng).q;
             let actor_loss = tch::no_grad(|| -q1_pi.mean(Kind::Float));
             // dL_pi/dq1 = -1 / batch, by hand.
             agent.actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, batch.obs.size()[0], batch.obs.device())]);
@@ -199,17 +198,17 @@ mod tests {
         let mut agent = tiny(1000);
         let batch = tiny_batch(3, 2);
         // Each member on its own (not the fused pass the update takes).
-        let critics = &agent.critics.online;
-        let q1_value = critics.forward_member(0, &batch.obs, &batch.action).q.detach();
-        let q2_value = critics.forward_member(1, &batch.obs, &batch.action).q.detach();
+        let (critics, pass) = (&agent.critics.online, agent.critics.pass(PassKind::Training));
+        let q1_value = critics.forward_member(0, &batch.obs, &batch.action, pass).q.detach();
+        let q2_value = critics.forward_member(1, &batch.obs, &batch.action, pass).q.detach();
         // The agent's first noise draws, reproduced from its seed.
         let noise = Tensor::from_slice(&gaussian(&mut Pcg64::seed_from_u64(NOISE_SEED), 8, 0.2)).view([4, 2]);
         let next_action = smoothed_target_action(&agent.actor.target.forward(&batch.next_obs), &noise, 0.5);
         let y = clipped_double_q_target(
             &batch.reward,
             &batch.terminated,
-            &agent.critics.target.forward_member(0, &batch.next_obs, &next_action).q,
-            &agent.critics.target.forward_member(1, &batch.next_obs, &next_action).q,
+            &agent.critics.target.forward_member(0, &batch.next_obs, &next_action, pass).q,
+            &agent.critics.target.forward_member(1, &batch.next_obs, &next_action, pass).q,
             0.99,
         )
         .detach();

@@ -67,7 +67,7 @@ pub use run::{config, policy_evaluation, run_dir, trainer};
 pub use agent::{ActMode, Agent, AgentContext, AlgorithmConfig, AlgorithmPlugin, Metrics, ReplaySettings, ValueEstimates};
 pub use api::config_error::ConfigError;
 pub use config::{Override, RunConfig};
-pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec};
+pub use critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticRng, CriticSpec, PassContext, PassKind};
 pub use env::{Env, EnvError, EnvPlugin, Frame, Step};
 pub use plugins::mlp_critic::{MlpCritic, MlpCriticConfig};
 pub use plugins::uniform_replay_buffer::{UniformReplayBuffer, UniformReplayBufferConfig};

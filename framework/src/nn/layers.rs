@@ -111,14 +111,40 @@ pub struct Dense {
 }
 
 impl Dense {
-    /// Creates `weight` and `bias` under `path`.
+    /// Creates `weight` and `bias` under `path`, initialised as PyTorch's `nn.Linear`
+    /// ([`pytorch_uniform`] for both).
     pub fn new(path: &nn::Path, in_dim: i64, out_dim: i64, precision: Precision) -> Self {
-        let bound = 1.0 / (in_dim as f64).sqrt();
-        let init = nn::Init::Uniform { lo: -bound, up: bound };
-        let ws = path.var("weight", &[out_dim, in_dim], init);
-        let bs = path.var("bias", &[out_dim], init);
+        let init = pytorch_uniform(in_dim);
+        Self::with_init(path, in_dim, out_dim, precision, init, init)
+    }
+
+    /// Creates `weight` `[out_dim, in_dim]` and `bias` `[out_dim]` under `path` drawn from your
+    /// own initialisers: any of tch's `nn::Init` (`Uniform`, `Randn`, `Const`, `Orthogonal {
+    /// gain }`, `Kaiming { .. }`), for example `nn::Init::Orthogonal { gain: 2f64.sqrt() }` and
+    /// `nn::Init::Const(0.0)`. They draw from torch's global generator, which the trainer seeds
+    /// from the run's seed before the networks are built, so a seed still fixes them.
+    pub fn with_init(path: &nn::Path, in_dim: i64, out_dim: i64, precision: Precision, weight: nn::Init, bias: nn::Init) -> Self {
+        let ws = path.var("weight", &[out_dim, in_dim], weight);
+        let bs = path.var("bias", &[out_dim], bias);
         Self { ws, bs, precision }
     }
+
+    /// Input width: the `in_dim` the layer was built with.
+    pub fn in_features(&self) -> i64 {
+        self.ws.size()[1]
+    }
+
+    /// Output width: the `out_dim` the layer was built with.
+    pub fn out_features(&self) -> i64 {
+        self.ws.size()[0]
+    }
+}
+
+/// PyTorch's `nn.Linear` initialiser for a layer with `in_dim` inputs: uniform in
+/// `±1/sqrt(in_dim)`, for weights and biases alike.
+pub fn pytorch_uniform(in_dim: i64) -> nn::Init {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    nn::Init::Uniform { lo: -bound, up: bound }
 }
 
 impl nn::Module for Dense {
@@ -196,6 +222,23 @@ mod tests {
         let b_max = layer.bs.abs().max().double_value(&[]);
         assert!(w_max <= bound && w_max > 0.9 * bound, "weights span ±1/sqrt(fan_in), got max |w| = {w_max}");
         assert!(b_max <= bound && b_max > 0.8 * bound, "biases span ±1/sqrt(fan_in), got max |b| = {b_max}");
+    }
+
+    #[test]
+    fn a_layer_reports_its_widths_and_takes_the_initialisers_it_is_given() {
+        let _turn = crate::torch_generator_turn();
+        let vs = VarStore::new(Device::Cpu);
+        let layer = Dense::with_init(&vs.root(), 5, 3, Precision::F32, nn::Init::Const(0.25), nn::Init::Const(-1.0));
+        assert_eq!((layer.in_features(), layer.out_features()), (5, 3));
+        assert_eq!(layer.ws.size(), [3, 5]);
+        let y = nn::Module::forward(&layer, &Tensor::ones([2, 5], (Kind::Float, Device::Cpu)));
+        // 5 inputs of 1 times 0.25, minus 1: 0.25 everywhere.
+        assert_eq!(Vec::<f32>::try_from(y.flatten(0, -1)).unwrap(), vec![0.25; 6]);
+        let orthogonal = Dense::with_init(&vs.root().sub("o"), 4, 4, Precision::F32, nn::Init::Orthogonal { gain: 1.0 }, nn::Init::Const(0.0));
+        let gram = orthogonal.ws.matmul(&orthogonal.ws.transpose(0, 1));
+        assert!(gram.allclose(&Tensor::eye(4, (Kind::Float, Device::Cpu)), 1e-5, 1e-5, false), "an orthogonal weight: W W^T = I");
+        let default = linear(&vs.root().sub("d"), 16, 2);
+        assert_eq!((default.in_features(), default.out_features()), (16, 2));
     }
 
     #[test]

@@ -6,7 +6,7 @@ use std::ops::Range;
 use serde::{Deserialize, Serialize};
 use tch::{nn, Tensor};
 
-use crate::api::critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, ExplicitCritic};
+use crate::api::critic::{Critic, CriticChoice, CriticConfig, CriticEnsemble, CriticOutput, CriticPlugin, CriticSpec, ExplicitCritic, PassContext};
 use crate::nn::backprop::{Gradients, Mlp, OutputActivation, Tape};
 use crate::nn::layers::{linear, linear_stack, pytorch_init, Dense, EnsembleDense, Precision};
 
@@ -27,7 +27,7 @@ impl MlpCritic {
 }
 
 impl Critic for MlpCritic {
-    fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput {
+    fn forward(&self, obs: &Tensor, action: &Tensor, _pass: PassContext<'_>) -> CriticOutput {
         let mut x = Tensor::cat(&[obs, action], 1);
         for layer in &self.hidden {
             x = x.apply(layer).relu();
@@ -92,12 +92,12 @@ impl CriticEnsemble for MlpEnsemble {
         self.all.members()
     }
 
-    fn forward(&self, obs: &Tensor, action: &Tensor) -> CriticOutput {
+    fn forward(&self, obs: &Tensor, action: &Tensor, _pass: PassContext<'_>) -> CriticOutput {
         let (out, _) = self.all.forward(&Self::input(obs, action), false);
         CriticOutput { q: out.y, features: out.features }
     }
 
-    fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor) -> CriticOutput {
+    fn forward_member(&self, i: usize, obs: &Tensor, action: &Tensor, _pass: PassContext<'_>) -> CriticOutput {
         let (out, _) = self.each[i].forward(&Self::input(obs, action), false);
         CriticOutput { q: out.y.squeeze_dim(0), features: out.features.squeeze_dim(0) }
     }
@@ -108,7 +108,7 @@ impl CriticEnsemble for MlpEnsemble {
 }
 
 impl ExplicitCritic for MlpEnsemble {
-    fn forward_recorded(&self, members: Range<usize>, obs: &Tensor, action: &Tensor) -> (CriticOutput, Tape) {
+    fn forward_recorded(&self, members: Range<usize>, obs: &Tensor, action: &Tensor, _pass: PassContext<'_>) -> (CriticOutput, Tape) {
         let (out, tape) = tch::no_grad(|| self.mlp(&members).forward(&Self::input(obs, action), true));
         (CriticOutput { q: out.y, features: out.features }, tape.expect("a recorded pass"))
     }
@@ -159,18 +159,20 @@ impl Default for CriticChoice {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::api::critic::SeparateCritics;
+    use crate::api::critic::{CriticRng, PassKind, SeparateCritics};
     use tch::{nn::VarStore, Device, Kind};
 
     #[test]
     fn mlp_critic_shapes_and_features_are_the_last_relu_layer() {
         let _turn = crate::torch_generator_turn();
+        let rng = CriticRng::new(0);
+        let pass = PassContext::new(PassKind::Training, &rng);
         let vs = VarStore::new(Device::Cpu);
         let spec = CriticSpec { obs_dim: 3, act_dim: 2, hidden: vec![8, 6], precision: Precision::F32 };
         let critic = MlpCritic::new(&vs.root(), &spec);
         let obs = Tensor::randn([5, 3], (Kind::Float, Device::Cpu));
         let act = Tensor::randn([5, 2], (Kind::Float, Device::Cpu));
-        let out = critic.forward(&obs, &act);
+        let out = critic.forward(&obs, &act, pass);
         assert_eq!(out.q.size(), vec![5, 1]);
         assert_eq!(out.features.size(), vec![5, 6]);
         assert!(out.features.min().double_value(&[]) >= 0.0, "features are post-ReLU");
@@ -196,6 +198,8 @@ mod tests {
     #[test]
     fn the_fused_ensemble_equals_two_separate_critics_in_weights_outputs_and_gradients() {
         let _turn = crate::torch_generator_turn();
+        let rng = CriticRng::new(0);
+        let pass = PassContext::new(PassKind::Training, &rng);
         let (separate_vs, separate, fused_vs, fused, obs, act) = separate_and_fused(Precision::F32);
         let theirs = separate_vs.variables();
         let ours = fused_vs.variables();
@@ -210,12 +214,12 @@ mod tests {
             }
         }
 
-        let (a, b) = (separate.forward(&obs, &act), fused.forward(&obs, &act));
+        let (a, b) = (separate.forward(&obs, &act, pass), fused.forward(&obs, &act, pass));
         assert_eq!(b.q.size(), [2, 64, 1]);
         assert_eq!(b.features.size(), [2, 64, 30]);
         assert!(a.q.allclose(&b.q, 1e-5, 1e-6, false) && a.features.allclose(&b.features, 1e-5, 1e-6, false));
         for member in 0..2 {
-            assert!(fused.forward_member(member, &obs, &act).q.allclose(&b.member(member).q, 1e-5, 1e-6, false), "member {member} alone");
+            assert!(fused.forward_member(member, &obs, &act, pass).q.allclose(&b.member(member).q, 1e-5, 1e-6, false), "member {member} alone");
         }
 
         // A loss that weighs the members differently and uses the features (as D2Q's does).
@@ -240,11 +244,13 @@ mod tests {
     #[test]
     fn the_fused_ensemble_in_bf16_stays_close_to_float32() {
         let _turn = crate::torch_generator_turn();
+        let rng = CriticRng::new(0);
+        let pass = PassContext::new(PassKind::Training, &rng);
         let (_, separate, _, fused, obs, act) = separate_and_fused(Precision::Bf16);
-        let exact = separate.forward(&obs, &act).q;
+        let exact = separate.forward(&obs, &act, pass).q;
         let (_, _, _, fused_f32, _, _) = separate_and_fused(Precision::F32);
-        let reference = fused_f32.forward(&obs, &act).q;
-        let approx = fused.forward(&obs, &act).q;
+        let reference = fused_f32.forward(&obs, &act, pass).q;
+        let approx = fused.forward(&obs, &act, pass).q;
         let scale = reference.abs().max().double_value(&[]);
         let rel = (&approx - &reference).abs().max().double_value(&[]) / scale;
         assert!(rel > 0.0 && rel < 3e-2, "bfloat16 rounding only: {rel}");
