@@ -11,6 +11,7 @@ pub mod gif_video;
 pub mod manifest;
 pub mod metric_report;
 pub mod metric_series;
+pub mod new_plugin;
 pub mod output_file;
 pub mod plot;
 pub mod report;
@@ -60,6 +61,8 @@ pub enum Command {
     /// task of `d2q sweep --backend ray` runs on its node).
     #[command(hide = true)]
     SweepRun(sweep::SweepRunArgs),
+    /// Write a critic plugin crate that builds outside this repository (its own binary, d2q's CLI with the critic linked in).
+    NewPlugin(new_plugin::NewPluginArgs),
 }
 
 /// Arguments of `d2q train`. Flags override the config file; `--set` overrides both.
@@ -194,6 +197,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Plot(args) => plot::plot(&args),
         Command::Eval(args) => eval::eval(&args),
         Command::SweepRun(args) => sweep::sweep_run(&args),
+        Command::NewPlugin(args) => new_plugin::new_plugin(&args),
     }
 }
 
