@@ -139,5 +139,57 @@ fn twin_critics(c: &mut Criterion) {
     }
 }
 
-criterion_group!(benches, updates, twin_critics, training_loop, replay_sample, env_step);
+/// The parts of one TD3 update at the paper's sizes (Hopper-v5: 11-dim observations, 3 actions,
+/// 400-300 networks, batch 100, float32), each timed alone: what issue 40's parallel update can
+/// overlap. The target pass (target actor and both target critics) needs nothing from the
+/// online critics' pass; the twin critics' products are independent member by member; the
+/// actor's step needs the critics' step done; the soft updates are per tensor.
+fn update_phases(c: &mut Criterion) {
+    use d2q_algorithms::hyperparameters::ActorCriticConfig;
+    use d2q_algorithms::networks::{self, NetworkSpec};
+    use d2q_framework::PassKind;
+    tch::set_num_threads(1);
+    tch::manual_seed(0);
+    let (obs_dim, act_dim) = (11, 3);
+    let common = ActorCriticConfig::default();
+    let ctx = AgentContext { obs_dim, act_dim, seed: 0, device: tch::Device::Cpu };
+    let (mut actor, mut critics) = networks::build(&ctx, NetworkSpec::new(&common, 2)).unwrap();
+    let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
+    let batch = buffer.sample(100);
+    let y = tch::no_grad(|| batch.reward.shallow_clone());
+    let mut group = c.benchmark_group("update_phases/td3/f32/hopper");
+    group.bench_function("sample", |b| b.iter(|| buffer.sample(100)));
+    group.bench_function("target_pass", |b| {
+        b.iter(|| {
+            tch::no_grad(|| {
+                let next_action = actor.target.forward(&batch.next_obs);
+                critics.target.forward(&batch.next_obs, &next_action, critics.pass(PassKind::Target)).q
+            })
+        })
+    });
+    group.bench_function("critic_forward", |b| b.iter(|| critics.forward_for_step(&batch.obs, &batch.action).out.q));
+    group.bench_function("critic_forward_backward_adam", |b| {
+        b.iter(|| {
+            let pass = critics.forward_for_step(&batch.obs, &batch.action);
+            let grad_q = networks::mse_gradient(&pass.out.q, &y);
+            critics.step_with_gradients(pass, &grad_q, None);
+        })
+    });
+    group.bench_function("actor_step", |b| {
+        b.iter(|| {
+            let mut pass = actor.forward_for_step(&batch.obs);
+            let _q1 = pass.critic(&*critics.online, 0..1, &critics.rng).q;
+            actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, 100, tch::Device::Cpu)]);
+        })
+    });
+    group.bench_function("soft_updates", |b| {
+        b.iter(|| {
+            critics.soft_update(0.005);
+            actor.soft_update(0.005);
+        })
+    });
+    group.finish();
+}
+
+criterion_group!(benches, updates, update_phases, twin_critics, training_loop, replay_sample, env_step);
 criterion_main!(benches);
