@@ -226,6 +226,19 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
         return Ok(());
     }
 
+    // What happens to each unfinished run, before it trains: on a machine that did not keep the
+    // run's checkpoints (a new session, another node) it starts over, and says so.
+    for (run, found) in runs.iter().zip(&found) {
+        match found {
+            Found::Resumable => eprintln!("{}: unfinished; it resumes from its newest checkpoint", run.name),
+            Found::Unfinished => eprintln!(
+                "{}: unfinished, with no checkpoint to resume from (none was written, or this machine did not keep it); it trains again from step 0",
+                run.name
+            ),
+            Found::Nothing | Found::Finished => {}
+        }
+    }
+
     let grid = axes.iter().map(|a| Axis { key: a.key.clone(), values: a.values.iter().map(|v| v.value.clone()).collect() }).collect();
     let manifest_runs = runs
         .iter()

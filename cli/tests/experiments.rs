@@ -617,8 +617,10 @@ fn an_interrupted_sweep_stops_its_runs_with_checkpoints_and_resumes_them() {
     assert!(log.contains("interrupted after step ") && log.contains("continue with: d2q train --resume"), "{log}");
     assert!(!dir.path().join("sw/runs/seed1").exists(), "no new run started after the interruption");
 
-    let printed = stdout(&d2q(&args, dir.path()));
+    let again = d2q(&args, dir.path());
+    let (printed, said) = (stdout(&again), String::from_utf8_lossy(&again.stderr).into_owned());
     assert!(printed.contains("2 runs: 2 trained now, 0 already finished, 0 failed"), "{printed}");
+    assert!(said.contains("seed0: unfinished; it resumes from its newest checkpoint"), "{said}");
     let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
     assert!(log.contains("resuming "), "the first run resumed: {log}");
     let eval = fs::read_to_string(first.join("eval.csv")).unwrap();
@@ -641,8 +643,10 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
     assert!(stderr.contains("stopped seed0 without a checkpoint (its agent cannot resume); it trains again from the start"), "{stderr}");
     assert_eq!(fs::read_dir(run.join("checkpoints")).map_or(0, |files| files.count()), 0, "no checkpoint written");
 
-    let printed = stdout(&d2q(&args, dir.path()));
+    let again = d2q(&args, dir.path());
+    let (printed, said) = (stdout(&again), String::from_utf8_lossy(&again.stderr).into_owned());
     assert!(printed.contains("sweep sw: 1 run: 1 trained now, 0 already finished, 0 failed"), "{printed}");
+    assert!(said.contains("seed0: unfinished, with no checkpoint to resume from (none was written, or this machine did not keep it); it trains again from step 0"), "{said}");
     let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
     assert!(log.contains("writes no checkpoints") && !log.contains("resuming "), "trained from the start: {log}");
     let eval = fs::read_to_string(run.join("eval.csv")).unwrap();
