@@ -191,5 +191,23 @@ fn update_phases(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, updates, update_phases, twin_critics, training_loop, replay_sample, env_step);
+/// One update of TD3 and D2Q (Hopper-v5 sizes, 400-300, float32) with the critics' products on
+/// one and on two threads (`threads`, framework/src/nn/member_threads.rs).
+fn update_threads(c: &mut Criterion) {
+    d2q_algorithms::link();
+    tch::set_num_threads(1);
+    for algo in ["td3", "d2q"] {
+        let config = d2q_framework::agent::parse_agent(algo, &toml::Table::new()).unwrap();
+        for threads in [1, 2] {
+            d2q_framework::nn::member_threads::set_threads(threads);
+            tch::manual_seed(0);
+            let mut agent = config.build(&AgentContext { obs_dim: 11, act_dim: 3, seed: 0, device: tch::Device::Cpu }).unwrap();
+            let mut buffer = filled_buffer(10_000, 11, 3);
+            c.bench_function(&format!("update_threads/{algo}/f32/hopper/{threads}"), |b| b.iter(|| agent.update(&buffer.sample(100))));
+        }
+    }
+    d2q_framework::nn::member_threads::set_threads(1);
+}
+
+criterion_group!(benches, updates, update_threads, update_phases, twin_critics, training_loop, replay_sample, env_step);
 criterion_main!(benches);

@@ -76,6 +76,27 @@ fn assert_resumes_exactly(algo: &str, extra: &[&str], stop: u64) {
     assert_same_files(&straight, &stopped, &format!("{algo} stopped at {stop} and resumed"));
 }
 
+/// A run computes the same bytes at any `threads` (the members of the critics' products split
+/// over threads, each one MKL call on one thread: framework/src/nn/member_threads.rs), for every
+/// algorithm in float32 and bfloat16. 400-300 networks, so that the products are big enough to
+/// split; DDPG's one critic has nothing to split and is checked all the same.
+#[test]
+fn every_algorithm_trains_the_same_bytes_on_one_and_two_threads() {
+    for algo in ["td3", "d2q", "ddpg", "sac"] {
+        for precision in ["f32", "bf16"] {
+            let settings = |threads: &str| {
+                let precision = format!("agent.precision={precision}");
+                config(algo, &["agent.hidden=[400, 300]", "steps=400", &precision, threads])
+            };
+            let root = tempfile::tempdir().unwrap();
+            let (one, two) = (root.path().join("one"), root.path().join("two"));
+            train(&settings("threads=1"), &one, TrainOptions::default()).unwrap();
+            train(&settings("threads=2"), &two, TrainOptions::default()).unwrap();
+            assert_same_files(&one, &two, &format!("{algo} {precision} on one and two threads"));
+        }
+    }
+}
+
 #[test]
 fn td3_resumes_bit_for_bit() {
     assert_resumes_exactly("td3", &[], 333);

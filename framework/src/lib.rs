@@ -48,6 +48,7 @@ pub mod nn {
     pub mod backprop;
     pub mod cosine;
     pub mod layers;
+    pub mod member_threads;
     pub mod mkl;
     pub mod optimizer;
     pub mod target_network;

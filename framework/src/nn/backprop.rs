@@ -483,16 +483,15 @@ impl Mlp {
             if weights {
                 let (w, b) = &self.layers[l].stored;
                 let product = layer.weight_product(batch);
+                let (first, second) = if layer.transposed { (0, 1) } else { (1, 0) };
+                // Member m's weight gradient into the m-th `weight_len` floats of `dw`.
                 let dw = mkl::tensor_from(&w.size(), |dw| {
-                    for (m, dw) in dw.chunks_exact_mut(layer.weight_len()).enumerate() {
-                        let (a, b) = if layer.transposed { (0, 1) } else { (1, 0) };
-                        if layer.bf16 {
-                            let operands = [&dz_bf16[rows(m)], member(h_bf16, m, batch, layer.inputs)];
-                            product.bf16(operands[a], operands[b], dw);
-                        } else {
-                            let operands = [&dz[rows(m)], member(h, m, batch, layer.inputs)];
-                            product.f32(operands[a], operands[b], dw);
-                        }
+                    if layer.bf16 {
+                        let operands = |m| [&dz_bf16[rows(m)], member(h_bf16, m, batch, layer.inputs)];
+                        product.many_into(members, |m| (operands(m)[first], operands(m)[second]), dw);
+                    } else {
+                        let operands = |m| [&dz[rows(m)], member(h, m, batch, layer.inputs)];
+                        product.many_into(members, |m| (operands(m)[first], operands(m)[second]), dw);
                     }
                 });
                 // Not through `tensor_from`'s closure: this loop must be compiled here, for AVX-512.

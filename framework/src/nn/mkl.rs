@@ -14,6 +14,8 @@ use std::mem::MaybeUninit;
 
 use tch::{Device, Kind, Tensor};
 
+use crate::nn::member_threads;
+
 #[allow(non_snake_case)]
 extern "C" {
     /// MKL's (Fortran-interface) float32 product, column-major.
@@ -99,7 +101,7 @@ impl Gemm {
     /// `count` products `op(a_i) op(b_i)` (float32, or bfloat16 operands with `bf16`), back to
     /// back in one new buffer, which is not zeroed first: every element is written (`beta` must
     /// be 0). `operands(i)` gives the i-th pair.
-    pub fn many<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T])) -> Vec<f32> {
+    pub fn many<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]) + Sync) -> Vec<f32> {
         let mut c: Vec<f32> = Vec::with_capacity(count * self.m * self.n);
         // SAFETY: the buffer has capacity for `count * m * n` floats.
         unsafe { self.many_raw(count, operands, c.as_mut_ptr()) };
@@ -110,7 +112,7 @@ impl Gemm {
 
     /// [`Gemm::many`] into `c` (`count * m * n` floats, whatever they hold: every one is
     /// overwritten), such as a [`FreshTensor`]'s elements.
-    pub fn many_into<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: &mut [f32]) {
+    pub fn many_into<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]) + Sync, c: &mut [f32]) {
         assert_eq!(c.len(), count * self.m * self.n, "many_into: the output holds {} floats, not {count} x {} x {}", c.len(), self.m, self.n);
         // SAFETY: `c` holds `count * m * n` writable floats.
         unsafe { self.many_raw(count, operands, c.as_mut_ptr()) }
@@ -118,16 +120,20 @@ impl Gemm {
 
     /// # Safety
     /// `c` must point to `count * m * n` writable floats.
-    unsafe fn many_raw<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: *mut f32) {
+    unsafe fn many_raw<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]) + Sync, c: *mut f32) {
         assert_eq!(self.beta, 0.0, "a new buffer has nothing to add to");
         let len = self.m * self.n;
-        for i in 0..count {
+        let c = OutputPointer(c);
+        // Each product is one MKL call on one thread, whichever thread makes it: the same bytes
+        // at any thread count (`member_threads`).
+        member_threads::for_each_member(count, self.m * self.n * self.k, &|i| {
             let (a, b) = operands(i);
             self.check(a.len(), b.len(), len);
             // SAFETY: product i writes the `len` floats from offset `i * len` of the `count *
-            // len` the caller guarantees (beta 0: nothing is read there).
-            unsafe { T::product(self, a, b, c.add(i * len)) };
-        }
+            // len` the caller guarantees (beta 0: nothing is read there); no two products write
+            // the same floats.
+            unsafe { T::product(self, a, b, c.at(i * len)) };
+        });
     }
 
     /// # Safety
@@ -177,8 +183,26 @@ impl Gemm {
     }
 }
 
+/// The output of [`Gemm::many`]'s products, shared by the threads that write its disjoint parts.
+#[derive(Clone, Copy)]
+struct OutputPointer(*mut f32);
+
+// SAFETY: the products write disjoint ranges of the buffer (`Gemm::many_raw`), which outlives
+// the threads (they are joined before it returns).
+unsafe impl Send for OutputPointer {}
+unsafe impl Sync for OutputPointer {}
+
+impl OutputPointer {
+    /// The pointer `offset` floats on. A method, so that closures capture the whole (`Sync`)
+    /// struct rather than its raw pointer field.
+    fn at(self, offset: usize) -> *mut f32 {
+        // SAFETY: the caller's offsets stay within the buffer (`Gemm::many_raw`).
+        unsafe { self.0.add(offset) }
+    }
+}
+
 /// An operand type of [`Gemm::many`]: `f32`, or `u16` for bfloat16 bits.
-pub trait Operand: Sized {
+pub trait Operand: Sized + Sync {
     /// `c = op(a) op(b) + beta c` into raw memory.
     ///
     /// # Safety
@@ -364,6 +388,34 @@ impl FreshTensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Members of a product big enough to split ([`member_threads::PARALLEL_MIN_FMAS`]) give the
+    /// same bytes on one, two and three threads, in float32 and bfloat16, and each member is the
+    /// product it would be alone.
+    #[test]
+    fn many_gives_the_same_bytes_on_any_number_of_threads() {
+        let g = Gemm { transpose_a: false, transpose_b: true, m: 100, n: 300, k: 400, beta: 0.0 };
+        assert!(g.m * g.n * g.k >= member_threads::PARALLEL_MIN_FMAS, "the split path runs");
+        let fill = |n: usize, seed: u32| (0..n).map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) % 1000) as f32 / 500.0 - 1.0).collect::<Vec<f32>>();
+        let (a_all, b_all) = (fill(3 * 100 * 400, 1), fill(3 * 300 * 400, 2));
+        let pair = |i: usize| (&a_all[i * 40_000..(i + 1) * 40_000], &b_all[i * 120_000..(i + 1) * 120_000]);
+        let (a16, b16) = (bf16_vec(&a_all), bf16_vec(&b_all));
+        let pair16 = |i: usize| (&a16[i * 40_000..(i + 1) * 40_000], &b16[i * 120_000..(i + 1) * 120_000]);
+        let at = |threads: usize| {
+            member_threads::set_threads(threads);
+            let out = (g.many(3, pair), g.many(3, pair16));
+            member_threads::set_threads(1);
+            out
+        };
+        let one = at(1);
+        assert_eq!(at(2), one);
+        assert_eq!(at(3), one);
+        for i in 0..3 {
+            let mut alone = vec![0f32; 100 * 300];
+            g.f32(pair(i).0, pair(i).1, &mut alone);
+            assert_eq!(&one.0[i * 30_000..(i + 1) * 30_000], &alone[..], "member {i}");
+        }
+    }
 
     /// The `k` float32 products that entry `ij` (row-major in `c`) of `g`'s product sums.
     fn products<'a>(g: &'a Gemm, a: &'a [f32], b: &'a [f32], ij: usize) -> impl Iterator<Item = f32> + 'a {

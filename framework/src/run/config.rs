@@ -60,8 +60,9 @@ pub struct RunConfig {
     /// identical to an uninterrupted one. Without it, a resumed run refills the buffer with its
     /// current policy before it updates again (a 1M-transition Hopper buffer is about 110 MB).
     pub checkpoint_buffer: bool,
-    /// libtorch intra-op threads. Default 1: with any other load on the machine, 2 threads ran
-    /// ten times slower than 1 here.
+    /// Threads of one run: the members of the twin critics' products run on up to this many
+    /// threads, libtorch's own ops on one, so a run computes the same bytes at any value
+    /// (`nn::member_threads`). Default 1: `d2q sweep` fills the cores with runs.
     pub threads: usize,
     /// Where networks and updates run: `"cpu"` (default) or `"cuda"` (the first GPU libtorch sees;
     /// without one, the run says so and falls back to the CPU).

@@ -133,7 +133,7 @@ pub fn evaluate_policy(
     let run = &config.run;
     // The run's thread count: another one sums the products in another order, and a chaotic
     // task (Hopper) then drifts from the run's own evaluation.
-    tch::set_num_threads(run.threads as i32);
+    crate::nn::member_threads::set_run_threads(run.threads);
     let mut env = build_env(&run.env, &run.env_options)?;
     let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
     if run.env != trained.env || run.env_options != trained.env_options {

@@ -255,7 +255,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
     // One writer per run, before anything is read or written: a second `train` of this
     // directory (a resume, a --force, a sweep's retry) is refused while this one lives.
     let _lock = DirLock::acquire(run_dir, "run directory")?;
-    tch::set_num_threads(run.threads as i32);
+    crate::nn::member_threads::set_run_threads(run.threads);
     let checkpoints = Checkpoints::new(run_dir, run.keep_checkpoints);
     // Read and check the checkpoint before anything is built or written, so that a bad one, or
     // a config that does not fit it, changes no file.
