@@ -7,83 +7,45 @@
 //! evaluation (the deterministic policy, every `eval_every` steps): a single final evaluation
 //! swings by hundreds on Pendulum under float-rounding changes, the best one much less. The
 //! thresholds sit between what an untrained or broken agent scores and what the measured runs
-//! reached (recorded at each test, measured on this project's machines with
-//! [`SAME_KERNELS_ON_EVERY_CPU`]); `D2Q_LEARNING_VERBOSE=1` prints every curve.
+//! reached (recorded at each test, measured on this project's machines with the kernels pinned
+//! to AVX2, `d2q_test_support::SAME_KERNELS_ON_EVERY_CPU`). A run stops at its first evaluation
+//! above the threshold (the rest of its budget asserts nothing); `D2Q_LEARNING_FULL=1` trains
+//! every budget to its end and `D2Q_LEARNING_VERBOSE=1` prints every curve.
 
-use std::path::Path;
 use std::process::Command;
 
-/// The code paths MKL, libtorch and oneDNN take, pinned to AVX2 whatever the CPU offers.
-///
-/// Why: each library picks its kernels by CPU (AVX-512 here), and kernels of other widths
-/// round sums in another order. A run is a chaotic function of its rounding, so a seed that
-/// learns by 20,000 steps on one CPU may stay pinned at an action bound on another (measured:
-/// TD3 seed 0 on InvertedPendulum-v5 learned by 13,000 steps with AVX-512 kernels and never
-/// with these). Pinned, the seeds below should take the same path on every x86-64 CPU with AVX2
-/// (MKL's conditional numerical reproducibility promises it; d2q's own loops compute the same
-/// with or without AVX-512), so that their thresholds hold on CI's machines as on the ones they
-/// were measured on.
-const SAME_KERNELS_ON_EVERY_CPU: [(&str, &str); 3] = [("MKL_CBWR", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2"), ("ONEDNN_MAX_CPU_ISA", "AVX2")];
+use d2q_test_support::train_until_learned;
 
-/// `(step, return_mean)` of every evaluation of `d2q train ARGS` run in a fresh directory.
-fn train(args: &[&str]) -> Vec<(u64, f64)> {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let out = Command::new(env!("CARGO_BIN_EXE_d2q"))
-        .envs(SAME_KERNELS_ON_EVERY_CPU)
-        .args(["train", "--quiet", "--set", "checkpoint_every=0", "--run-dir"])
-        .arg(&run)
-        .args(args)
-        .output()
-        .expect("d2q starts");
-    assert!(out.status.success(), "d2q train {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr));
-    eval_curve(&run)
+/// A task of the learning tests: the env, the budget and schedule, and the two thresholds: every
+/// seed's first evaluation (the untrained policy) is under `untrained`, its best above `learned`.
+struct Task {
+    env: &'static str,
+    steps: u64,
+    settings: &'static [&'static str],
+    untrained: f64,
+    learned: f64,
 }
 
-fn eval_curve(run: &Path) -> Vec<(u64, f64)> {
-    let text = std::fs::read_to_string(run.join("eval.csv")).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|line| {
-            let mut fields = line.split(',');
-            (fields.next().unwrap().parse().unwrap(), fields.next().unwrap().parse().unwrap())
-        })
-        .collect()
-}
-
-/// One seed's evaluation curve.
-type Curve = (u64, Vec<(u64, f64)>);
-
-/// Trains `algo` on `env` for each seed with `settings` (`KEY=VALUE` for `--set`); returns each
-/// seed's curve.
-fn curves(algo: &str, env: &str, seeds: &[u64], steps: u64, settings: &[&str]) -> Vec<Curve> {
-    seeds
-        .iter()
-        .map(|&number| {
-            let (seed, steps) = (number.to_string(), steps.to_string());
-            let mut args = vec!["--algo", algo, "--env", env, "--seed", &seed, "--steps", &steps];
-            for setting in settings {
-                args.extend(["--set", setting]);
-            }
-            let curve = train(&args);
-            if std::env::var_os("D2Q_LEARNING_VERBOSE").is_some() {
-                eprintln!("{algo} {env} seed {seed} {settings:?}: {curve:?}");
-            }
-            (number, curve)
-        })
-        .collect()
-}
-
-fn best(curve: &[(u64, f64)]) -> f64 {
-    curve.iter().map(|&(_, r)| r).fold(f64::NEG_INFINITY, f64::max)
-}
-
-/// Every seed's first evaluation (the untrained policy) is under `untrained`, and its best
-/// evaluation above `learned`.
-fn assert_every_seed_learns(what: &str, curves: &[Curve], untrained: f64, learned: f64) {
-    for (seed, curve) in curves {
-        assert!(curve[0].1 < untrained, "{what}, seed {seed}: the untrained policy scores under {untrained}: {curve:?}");
-        assert!(best(curve) > learned, "{what}, seed {seed}: the best evaluation is above {learned}: {curve:?}");
+/// Trains `algo` on `task` for each seed, with `extra` settings (`KEY=VALUE` for `--set`), each
+/// until it scores above the task's `learned` or its budget ends, and asserts both thresholds.
+fn assert_learns(algo: &str, task: &Task, seeds: &[u64], extra: &[&str]) {
+    for &number in seeds {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        let mut command = Command::new(env!("CARGO_BIN_EXE_d2q"));
+        command.args(["train", "--quiet", "--set", "checkpoint_every=0", "--run-dir"]).arg(&run);
+        command.args(["--algo", algo, "--env", task.env, "--seed", &number.to_string(), "--steps", &task.steps.to_string()]);
+        for setting in task.settings.iter().chain(extra) {
+            command.args(["--set", setting]);
+        }
+        let curve = train_until_learned(command, &run, task.learned);
+        let what = format!("{algo} on {} {extra:?}, seed {number}", task.env);
+        if std::env::var_os("D2Q_LEARNING_VERBOSE").is_some() {
+            eprintln!("{what}: {curve:?}");
+        }
+        let best = curve.iter().map(|&(_, r)| r).fold(f64::NEG_INFINITY, f64::max);
+        assert!(curve[0].1 < task.untrained, "{what}: the untrained policy scores under {}: {curve:?}", task.untrained);
+        assert!(best > task.learned, "{what}: the best evaluation is above {}: {curve:?}", task.learned);
     }
 }
 
@@ -92,28 +54,27 @@ fn assert_every_seed_learns(what: &str, curves: &[Curve], untrained: f64, learne
 // the pendulum up, -120 to -250. Measured with seed 0, best evaluation (first above -300): TD3
 // -160 (6000), D2Q -158 (6000), DDPG -152 (6000); with bfloat16 products TD3 -160 (7000), D2Q
 // -160 (7000).
-const PENDULUM: [&str; 4] = ["start_steps=1000", "eval_every=1000", "eval_episodes=10", "threads=1"];
-
-fn pendulum(algo: &str, precision: &str) -> Vec<Curve> {
-    let precision = format!("agent.precision={precision}");
-    let mut settings = PENDULUM.to_vec();
-    settings.push(&precision);
-    curves(algo, "Pendulum-v1", &[0], 8000, &settings)
-}
+const PENDULUM: Task = Task {
+    env: "Pendulum-v1",
+    steps: 8000,
+    settings: &["start_steps=1000", "eval_every=1000", "eval_episodes=10", "threads=1"],
+    untrained: -900.0,
+    learned: -300.0,
+};
 
 #[test]
 fn td3_learns_pendulum() {
-    assert_every_seed_learns("td3 on Pendulum-v1", &pendulum("td3", "f32"), -900.0, -300.0);
+    assert_learns("td3", &PENDULUM, &[0], &["agent.precision=f32"]);
 }
 
 #[test]
 fn d2q_learns_pendulum() {
-    assert_every_seed_learns("d2q on Pendulum-v1", &pendulum("d2q", "f32"), -900.0, -300.0);
+    assert_learns("d2q", &PENDULUM, &[0], &["agent.precision=f32"]);
 }
 
 #[test]
 fn ddpg_learns_pendulum() {
-    assert_every_seed_learns("ddpg on Pendulum-v1", &pendulum("ddpg", "f32"), -900.0, -300.0);
+    assert_learns("ddpg", &PENDULUM, &[0], &["agent.precision=f32"]);
 }
 
 /// SAC with its own defaults (Stable-Baselines3's: 256-256 networks, batch 256, Adam 3e-4, a
@@ -121,18 +82,18 @@ fn ddpg_learns_pendulum() {
 /// (the first evaluation above -300), best -152 (7000).
 #[test]
 fn sac_learns_pendulum() {
-    assert_every_seed_learns("sac on Pendulum-v1", &curves("sac", "Pendulum-v1", &[0], 8000, &PENDULUM), -900.0, -300.0);
+    assert_learns("sac", &PENDULUM, &[0], &[]);
 }
 
 /// bfloat16 products (`agent.precision = "bf16"`) learn to the same thresholds.
 #[test]
 fn td3_learns_pendulum_with_bf16_products() {
-    assert_every_seed_learns("td3 bf16 on Pendulum-v1", &pendulum("td3", "bf16"), -900.0, -300.0);
+    assert_learns("td3", &PENDULUM, &[0], &["agent.precision=bf16"]);
 }
 
 #[test]
 fn d2q_learns_pendulum_with_bf16_products() {
-    assert_every_seed_learns("d2q bf16 on Pendulum-v1", &pendulum("d2q", "bf16"), -900.0, -300.0);
+    assert_learns("d2q", &PENDULUM, &[0], &["agent.precision=bf16"]);
 }
 
 // InvertedPendulum-v5 (native MuJoCo): 35,000 steps, the first 1000 random, 64-64 networks, 5
@@ -143,25 +104,27 @@ fn d2q_learns_pendulum_with_bf16_products() {
 // paper's 400-300 networks pin the policy at an action bound after the random steps and mostly
 // stay there for 15,000 steps (seeds 0-3 at 15,000: TD3 1 of 4 learned, D2Q 1 of 4, DDPG 1 of 4;
 // SB3's TD3 does the same: docs/results.md).
-const INVERTED_PENDULUM: [&str; 5] = ["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"];
-
-fn inverted_pendulum(algo: &str) -> Vec<Curve> {
-    curves(algo, "InvertedPendulum-v5", &[0, 1], 35_000, &INVERTED_PENDULUM)
-}
+const INVERTED_PENDULUM: Task = Task {
+    env: "InvertedPendulum-v5",
+    steps: 35_000,
+    settings: &["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"],
+    untrained: 100.0,
+    learned: 500.0,
+};
 
 #[test]
 fn td3_learns_inverted_pendulum() {
-    assert_every_seed_learns("td3 on InvertedPendulum-v5", &inverted_pendulum("td3"), 100.0, 500.0);
+    assert_learns("td3", &INVERTED_PENDULUM, &[0, 1], &[]);
 }
 
 #[test]
 fn d2q_learns_inverted_pendulum() {
-    assert_every_seed_learns("d2q on InvertedPendulum-v5", &inverted_pendulum("d2q"), 100.0, 500.0);
+    assert_learns("d2q", &INVERTED_PENDULUM, &[0, 1], &[]);
 }
 
 #[test]
 fn ddpg_learns_inverted_pendulum() {
-    assert_every_seed_learns("ddpg on InvertedPendulum-v5", &inverted_pendulum("ddpg"), 100.0, 500.0);
+    assert_learns("ddpg", &INVERTED_PENDULUM, &[0, 1], &[]);
 }
 
 // InvertedDoublePendulum-v5 (native MuJoCo): 25,000 steps, the first 1000 random, 64-64 networks
@@ -171,23 +134,25 @@ fn ddpg_learns_inverted_pendulum() {
 // 0-3 at 22,500 steps, the first evaluation above 1000: TD3 12,500, 12,500, 17,500, 12,500; D2Q
 // 15,000, 10,000, 15,000, 7,500; DDPG 12,500, none (never above its untrained 62), 12,500,
 // 10,000; every run that crossed it was above 9,300 by 22,500 steps. DDPG runs seeds 0 and 2.
-const INVERTED_DOUBLE_PENDULUM: [&str; 5] = ["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"];
-
-fn inverted_double_pendulum(algo: &str, seeds: &[u64]) -> Vec<Curve> {
-    curves(algo, "InvertedDoublePendulum-v5", seeds, 25_000, &INVERTED_DOUBLE_PENDULUM)
-}
+const INVERTED_DOUBLE_PENDULUM: Task = Task {
+    env: "InvertedDoublePendulum-v5",
+    steps: 25_000,
+    settings: &["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"],
+    untrained: 150.0,
+    learned: 1000.0,
+};
 
 #[test]
 fn td3_learns_inverted_double_pendulum() {
-    assert_every_seed_learns("td3 on InvertedDoublePendulum-v5", &inverted_double_pendulum("td3", &[0, 1]), 150.0, 1000.0);
+    assert_learns("td3", &INVERTED_DOUBLE_PENDULUM, &[0, 1], &[]);
 }
 
 #[test]
 fn d2q_learns_inverted_double_pendulum() {
-    assert_every_seed_learns("d2q on InvertedDoublePendulum-v5", &inverted_double_pendulum("d2q", &[0, 1]), 150.0, 1000.0);
+    assert_learns("d2q", &INVERTED_DOUBLE_PENDULUM, &[0, 1], &[]);
 }
 
 #[test]
 fn ddpg_learns_inverted_double_pendulum() {
-    assert_every_seed_learns("ddpg on InvertedDoublePendulum-v5", &inverted_double_pendulum("ddpg", &[0, 2]), 150.0, 1000.0);
+    assert_learns("ddpg", &INVERTED_DOUBLE_PENDULUM, &[0, 2], &[]);
 }

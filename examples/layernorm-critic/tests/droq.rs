@@ -9,6 +9,7 @@ use std::sync::Mutex;
 
 use d2q_framework::config::{self, Override};
 use d2q_framework::trainer::{self, Interrupted, TrainOptions};
+use d2q_test_support::train_until_learned;
 
 /// The runs share torch's global generator (initial weights), so they take turns.
 static ONE_RUN_AT_A_TIME: Mutex<()> = Mutex::new(());
@@ -74,22 +75,18 @@ fn a_run_with_dropout_resumes_byte_identical_for_d2q_and_sac() {
     }
 }
 
-/// MKL's, libtorch's and oneDNN's kernels pinned to AVX2, as d2q's own learning tests pin them
-/// (`cli/tests/learning.rs`): a run is a chaotic function of its rounding, and these seeds were
-/// measured on an AVX2 machine.
-const SAME_KERNELS_ON_EVERY_CPU: [(&str, &str); 3] = [("MKL_CBWR", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2"), ("ONEDNN_MAX_CPU_ISA", "AVX2")];
-
-/// The first and the best evaluation return of `d2q-layernorm train` with SAC and DroQ critics.
-fn best_return(env: &str, steps: &str, extra: &[&str]) -> (f64, f64) {
+/// The first and the best evaluation return of `d2q-layernorm train` with SAC and DroQ critics,
+/// trained until an evaluation scores above `learned` or `steps` end (kernels pinned to AVX2, as
+/// for d2q's own learning tests: `cli/tests/learning.rs`).
+fn best_return(env: &str, steps: &str, learned: f64, extra: &[&str]) -> (f64, f64) {
     let dir = tempfile::tempdir().unwrap();
-    let mut args = vec!["train", "--algo", "sac", "--env", env, "--steps", steps, "--seed", "0", "--run-dir", "run", "--quiet"];
+    let run = dir.path().join("run");
+    let mut command = Command::new(env!("CARGO_BIN_EXE_d2q-layernorm"));
+    command.args(["train", "--algo", "sac", "--env", env, "--steps", steps, "--seed", "0", "--quiet", "--run-dir"]).arg(&run);
     for setting in ["agent.critic=droq-mlp", "start_steps=1000", "threads=1", "checkpoint_every=0"].iter().chain(extra) {
-        args.extend(["--set", setting]);
+        command.args(["--set", setting]);
     }
-    let out = Command::new(env!("CARGO_BIN_EXE_d2q-layernorm")).envs(SAME_KERNELS_ON_EVERY_CPU).args(&args).current_dir(dir.path()).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let eval = fs::read_to_string(dir.path().join("run/eval.csv")).unwrap();
-    let returns: Vec<f64> = eval.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect();
+    let returns: Vec<f64> = train_until_learned(command, &run, learned).into_iter().map(|(_, mean)| mean).collect();
     let (untrained, best) = (returns[0], returns.iter().copied().fold(f64::MIN, f64::max));
     eprintln!("sac with droq-mlp on {env}, {steps} steps: untrained {untrained:.1}, best {best:.1}, every evaluation {returns:?}");
     (untrained, best)
@@ -100,7 +97,7 @@ fn best_return(env: &str, steps: &str, extra: &[&str]) -> (f64, f64) {
 /// -1569 untrained, -821 at 3000 steps, -188 at 4000, best -154 at 7000.
 #[test]
 fn sac_with_droq_critics_learns_pendulum() {
-    let (untrained, best) = best_return("Pendulum-v1", "8000", &["eval_every=1000", "eval_episodes=10"]);
+    let (untrained, best) = best_return("Pendulum-v1", "8000", -300.0, &["eval_every=1000", "eval_episodes=10"]);
     assert!(untrained < -900.0 && best > -300.0, "untrained {untrained}, best {best}");
 }
 
@@ -108,6 +105,6 @@ fn sac_with_droq_critics_learns_pendulum() {
 /// maximum is 1000). Measured, seed 0: 5 untrained, 138 at 10,000 steps, 1000 at 12,500 and 15,000.
 #[test]
 fn sac_with_droq_critics_learns_inverted_pendulum() {
-    let (untrained, best) = best_return("InvertedPendulum-v5", "15000", &["eval_every=2500", "eval_episodes=5", "agent.hidden=[64, 64]"]);
+    let (untrained, best) = best_return("InvertedPendulum-v5", "15000", 500.0, &["eval_every=2500", "eval_episodes=5", "agent.hidden=[64, 64]"]);
     assert!(untrained < 100.0 && best > 500.0, "untrained {untrained}, best {best}");
 }
