@@ -157,38 +157,42 @@ fn update_phases(c: &mut Criterion) {
     let mut buffer = filled_buffer(10_000, obs_dim, act_dim);
     let batch = buffer.sample(100);
     let y = tch::no_grad(|| batch.reward.shallow_clone());
-    let mut group = c.benchmark_group("update_phases/td3/f32/hopper");
-    group.bench_function("sample", |b| b.iter(|| buffer.sample(100)));
-    group.bench_function("target_pass", |b| {
-        b.iter(|| {
-            tch::no_grad(|| {
-                let next_action = actor.target.forward(&batch.next_obs);
-                critics.target.forward(&batch.next_obs, &next_action, critics.pass(PassKind::Target)).q
+    for threads in [1, 2] {
+        d2q_framework::nn::member_threads::set_threads(threads);
+        let mut group = c.benchmark_group(format!("update_phases/td3/f32/hopper/{threads}"));
+        group.bench_function("sample", |b| b.iter(|| buffer.sample(100)));
+        group.bench_function("target_pass", |b| {
+            b.iter(|| {
+                tch::no_grad(|| {
+                    let next_action = actor.target.forward(&batch.next_obs);
+                    critics.target.forward(&batch.next_obs, &next_action, critics.pass(PassKind::Target)).q
+                })
             })
-        })
-    });
-    group.bench_function("critic_forward", |b| b.iter(|| critics.forward_for_step(&batch.obs, &batch.action).out.q));
-    group.bench_function("critic_forward_backward_adam", |b| {
-        b.iter(|| {
-            let pass = critics.forward_for_step(&batch.obs, &batch.action);
-            let grad_q = networks::mse_gradient(&pass.out.q, &y);
-            critics.step_with_gradients(pass, &grad_q, None);
-        })
-    });
-    group.bench_function("actor_step", |b| {
-        b.iter(|| {
-            let mut pass = actor.forward_for_step(&batch.obs);
-            let _q1 = pass.critic(&*critics.online, 0..1, &critics.rng).q;
-            actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, 100, tch::Device::Cpu)]);
-        })
-    });
-    group.bench_function("soft_updates", |b| {
-        b.iter(|| {
-            critics.soft_update(0.005);
-            actor.soft_update(0.005);
-        })
-    });
-    group.finish();
+        });
+        group.bench_function("critic_forward", |b| b.iter(|| critics.forward_for_step(&batch.obs, &batch.action).out.q));
+        group.bench_function("critic_forward_backward_adam", |b| {
+            b.iter(|| {
+                let pass = critics.forward_for_step(&batch.obs, &batch.action);
+                let grad_q = networks::mse_gradient(&pass.out.q, &y);
+                critics.step_with_gradients(pass, &grad_q, None);
+            })
+        });
+        group.bench_function("actor_step", |b| {
+            b.iter(|| {
+                let mut pass = actor.forward_for_step(&batch.obs);
+                let _q1 = pass.critic(&*critics.online, 0..1, &critics.rng).q;
+                actor.step_with_gradients(pass, &[networks::negative_mean_gradient(1.0, 100, tch::Device::Cpu)]);
+            })
+        });
+        group.bench_function("soft_updates", |b| {
+            b.iter(|| {
+                critics.soft_update(0.005);
+                actor.soft_update(0.005);
+            })
+        });
+        group.finish();
+    }
+    d2q_framework::nn::member_threads::set_threads(1);
 }
 
 /// One update of TD3 and D2Q (Hopper-v5 sizes, 400-300, float32) with the critics' products on

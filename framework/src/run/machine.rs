@@ -10,10 +10,16 @@ use crate::nn::layers::cpuinfo_field;
 /// `amx_bf16`.
 const NUMERIC_FLAGS: [&str; 4] = ["avx2", "avx512f", "avx512_bf16", "amx_bf16"];
 
-/// The CPU as one line, from a `/proc/cpuinfo` text: its model name, how many logical CPUs it
-/// lists, and which of [`NUMERIC_FLAGS`] its first `flags` line has.
+/// The CPU as one line, from a `/proc/cpuinfo` text: its model name with its family and model
+/// numbers (a virtual machine's name, `AMD EPYC`, hides which generation it is: family 23 model 1
+/// is a first Zen, with half the float32 throughput per core of family 25's Zen 3), how many
+/// logical CPUs it lists, and which of [`NUMERIC_FLAGS`] its first `flags` line has.
 pub fn describe_cpu(cpuinfo: &str) -> String {
-    let model = cpuinfo_field(cpuinfo, "model name").unwrap_or("unknown CPU");
+    let name = cpuinfo_field(cpuinfo, "model name").unwrap_or("unknown CPU");
+    let model = match (cpuinfo_field(cpuinfo, "cpu family"), cpuinfo_field(cpuinfo, "model")) {
+        (Some(family), Some(number)) => format!("{name} (family {family} model {number})"),
+        _ => name.to_owned(),
+    };
     let cpus = cpuinfo.lines().filter(|line| line.split_once(':').is_some_and(|(k, _)| k.trim() == "processor")).count();
     let flags: Vec<&str> =
         cpuinfo_field(cpuinfo, "flags").map_or(Vec::new(), |all| NUMERIC_FLAGS.into_iter().filter(|f| all.split_whitespace().any(|g| g == *f)).collect());
@@ -81,6 +87,8 @@ mod tests {
         let sapphire_rapids = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8480+\nflags\t\t: avx2 avx512f avx512_bf16 amx_bf16 amx_tile\n";
         assert_eq!(describe_cpu(sapphire_rapids), "Intel(R) Xeon(R) Platinum 8480+, 1 logical CPU, flags: avx2 avx512f avx512_bf16 amx_bf16");
         assert_eq!(describe_cpu("flags\t: fpu amx_bf16x\n"), "unknown CPU, 0 logical CPUs, flags: none of avx2, avx512f, avx512_bf16, amx_bf16");
+        let first_zen = "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\nmodel\t\t: 1\nmodel name\t: AMD EPYC\nflags\t\t: fpu avx2\n";
+        assert_eq!(describe_cpu(first_zen), "AMD EPYC (family 23 model 1), 1 logical CPU, flags: avx2");
     }
 
     #[test]
@@ -100,6 +108,8 @@ mod tests {
         assert_eq!(cpu_kind(plugin), cpu_kind(one), "the binary does not change the kind");
         assert_eq!(binary_of(plugin), Some("d2q-layernorm"));
         assert_eq!(binary_of(one), None);
+        let numbered = "step 0: d2q 0.1.0, AMD EPYC (family 23 model 1), 2 logical CPUs, flags: avx2";
+        assert_eq!(cpu_kind(numbered).as_deref(), Some("AMD EPYC (family 23 model 1), flags: avx2"));
         for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
             assert_eq!(cpu_kind(bad), None, "{bad:?}");
         }
