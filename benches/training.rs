@@ -158,7 +158,7 @@ fn update_phases(c: &mut Criterion) {
     let batch = buffer.sample(100);
     let y = tch::no_grad(|| batch.reward.shallow_clone());
     for threads in [1, 2] {
-        d2q_framework::nn::member_threads::set_threads(threads);
+        d2q_framework::nn::run_threads::set_run_threads(threads);
         let mut group = c.benchmark_group(format!("update_phases/td3/f32/hopper/{threads}"));
         group.bench_function("sample", |b| b.iter(|| buffer.sample(100)));
         group.bench_function("target_pass", |b| {
@@ -168,6 +168,11 @@ fn update_phases(c: &mut Criterion) {
                     critics.target.forward(&batch.next_obs, &next_action, critics.pass(PassKind::Target)).q
                 })
             })
+        });
+        let next_action = tch::no_grad(|| actor.target.forward(&batch.next_obs));
+        group.bench_function("target_actor", |b| b.iter(|| tch::no_grad(|| actor.target.forward(&batch.next_obs))));
+        group.bench_function("target_critics", |b| {
+            b.iter(|| tch::no_grad(|| critics.target.forward(&batch.next_obs, &next_action, critics.pass(PassKind::Target)).q))
         });
         group.bench_function("critic_forward", |b| b.iter(|| critics.forward_for_step(&batch.obs, &batch.action).out.q));
         group.bench_function("critic_forward_backward_adam", |b| {
@@ -192,25 +197,26 @@ fn update_phases(c: &mut Criterion) {
         });
         group.finish();
     }
-    d2q_framework::nn::member_threads::set_threads(1);
+    d2q_framework::nn::run_threads::set_run_threads(1);
 }
 
-/// One update of TD3 and D2Q (Hopper-v5 sizes, 400-300, float32) with the critics' products on
-/// one and on two threads (`threads`, framework/src/nn/member_threads.rs).
+/// One update of TD3 and D2Q (Hopper-v5 sizes, 400-300, float32) with the products on one and
+/// on two MKL threads (`threads`, framework/src/nn/run_threads.rs). On a shared virtual machine
+/// `cargo run --release -p d2q-benches --bin update_threads` is steadier (alternating blocks).
 fn update_threads(c: &mut Criterion) {
     d2q_algorithms::link();
     tch::set_num_threads(1);
     for algo in ["td3", "d2q"] {
         let config = d2q_framework::agent::parse_agent(algo, &toml::Table::new()).unwrap();
         for threads in [1, 2] {
-            d2q_framework::nn::member_threads::set_threads(threads);
+            d2q_framework::nn::run_threads::set_run_threads(threads);
             tch::manual_seed(0);
             let mut agent = config.build(&AgentContext { obs_dim: 11, act_dim: 3, seed: 0, device: tch::Device::Cpu }).unwrap();
             let mut buffer = filled_buffer(10_000, 11, 3);
             c.bench_function(&format!("update_threads/{algo}/f32/hopper/{threads}"), |b| b.iter(|| agent.update(&buffer.sample(100))));
         }
     }
-    d2q_framework::nn::member_threads::set_threads(1);
+    d2q_framework::nn::run_threads::set_run_threads(1);
 }
 
 criterion_group!(benches, updates, update_threads, update_phases, twin_critics, training_loop, replay_sample, env_step);

@@ -76,12 +76,15 @@ fn assert_resumes_exactly(algo: &str, extra: &[&str], stop: u64) {
     assert_same_files(&straight, &stopped, &format!("{algo} stopped at {stop} and resumed"));
 }
 
-/// A run computes the same bytes at any `threads` (the members of the critics' products split
-/// over threads, each one MKL call on one thread: framework/src/nn/member_threads.rs), for every
-/// algorithm in float32 and bfloat16. 400-300 networks, so that the products are big enough to
-/// split; DDPG's one critic has nothing to split and is checked all the same.
+/// A run computes the same bytes at any `threads` (its products on that many MKL threads, in
+/// MKL's strict reproducibility mode: framework/src/nn/run_threads.rs), for every algorithm in
+/// float32 and bfloat16. 400-300 networks, so that MKL splits the products. On a one-core
+/// machine `threads = 2` is capped to 1 and the comparison shows nothing: it says so.
 #[test]
 fn every_algorithm_trains_the_same_bytes_on_one_and_two_threads() {
+    if d2q_framework::nn::run_threads::cores() < 2 {
+        eprintln!("note: this machine gives the tests one core, so threads = 2 runs on one thread; the comparison below checks nothing");
+    }
     for algo in ["td3", "d2q", "ddpg", "sac"] {
         for precision in ["f32", "bf16"] {
             let settings = |threads: &str| {

@@ -48,9 +48,9 @@ pub mod nn {
     pub mod backprop;
     pub mod cosine;
     pub mod layers;
-    pub mod member_threads;
     pub mod mkl;
     pub mod optimizer;
+    pub mod run_threads;
     pub mod target_network;
 }
 

@@ -14,8 +14,6 @@ use std::mem::MaybeUninit;
 
 use tch::{Device, Kind, Tensor};
 
-use crate::nn::member_threads;
-
 #[allow(non_snake_case)]
 extern "C" {
     /// MKL's (Fortran-interface) float32 product, column-major.
@@ -101,7 +99,7 @@ impl Gemm {
     /// `count` products `op(a_i) op(b_i)` (float32, or bfloat16 operands with `bf16`), back to
     /// back in one new buffer, which is not zeroed first: every element is written (`beta` must
     /// be 0). `operands(i)` gives the i-th pair.
-    pub fn many<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]) + Sync) -> Vec<f32> {
+    pub fn many<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T])) -> Vec<f32> {
         let mut c: Vec<f32> = Vec::with_capacity(count * self.m * self.n);
         // SAFETY: the buffer has capacity for `count * m * n` floats.
         unsafe { self.many_raw(count, operands, c.as_mut_ptr()) };
@@ -112,7 +110,7 @@ impl Gemm {
 
     /// [`Gemm::many`] into `c` (`count * m * n` floats, whatever they hold: every one is
     /// overwritten), such as a [`FreshTensor`]'s elements.
-    pub fn many_into<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]) + Sync, c: &mut [f32]) {
+    pub fn many_into<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: &mut [f32]) {
         assert_eq!(c.len(), count * self.m * self.n, "many_into: the output holds {} floats, not {count} x {} x {}", c.len(), self.m, self.n);
         // SAFETY: `c` holds `count * m * n` writable floats.
         unsafe { self.many_raw(count, operands, c.as_mut_ptr()) }
@@ -120,20 +118,16 @@ impl Gemm {
 
     /// # Safety
     /// `c` must point to `count * m * n` writable floats.
-    unsafe fn many_raw<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]) + Sync, c: *mut f32) {
+    unsafe fn many_raw<'a, T: Operand + 'a>(&self, count: usize, operands: impl Fn(usize) -> (&'a [T], &'a [T]), c: *mut f32) {
         assert_eq!(self.beta, 0.0, "a new buffer has nothing to add to");
         let len = self.m * self.n;
-        let c = OutputPointer(c);
-        // Each product is one MKL call on one thread, whichever thread makes it: the same bytes
-        // at any thread count (`member_threads`).
-        member_threads::for_each_member(count, self.m * self.n * self.k, &|i| {
+        for i in 0..count {
             let (a, b) = operands(i);
             self.check(a.len(), b.len(), len);
             // SAFETY: product i writes the `len` floats from offset `i * len` of the `count *
-            // len` the caller guarantees (beta 0: nothing is read there); no two products write
-            // the same floats.
-            unsafe { T::product(self, a, b, c.at(i * len)) };
-        });
+            // len` the caller guarantees (beta 0: nothing is read there).
+            unsafe { T::product(self, a, b, c.add(i * len)) };
+        }
     }
 
     /// # Safety
@@ -183,26 +177,8 @@ impl Gemm {
     }
 }
 
-/// The output of [`Gemm::many`]'s products, shared by the threads that write its disjoint parts.
-#[derive(Clone, Copy)]
-struct OutputPointer(*mut f32);
-
-// SAFETY: the products write disjoint ranges of the buffer (`Gemm::many_raw`), which outlives
-// the threads (they are joined before it returns).
-unsafe impl Send for OutputPointer {}
-unsafe impl Sync for OutputPointer {}
-
-impl OutputPointer {
-    /// The pointer `offset` floats on. A method, so that closures capture the whole (`Sync`)
-    /// struct rather than its raw pointer field.
-    fn at(self, offset: usize) -> *mut f32 {
-        // SAFETY: the caller's offsets stay within the buffer (`Gemm::many_raw`).
-        unsafe { self.0.add(offset) }
-    }
-}
-
 /// An operand type of [`Gemm::many`]: `f32`, or `u16` for bfloat16 bits.
-pub trait Operand: Sized + Sync {
+pub trait Operand: Sized {
     /// `c = op(a) op(b) + beta c` into raw memory.
     ///
     /// # Safety
@@ -388,32 +364,35 @@ impl FreshTensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::run_threads;
 
-    /// Members of a product big enough to split ([`member_threads::PARALLEL_MIN_FMAS`]) give the
-    /// same bytes on one, two and three threads, in float32 and bfloat16, and each member is the
-    /// product it would be alone.
+    /// Every product shape of a 400-300 update (forward, weight gradient, input gradient; batch
+    /// 100 and SAC's 256) gives the same bytes on one, two and three MKL threads, in float32 and
+    /// bfloat16 (`run_threads`: MKL's strict reproducibility covers `?gemm`, not its bfloat16
+    /// product), and each member of `many` is the product it would be alone.
     #[test]
-    fn many_gives_the_same_bytes_on_any_number_of_threads() {
-        let g = Gemm { transpose_a: false, transpose_b: true, m: 100, n: 300, k: 400, beta: 0.0 };
-        assert!(g.m * g.n * g.k >= member_threads::PARALLEL_MIN_FMAS, "the split path runs");
+    fn products_give_the_same_bytes_on_any_number_of_threads() {
         let fill = |n: usize, seed: u32| (0..n).map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) % 1000) as f32 / 500.0 - 1.0).collect::<Vec<f32>>();
-        let (a_all, b_all) = (fill(3 * 100 * 400, 1), fill(3 * 300 * 400, 2));
-        let pair = |i: usize| (&a_all[i * 40_000..(i + 1) * 40_000], &b_all[i * 120_000..(i + 1) * 120_000]);
-        let (a16, b16) = (bf16_vec(&a_all), bf16_vec(&b_all));
-        let pair16 = |i: usize| (&a16[i * 40_000..(i + 1) * 40_000], &b16[i * 120_000..(i + 1) * 120_000]);
-        let at = |threads: usize| {
-            member_threads::set_threads(threads);
-            let out = (g.many(3, pair), g.many(3, pair16));
-            member_threads::set_threads(1);
-            out
-        };
-        let one = at(1);
-        assert_eq!(at(2), one);
-        assert_eq!(at(3), one);
-        for i in 0..3 {
-            let mut alone = vec![0f32; 100 * 300];
-            g.f32(pair(i).0, pair(i).1, &mut alone);
-            assert_eq!(&one.0[i * 30_000..(i + 1) * 30_000], &alone[..], "member {i}");
+        let shapes = [(100, 300, 400, false, true), (400, 300, 100, true, false), (100, 400, 300, false, false), (256, 256, 256, true, false), (100, 3, 300, false, true)];
+        for (m, n, k, transpose_a, transpose_b) in shapes {
+            let g = Gemm { transpose_a, transpose_b, m, n, k, beta: 0.0 };
+            let (a_all, b_all) = (fill(2 * m * k, 1), fill(2 * k * n, 2));
+            let pair = |i: usize| (&a_all[i * m * k..(i + 1) * m * k], &b_all[i * k * n..(i + 1) * k * n]);
+            let (a16, b16) = (bf16_vec(&a_all), bf16_vec(&b_all));
+            let pair16 = |i: usize| (&a16[i * m * k..(i + 1) * m * k], &b16[i * k * n..(i + 1) * k * n]);
+            let at = |threads: usize| {
+                run_threads::set_run_threads(threads);
+                let out = (g.many(2, pair), g.many(2, pair16));
+                run_threads::set_run_threads(1);
+                out
+            };
+            let one = at(1);
+            assert!(at(2) == one && at(3) == one, "{g:?}");
+            for i in 0..2 {
+                let mut alone = vec![0f32; m * n];
+                g.f32(pair(i).0, pair(i).1, &mut alone);
+                assert_eq!(&one.0[i * m * n..(i + 1) * m * n], &alone[..], "member {i} of {g:?}");
+            }
         }
     }
 
@@ -576,3 +555,4 @@ mod tests {
         }
     }
 }
+

@@ -60,9 +60,13 @@ pub struct RunConfig {
     /// identical to an uninterrupted one. Without it, a resumed run refills the buffer with its
     /// current policy before it updates again (a 1M-transition Hopper buffer is about 110 MB).
     pub checkpoint_buffer: bool,
-    /// Threads of one run: the members of the twin critics' products run on up to this many
-    /// threads, libtorch's own ops on one, so a run computes the same bytes at any value
-    /// (`nn::member_threads`). Default 1: `d2q sweep` fills the cores with runs.
+    /// Threads of one run: its matrix products run on this many MKL threads, libtorch's own ops
+    /// on one, and the run computes the same bytes at any value (`nn::run_threads`). Capped at
+    /// the machine's cores, with a warning; `config.toml` records the value used. Default 1:
+    /// MKL's threads wait for each other at every product, so a run with 2 threads beside other
+    /// busy processes (a second run, a build) slows down several times instead of speeding up;
+    /// give a lone run on an idle machine its cores (`--set threads=2`: 1.6x on two cores).
+    /// `d2q sweep` sets 1, as it fills the cores with runs.
     pub threads: usize,
     /// Where networks and updates run: `"cpu"` (default) or `"cuda"` (the first GPU libtorch sees;
     /// without one, the run says so and falls back to the CPU).

@@ -131,9 +131,8 @@ pub fn evaluate_policy(
     mut film: Option<Film<'_>>,
 ) -> anyhow::Result<Evaluation> {
     let run = &config.run;
-    // The run's thread count: another one sums the products in another order, and a chaotic
-    // task (Hopper) then drifts from the run's own evaluation.
-    crate::nn::member_threads::set_run_threads(run.threads);
+    // Any thread count gives the run's own bytes (`nn::run_threads`); more than the cores only waits.
+    crate::nn::run_threads::set_run_threads(crate::nn::run_threads::capped(run.threads).0);
     let mut env = build_env(&run.env, &run.env_options)?;
     let (obs_dim, act_dim) = (env.observation_space().dim(), env.action_space().dim());
     if run.env != trained.env || run.env_options != trained.env_options {

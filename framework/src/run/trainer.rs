@@ -40,6 +40,7 @@ use crate::api::env::Env;
 use crate::api::registry;
 use crate::api::replay_buffer::{ReplayBuffer, Transition};
 use crate::api::space::BoxSpace;
+use crate::nn::run_threads;
 use crate::run::config::{ConfigError, ResolvedConfig, RunConfig};
 use crate::run::dir_lock::DirLock;
 use crate::run::estimation_bias::EstimationBias;
@@ -251,11 +252,16 @@ const OBS_SECTION: &str = "trainer/obs";
 /// env error, a diverged update, another process holding the run directory's lock
 /// ([`DirLock`])). A resume that fails changes no file.
 pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) -> anyhow::Result<TrainSummary> {
-    let run = &config.run;
     // One writer per run, before anything is read or written: a second `train` of this
     // directory (a resume, a --force, a sweep's retry) is refused while this one lives.
     let _lock = DirLock::acquire(run_dir, "run directory")?;
-    crate::nn::member_threads::set_run_threads(run.threads);
+    // The threads used, as config.toml records them: at most the machine's cores.
+    let (threads, warning) = run_threads::capped(config.run.threads);
+    if let Some(warning) = warning {
+        eprintln!("warning: {warning}");
+    }
+    let run = &RunConfig { threads, ..config.run.clone() };
+    run_threads::set_run_threads(threads);
     let checkpoints = Checkpoints::new(run_dir, run.keep_checkpoints);
     // Read and check the checkpoint before anything is built or written, so that a bad one, or
     // a config that does not fit it, changes no file.
