@@ -29,6 +29,8 @@ extern "C" {
     /// C interface that `mkl_set_num_threads_local` names in MKL's headers: the lowercase symbol
     /// itself is the Fortran one, which takes a pointer).
     fn MKL_Set_Num_Threads_Local(threads: i32) -> i32;
+    /// The threads MKL's next product on the calling thread may use.
+    fn MKL_Get_Max_Threads() -> i32;
     /// `mkl_cbwr_set` as libtorch's CPU library exports it (its service-layer name).
     fn mkl_serv_cbwr_set(setting: i32) -> i32;
 }
@@ -75,6 +77,10 @@ fn reproducible_mode() -> ReproducibleMode {
 pub fn set_run_threads(threads: usize) -> ReproducibleMode {
     let mode = reproducible_mode();
     tch::set_num_threads(1);
+    // libtorch sets this thread's MKL threads to its own count (1) the first time it asks for
+    // that count on a thread (`at::get_num_threads`, at its first op here): ask now, so that it
+    // does so before the setting below, not after.
+    let _ = tch::get_num_threads();
     let threads = threads.max(1);
     THREADS.store(threads, Ordering::Relaxed);
     #[allow(unsafe_code)]
@@ -83,6 +89,14 @@ pub fn set_run_threads(threads: usize) -> ReproducibleMode {
         MKL_Set_Num_Threads_Local(i32::try_from(threads).unwrap_or(i32::MAX))
     };
     mode
+}
+
+/// The threads MKL's products on the calling thread use now.
+pub fn mkl_threads() -> usize {
+    #[allow(unsafe_code)]
+    // SAFETY: reads a thread-local MKL setting.
+    let threads = unsafe { MKL_Get_Max_Threads() };
+    usize::try_from(threads).unwrap_or(1)
 }
 
 /// The threads the last [`set_run_threads`] asked for (1 before any).
@@ -110,6 +124,21 @@ pub fn capped(requested: usize) -> (usize, Option<String>) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// On a fresh thread (as a run's), libtorch's first op must not take the thread count back.
+    #[test]
+    fn the_products_keep_their_threads_after_libtorch_ops() {
+        std::thread::spawn(|| {
+            set_run_threads(2);
+            // An op big enough for libtorch's parallel loop, which first asks for its thread count.
+            let _ = tch::Tensor::zeros([400, 300], (tch::Kind::Float, tch::Device::Cpu)).uniform_(-1.0, 1.0);
+            assert_eq!(mkl_threads(), 2);
+            set_run_threads(1);
+            assert_eq!(mkl_threads(), 1);
+        })
+        .join()
+        .unwrap();
+    }
 
     #[test]
     fn threads_beyond_the_cores_are_capped_with_a_warning() {
