@@ -8,24 +8,12 @@ use d2q_envs::pendulum::{Pendulum, PendulumOptions};
 use d2q_envs::GymEnv;
 use d2q_framework::config::{self, Override};
 use d2q_framework::trainer::{self, TrainOptions};
-use d2q_framework::{ActMode, AgentContext, Env, ReplayBuffer, Transition, UniformReplayBuffer};
+use d2q_framework::{ActMode, AgentContext, Env, ReplayBuffer};
 
-/// A buffer of `n` random transitions.
-fn filled_buffer(n: usize, obs_dim: usize, act_dim: usize) -> UniformReplayBuffer {
-    let mut buffer = UniformReplayBuffer::new(n, obs_dim, act_dim, 0);
-    let mut x = 0.1f32;
-    let mut next = || {
-        x = (x * 3.7 + 0.31).fract();
-        2.0 * x - 1.0
-    };
-    for _ in 0..n {
-        let obs: Vec<f32> = (0..obs_dim).map(|_| next()).collect();
-        let action: Vec<f32> = (0..act_dim).map(|_| next()).collect();
-        let next_obs: Vec<f32> = (0..obs_dim).map(|_| next()).collect();
-        buffer.push(Transition { obs: &obs, action: &action, reward: next(), next_obs: &next_obs, terminated: false });
-    }
-    buffer
-}
+#[path = "made_up_buffer.rs"]
+mod made_up_buffer;
+use made_up_buffer::filled_buffer;
+
 
 /// One update (batch 100 from a filled buffer) and one exploring action of every algorithm,
 /// with its defaults (400-300 networks) in float32 and in bfloat16 products, at the observation
