@@ -17,11 +17,7 @@
 //! shape d2q uses (`mkl.rs`'s tests), and `tests/resume.rs` trains every algorithm in float32
 //! and bfloat16 at 1 and 2 threads and compares the files.
 
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::OnceLock;
-
-/// The threads the last [`set_run_threads`] asked for.
-static THREADS: AtomicUsize = AtomicUsize::new(1);
 
 #[allow(non_snake_case)]
 extern "C" {
@@ -82,7 +78,6 @@ pub fn set_run_threads(threads: usize) -> ReproducibleMode {
     // does so before the setting below, not after.
     let _ = tch::get_num_threads();
     let threads = threads.max(1);
-    THREADS.store(threads, Ordering::Relaxed);
     #[allow(unsafe_code)]
     // SAFETY: sets a thread-local MKL setting; no memory is involved.
     unsafe {
@@ -97,11 +92,6 @@ pub fn mkl_threads() -> usize {
     // SAFETY: reads a thread-local MKL setting.
     let threads = unsafe { MKL_Get_Max_Threads() };
     usize::try_from(threads).unwrap_or(1)
-}
-
-/// The threads the last [`set_run_threads`] asked for (1 before any).
-pub fn threads() -> usize {
-    THREADS.load(Ordering::Relaxed)
 }
 
 /// The cores this process may run on (its CPU affinity and quota; 1 where unknown): the most
