@@ -49,51 +49,54 @@ fn assert_learns(algo: &str, task: &Task, seeds: &[u64], extra: &[&str]) {
     }
 }
 
-// Pendulum-v1: 8000 steps, the first 1000 random, the paper's 400-300 networks, an evaluation
-// of 10 episodes every 1000 steps. The untrained policy scores about -1350; a swing-up that holds
-// the pendulum up, -120 to -250. Measured with seed 0, best evaluation (first above -300): TD3
-// -160 (6000), D2Q -158 (6000), DDPG -152 (6000); with bfloat16 products TD3 -160 (7000), D2Q
-// -160 (7000).
+// Pendulum-v1: 10,000 steps, the first 1000 random, 64-64 networks, an evaluation of 10 episodes
+// every 1000 steps. The untrained policy scores -1250 to -1340; a swing-up that holds the
+// pendulum up, -120 to -250. Measured over seeds 0-3, the first evaluation above -300: TD3 7000,
+// 8000, 6000, 7000; D2Q 6000, 7000, 6000, 7000; DDPG 4000, 6000, 4000, 5000; SAC 6000 for each;
+// with bfloat16 products TD3 7000, 8000, 6000, 7000 and D2Q 6000, 7000, 6000, 8000. Every run
+// reached -175 or better. The paper's 400-300 networks learn it the same way at eight times the
+// cost of a step (seed 0: TD3 -160, D2Q -158, DDPG -152 by 6000 steps), which made these six tests
+// most of the suite's time; their products' shapes are tested in `framework/src/nn/mkl.rs` and
+// their learning in `docs/results/`.
 const PENDULUM: Task = Task {
     env: "Pendulum-v1",
-    steps: 8000,
-    settings: &["start_steps=1000", "eval_every=1000", "eval_episodes=10", "threads=1"],
+    steps: 10_000,
+    settings: &["start_steps=1000", "eval_every=1000", "eval_episodes=10", "threads=1", "agent.hidden=[64, 64]"],
     untrained: -900.0,
     learned: -300.0,
 };
 
 #[test]
 fn td3_learns_pendulum() {
-    assert_learns("td3", &PENDULUM, &[0], &["agent.precision=f32"]);
+    assert_learns("td3", &PENDULUM, &[0, 1], &["agent.precision=f32"]);
 }
 
 #[test]
 fn d2q_learns_pendulum() {
-    assert_learns("d2q", &PENDULUM, &[0], &["agent.precision=f32"]);
+    assert_learns("d2q", &PENDULUM, &[0, 1], &["agent.precision=f32"]);
 }
 
 #[test]
 fn ddpg_learns_pendulum() {
-    assert_learns("ddpg", &PENDULUM, &[0], &["agent.precision=f32"]);
+    assert_learns("ddpg", &PENDULUM, &[0, 1], &["agent.precision=f32"]);
 }
 
-/// SAC with its own defaults (Stable-Baselines3's: 256-256 networks, batch 256, Adam 3e-4, a
-/// learned entropy coefficient) on the same schedule. Measured with seed 0: -178 at 4000 steps
-/// (the first evaluation above -300), best -152 (7000).
+/// SAC with Stable-Baselines3's defaults (batch 256, Adam 3e-4, a learned entropy coefficient)
+/// but the task's 64-64 networks, on the same schedule.
 #[test]
 fn sac_learns_pendulum() {
-    assert_learns("sac", &PENDULUM, &[0], &[]);
+    assert_learns("sac", &PENDULUM, &[0, 1], &[]);
 }
 
 /// bfloat16 products (`agent.precision = "bf16"`) learn to the same thresholds.
 #[test]
 fn td3_learns_pendulum_with_bf16_products() {
-    assert_learns("td3", &PENDULUM, &[0], &["agent.precision=bf16"]);
+    assert_learns("td3", &PENDULUM, &[0, 1], &["agent.precision=bf16"]);
 }
 
 #[test]
 fn d2q_learns_pendulum_with_bf16_products() {
-    assert_learns("d2q", &PENDULUM, &[0], &["agent.precision=bf16"]);
+    assert_learns("d2q", &PENDULUM, &[0, 1], &["agent.precision=bf16"]);
 }
 
 // InvertedPendulum-v5 (native MuJoCo): 35,000 steps, the first 1000 random, 64-64 networks, 5
