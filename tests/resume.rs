@@ -78,15 +78,18 @@ fn assert_resumes_exactly(algo: &str, extra: &[&str], stop: u64) {
 
 /// A run computes the same bytes at any `threads` (its products on that many MKL threads, in
 /// MKL's strict reproducibility mode: framework/src/nn/run_threads.rs), for every algorithm in
-/// float32 and bfloat16. 400-300 networks, so that MKL splits the products. On a one-core
+/// float32 and bfloat16, the autograd references in float32. 400-300 networks, so that MKL splits the products. On a one-core
 /// machine `threads = 2` is capped to 1 and the comparison shows nothing: it says so.
 #[test]
 fn every_algorithm_trains_the_same_bytes_on_one_and_two_threads() {
     if d2q_framework::nn::run_threads::cores() < 2 {
         eprintln!("note: this machine gives the tests one core, so threads = 2 runs on one thread; the comparison below checks nothing");
     }
-    for algo in ["td3", "d2q", "ddpg", "sac"] {
-        for precision in ["f32", "bf16"] {
+    let written_out = ["td3", "d2q", "ddpg", "sac"].map(|algo| (algo, ["f32", "bf16"].as_slice()));
+    // The autograd references multiply through libtorch, which calls the same MKL products.
+    let autograd = ["td3-autograd", "d2q-autograd"].map(|algo| (algo, ["f32"].as_slice()));
+    for (algo, precisions) in written_out.into_iter().chain(autograd) {
+        for &precision in precisions {
             let settings = |threads: &str| {
                 let precision = format!("agent.precision={precision}");
                 config(algo, &["agent.hidden=[400, 300]", "steps=400", &precision, threads])
