@@ -71,7 +71,7 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
         anyhow::bail!("--set {}: d2q eval changes only the env (env, env_options.KEY); the agent is the trained one", bad.key);
     }
     // The error names the file and line already; a plugin this binary lacks gets a hint.
-    let trained: RunConfig = config::load(Some(&saved), &[]).map_err(|e| plugin_hint(e.into(), &args.run_dir))?.run;
+    let trained: RunConfig = config::load(Some(&saved), &[]).map_err(|e| plugin_hint(e, &args.run_dir))?.run;
     let mut overrides = Vec::new();
     if let Some(env) = &args.env {
         overrides.push(Override::new("env", toml::Value::String(env.clone()), format!("--env {env}")));

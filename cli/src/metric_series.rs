@@ -62,9 +62,12 @@ pub fn logged_keys(dir: &Path) -> anyhow::Result<Vec<String>> {
     Ok(keys)
 }
 
+/// The steps a cell's runs all logged a key at, and each run's values at those steps.
+pub type CellSeries = (Vec<u64>, Vec<Vec<f64>>);
+
 /// A cell's runs' series of `key` on the steps all of them logged it at, in order: one
 /// `Vec` of values per run that logs it, with those steps. `None` when no run of the cell logs it.
-pub fn cell_series(cell: &Cell, key: &str) -> anyhow::Result<Option<(Vec<u64>, Vec<Vec<f64>>)>> {
+pub fn cell_series(cell: &Cell, key: &str) -> anyhow::Result<Option<CellSeries>> {
     let mut series = Vec::new();
     for run in &cell.runs {
         if let Some(points) = read(&run.record.dir, key)? {

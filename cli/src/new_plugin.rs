@@ -69,7 +69,7 @@ fn check_name(name: &str) -> anyhow::Result<()> {
     let valid = name.starts_with(|c: char| c.is_ascii_lowercase()) && name.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-');
     ensure!(valid, "plugin name `{name}`: use lowercase letters, digits and `-`, starting with a letter (for example my-critic); pass --name");
     let taken = d2q_framework::registry::names::<d2q_framework::CriticPlugin>();
-    ensure!(!taken.iter().any(|t| *t == name), "plugin name `{name}` is already a critic of d2q's ({}); pass another --name", taken.join(", "));
+    ensure!(!taken.contains(&name), "plugin name `{name}` is already a critic of d2q's ({}); pass another --name", taken.join(", "));
     Ok(())
 }
 

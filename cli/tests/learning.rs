@@ -54,10 +54,10 @@ fn assert_learns(algo: &str, task: &Task, seeds: &[u64], extra: &[&str]) {
 // pendulum up, -120 to -250. Measured over seeds 0-3, the first evaluation above -300: TD3 7000,
 // 8000, 6000, 7000; D2Q 6000, 7000, 6000, 7000; DDPG 4000, 6000, 4000, 5000; SAC 6000 for each;
 // with bfloat16 products TD3 7000, 8000, 6000, 7000 and D2Q 6000, 7000, 6000, 8000. Every run
-// reached -175 or better. The paper's 400-300 networks learn it the same way at eight times the
-// cost of a step (seed 0: TD3 -160, D2Q -158, DDPG -152 by 6000 steps), which made these six tests
-// most of the suite's time; their products' shapes are tested in `framework/src/nn/mkl.rs` and
-// their learning in `docs/results/`.
+// reached -195 or better. The paper's 400-300 networks learn it too, at several times the cost
+// of a step (an 8000-step TD3 run here: 11 s at 64-64, 61 s at 256-256), which made these six
+// tests most of the suite's time; their products' shapes are tested in `framework/src/nn/mkl.rs`
+// and their learning in `docs/results/`.
 const PENDULUM: Task = Task {
     env: "Pendulum-v1",
     steps: 10_000,
@@ -101,12 +101,11 @@ fn d2q_learns_pendulum_with_bf16_products() {
 
 // InvertedPendulum-v5 (native MuJoCo): 35,000 steps, the first 1000 random, 64-64 networks, 5
 // episodes every 2500 steps. The untrained policy scores 4 to 10; the maximum is 1000 (the pole
-// held for the whole episode). Measured over seeds 0-5, the first evaluation above 500: TD3
-// 20,000, 25,000, 20,000, 20,000, 20,000, 12,500; D2Q 22,500, 25,000, 27,500, 20,000, 27,500,
-// 22,500; DDPG 20,000, 15,000, 15,000, 15,000, 17,500, 27,500; every run reached 1000. The
-// paper's 400-300 networks pin the policy at an action bound after the random steps and mostly
-// stay there for 15,000 steps (seeds 0-3 at 15,000: TD3 1 of 4 learned, D2Q 1 of 4, DDPG 1 of 4;
-// SB3's TD3 does the same: docs/results.md).
+// held for the whole episode). Measured over seeds 0-3 (2026-12-23), the first evaluation above
+// 500: TD3 25,000, 27,500, 35,000, 20,000; D2Q 27,500, 22,500, 30,000, 22,500; DDPG 17,500,
+// 15,000, 20,000, 17,500; each of them at 1000. The paper's 400-300 networks pin the policy at an
+// action bound after the random steps on some seeds and stay there for thousands of steps (SB3's
+// TD3 does the same: docs/results.md).
 const INVERTED_PENDULUM: Task = Task {
     env: "InvertedPendulum-v5",
     steps: 35_000,
@@ -130,16 +129,18 @@ fn ddpg_learns_inverted_pendulum() {
     assert_learns("ddpg", &INVERTED_PENDULUM, &[0, 1], &[]);
 }
 
-// InvertedDoublePendulum-v5 (native MuJoCo): 25,000 steps, the first 1000 random, 64-64 networks
+// InvertedDoublePendulum-v5 (native MuJoCo): 30,000 steps, the first 1000 random, 64-64 networks
 // (the paper's 400-300 need more steps at five times the cost per update, and stay stuck on some
 // seeds: docs/results.md), 5 episodes every 2500 steps. The untrained policy scores 60 to 90 (a
 // policy pinned at an action bound, about 20); the maximum is about 9,360. Measured over seeds
-// 0-3 at 22,500 steps, the first evaluation above 1000: TD3 12,500, 12,500, 17,500, 12,500; D2Q
-// 15,000, 10,000, 15,000, 7,500; DDPG 12,500, none (never above its untrained 62), 12,500,
-// 10,000; every run that crossed it was above 9,300 by 22,500 steps. DDPG runs seeds 0 and 2.
+// 0-3 (2026-12-23), the first evaluation above 1000: TD3 17,500, 20,000, 7,500, 15,000; D2Q 17,500,
+// 25,000, 17,500, 12,500; DDPG 10,000, none (pinned at an action bound, 20, until 22,500), 5,000,
+// 12,500. A run can fall back after crossing (TD3 seed 1: 5779 at 20,000, then 611 and 666).
+// DDPG runs seeds 0 and 2. (The numbers these comments gave before were not what the pinned
+// kernels train: the binary of the commit that wrote them trains TD3 seed 0 as today's does.)
 const INVERTED_DOUBLE_PENDULUM: Task = Task {
     env: "InvertedDoublePendulum-v5",
-    steps: 25_000,
+    steps: 30_000,
     settings: &["start_steps=1000", "eval_every=2500", "eval_episodes=5", "threads=1", "agent.hidden=[64, 64]"],
     untrained: 150.0,
     learned: 1000.0,

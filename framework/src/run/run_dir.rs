@@ -172,7 +172,7 @@ impl RunDir {
         let new = !file.exists();
         let mut log = File::options().create(true).append(true).open(&file).with_context(|| format!("cannot open {}", file.display()))?;
         let header = if new { format!("{RESOURCES_HEADER}\n") } else { String::new() };
-        write!(log, "{header}{}\n", sample.csv_line()).with_context(|| format!("cannot write {}", file.display()))
+        writeln!(log, "{header}{}", sample.csv_line()).with_context(|| format!("cannot write {}", file.display()))
     }
 
     /// Flushes every log file and returns their lengths, for a checkpoint.
