@@ -14,7 +14,6 @@ use d2q_framework::{ActMode, AgentContext, Env, ReplayBuffer};
 mod made_up_buffer;
 use made_up_buffer::filled_buffer;
 
-
 /// One update (batch 100 from a filled buffer) and one exploring action of every algorithm,
 /// with its defaults (400-300 networks) in float32 and in bfloat16 products, at the observation
 /// and action sizes of three tasks.

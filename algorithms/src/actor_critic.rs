@@ -7,9 +7,9 @@ use std::path::Path;
 
 use d2q_framework::checkpoint::State;
 use d2q_framework::{ActMode, Agent, AgentContext, Batch, ConfigError, Metrics, PassKind, ReplaySettings, ValueEstimates};
-use tch::Tensor;
 use rand::SeedableRng;
 use rand_pcg::Pcg64;
+use tch::Tensor;
 
 use crate::hyperparameters::ActorCriticConfig;
 use crate::networks::{self, ActorNetworks, CriticNetworks, NetworkSpec, NOISE_SEED};

@@ -750,7 +750,9 @@ mod tests {
     #[test]
     fn running_mean_of_q2_by_hand() {
         let mut agent = tiny("expectation = \"running-mean\"\nrunning_mean_rate = 0.25");
-        let q2_mean = |agent: &D2q, batch: &Batch| agent.critics.online.forward(&batch.obs, &batch.action, agent.critics.pass(PassKind::Evaluation)).q.get(1).mean(Kind::Float).double_value(&[]);
+        let q2_mean = |agent: &D2q, batch: &Batch| {
+            agent.critics.online.forward(&batch.obs, &batch.action, agent.critics.pass(PassKind::Evaluation)).q.get(1).mean(Kind::Float).double_value(&[])
+        };
         let (first, second) = (tiny_batch(3, 2), tiny_batch(3, 2));
         let m1 = q2_mean(&agent, &first);
         agent.update(&first);

@@ -523,7 +523,12 @@ mod tests {
         // rounding (not more) where it is bf16.
         let outputs = |(actor, critics): &(ActorNetworks, CriticNetworks)| {
             tch::no_grad(|| {
-                [actor.online.forward(&obs), actor.target.forward(&obs), critics.online.forward(&obs, &action, critics.pass(PassKind::Evaluation)).q, critics.target.forward(&obs, &action, critics.pass(PassKind::Target)).q]
+                [
+                    actor.online.forward(&obs),
+                    actor.target.forward(&obs),
+                    critics.online.forward(&obs, &action, critics.pass(PassKind::Evaluation)).q,
+                    critics.target.forward(&obs, &action, critics.pass(PassKind::Target)).q,
+                ]
             })
         };
         let want = outputs(&reference);

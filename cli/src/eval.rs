@@ -136,8 +136,14 @@ fn plugin_hint(err: anyhow::Error, run_dir: &std::path::Path) -> anyhow::Error {
     }
     let log = std::fs::read_to_string(run_dir.join(d2q_framework::run_dir::MACHINE_LOG)).unwrap_or_default();
     match log.lines().rev().find_map(d2q_framework::run::machine::binary_of) {
-        Some(binary) => anyhow::anyhow!("{text} ({} was trained by `{binary}`, which has that plugin: `{binary} eval {}`)", run_dir.display(), run_dir.display()),
-        None => anyhow::anyhow!("{text} (was {} trained by a binary with its own plugins? evaluate it with that binary: `<that binary> eval {}`)", run_dir.display(), run_dir.display()),
+        Some(binary) => {
+            anyhow::anyhow!("{text} ({} was trained by `{binary}`, which has that plugin: `{binary} eval {}`)", run_dir.display(), run_dir.display())
+        }
+        None => anyhow::anyhow!(
+            "{text} (was {} trained by a binary with its own plugins? evaluate it with that binary: `<that binary> eval {}`)",
+            run_dir.display(),
+            run_dir.display()
+        ),
     }
 }
 

@@ -122,7 +122,12 @@ pub fn metric_comparisons(set: &RunSet, key: &str, baseline: &str, window: usize
         if strata.is_empty() {
             continue;
         }
-        comparisons.push(MetricComparison { label: cell.label.clone(), env: cell.env.clone(), test: statistics::permutation_test(&strata, SEED), p_holm: f64::NAN });
+        comparisons.push(MetricComparison {
+            label: cell.label.clone(),
+            env: cell.env.clone(),
+            test: statistics::permutation_test(&strata, SEED),
+            p_holm: f64::NAN,
+        });
     }
     let adjusted = statistics::holm_adjusted(&comparisons.iter().map(|c| c.test.p_value).collect::<Vec<_>>());
     for (comparison, p_holm) in comparisons.iter_mut().zip(adjusted) {
@@ -165,7 +170,9 @@ pub fn metric_markdown(set: &RunSet, key: &str, stats: &[MetricStats], window: u
         "## `{key}` at the end\n\nEach run's mean of its last {window} logged values of `{key}`; mean ± std over the runs [95% bootstrap interval of the mean] (n runs). A dash: no run there logs `{key}`.\n\n"
     );
     out += &table(|s| &s.end);
-    out += &format!("\n## `{key}` over training\n\nEach run's mean of all its logged values of `{key}`; mean ± std over the runs [95% bootstrap interval of the mean].\n\n");
+    out += &format!(
+        "\n## `{key}` over training\n\nEach run's mean of all its logged values of `{key}`; mean ± std over the runs [95% bootstrap interval of the mean].\n\n"
+    );
     out += &table(|s| &s.training);
     if let Some((baseline, comparisons)) = versus {
         out += &format!(

@@ -81,7 +81,8 @@ pub fn cell_series(cell: &Cell, key: &str) -> anyhow::Result<Option<CellSeries>>
     for points in &series[1..] {
         steps.retain(|s| points.iter().any(|(p, _)| p == s));
     }
-    let values = series.iter().map(|points| steps.iter().map(|s| points.iter().find(|(p, _)| p == s).map(|&(_, v)| v).expect("a common step")).collect()).collect();
+    let values =
+        series.iter().map(|points| steps.iter().map(|s| points.iter().find(|(p, _)| p == s).map(|&(_, v)| v).expect("a common step")).collect()).collect();
     Ok(Some((steps, values)))
 }
 

@@ -41,7 +41,12 @@ fn own_checkout() -> PathBuf {
 pub fn new_plugin(args: &NewPluginArgs) -> anyhow::Result<()> {
     let name = match &args.name {
         Some(name) => name.clone(),
-        None => args.dir.file_name().and_then(|n| n.to_str()).map(str::to_owned).with_context(|| format!("{}: give a folder with a name, or --name", args.dir.display()))?,
+        None => args
+            .dir
+            .file_name()
+            .and_then(|n| n.to_str())
+            .map(str::to_owned)
+            .with_context(|| format!("{}: give a folder with a name, or --name", args.dir.display()))?,
     };
     check_name(&name)?;
     let checkout = args.d2q.clone().unwrap_or_else(own_checkout);
@@ -95,7 +100,12 @@ fn venv_paths(checkout: &Path) -> anyhow::Result<Vec<(String, PathBuf)>> {
         let value = entry.get("value").and_then(|v| v.as_str()).or_else(|| entry.as_str());
         let value = value.with_context(|| format!("{}: env.{key} has no value", config_file.display()))?;
         let path = checkout.join(value);
-        ensure!(path.exists(), "{key}: {} does not exist; run {}/setup/setup.sh first (it makes the venv d2q links against)", path.display(), checkout.display());
+        ensure!(
+            path.exists(),
+            "{key}: {} does not exist; run {}/setup/setup.sh first (it makes the venv d2q links against)",
+            path.display(),
+            checkout.display()
+        );
         paths.push((key.clone(), path));
     }
     Ok(paths)

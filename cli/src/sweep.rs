@@ -15,9 +15,9 @@ use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use d2q_framework::run::dir_lock::{DirLock, LOCK_FILE};
 use d2q_framework::checkpoint::Checkpoints;
 use d2q_framework::config::{Override, RunConfig};
+use d2q_framework::run::dir_lock::{DirLock, LOCK_FILE};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::manifest::{Axis, Manifest, ManifestRun, RunStatus};

@@ -182,7 +182,8 @@ fn steps_out_has_every_steps_values_and_the_python_snippet_rebuilds_the_networks
     let header: Vec<&str> = steps.lines().next().unwrap().split(',').collect();
     let expected = ["episode", "t", "obs_0", "obs_1", "obs_2", "obs_3", "action_0", "reward", "return", "counted", "q", "q1", "q2"];
     assert_eq!(header, expected);
-    let lengths: Vec<usize> = fs::read_to_string(dir.path().join("episodes.csv")).unwrap().lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
+    let lengths: Vec<usize> =
+        fs::read_to_string(dir.path().join("episodes.csv")).unwrap().lines().skip(1).map(|l| l.split(',').nth(2).unwrap().parse().unwrap()).collect();
     assert_eq!(steps.lines().count() - 1, lengths.iter().sum::<usize>(), "a row per step of every episode");
     // TD3's estimate is q1; the last step's return is its reward.
     let rows: Vec<Vec<&str>> = steps.lines().skip(1).map(|l| l.split(',').collect()).collect();

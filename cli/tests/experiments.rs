@@ -646,7 +646,10 @@ fn an_interrupted_sweep_of_an_agent_that_cannot_resume_trains_its_run_again() {
     let again = d2q(&args, dir.path());
     let (printed, said) = (stdout(&again), String::from_utf8_lossy(&again.stderr).into_owned());
     assert!(printed.contains("sweep sw: 1 run: 1 trained now, 0 already finished, 0 failed"), "{printed}");
-    assert!(said.contains("seed0: unfinished, with no checkpoint to resume from (none was written, or this machine did not keep it); it trains again from step 0"), "{said}");
+    assert!(
+        said.contains("seed0: unfinished, with no checkpoint to resume from (none was written, or this machine did not keep it); it trains again from step 0"),
+        "{said}"
+    );
     let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
     assert!(log.contains("writes no checkpoints") && !log.contains("resuming "), "trained from the start: {log}");
     let eval = fs::read_to_string(run.join("eval.csv")).unwrap();

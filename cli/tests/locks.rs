@@ -114,7 +114,8 @@ fn a_sweep_whose_driver_and_run_were_killed_runs_again_at_once() {
     driver.wait().unwrap();
     assert!(std::process::Command::new("kill").args(["-KILL", &trainer]).status().unwrap().success());
     // Its files are closed (its lock released) once it is gone or a zombie (orphans may not be reaped).
-    let ended = || fs::read_to_string(format!("/proc/{trainer}/stat")).map_or(true, |stat| stat.rsplit_once(") ").is_some_and(|(_, rest)| rest.starts_with('Z')));
+    let ended =
+        || fs::read_to_string(format!("/proc/{trainer}/stat")).map_or(true, |stat| stat.rsplit_once(") ").is_some_and(|(_, rest)| rest.starts_with('Z')));
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
     while !ended() {
         assert!(std::time::Instant::now() < deadline, "the killed trainer {trainer} did not end");
@@ -122,7 +123,11 @@ fn a_sweep_whose_driver_and_run_were_killed_runs_again_at_once() {
     }
     let out = d2q(&args, dir.path());
     let printed = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && printed.contains("2 runs: 2 trained now, 0 already finished, 0 failed"), "{printed}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success() && printed.contains("2 runs: 2 trained now, 0 already finished, 0 failed"),
+        "{printed}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let log = fs::read_to_string(dir.path().join("sw/logs/seed0.log")).unwrap();
     assert!(log.contains("resuming "), "the killed run resumed from its checkpoint: {log}");
 }

@@ -372,8 +372,15 @@ mod tests {
     /// product), and each member of `many` is the product it would be alone.
     #[test]
     fn products_give_the_same_bytes_on_any_number_of_threads() {
-        let fill = |n: usize, seed: u32| (0..n).map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) % 1000) as f32 / 500.0 - 1.0).collect::<Vec<f32>>();
-        let shapes = [(100, 300, 400, false, true), (400, 300, 100, true, false), (100, 400, 300, false, false), (256, 256, 256, true, false), (100, 3, 300, false, true)];
+        let fill =
+            |n: usize, seed: u32| (0..n).map(|i| ((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) % 1000) as f32 / 500.0 - 1.0).collect::<Vec<f32>>();
+        let shapes = [
+            (100, 300, 400, false, true),
+            (400, 300, 100, true, false),
+            (100, 400, 300, false, false),
+            (256, 256, 256, true, false),
+            (100, 3, 300, false, true),
+        ];
         for (m, n, k, transpose_a, transpose_b) in shapes {
             let g = Gemm { transpose_a, transpose_b, m, n, k, beta: 0.0 };
             let (a_all, b_all) = (fill(2 * m * k, 1), fill(2 * k * n, 2));
@@ -555,4 +562,3 @@ mod tests {
         }
     }
 }
-

@@ -44,8 +44,13 @@ impl DirLock {
         fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("cannot create {what} {}: {e}", dir.display()))?;
         let path = dir.join(LOCK_FILE);
         // Not truncated on open: a refused writer must leave the holder's line as it is.
-        let mut file =
-            File::options().read(true).write(true).create(true).truncate(false).open(&path).map_err(|e| anyhow::anyhow!("cannot open {}: {e}", path.display()))?;
+        let mut file = File::options()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .map_err(|e| anyhow::anyhow!("cannot open {}: {e}", path.display()))?;
         let mut previous = String::new();
         let _ = file.read_to_string(&mut previous);
         let previous = previous.trim().to_owned();
@@ -63,7 +68,10 @@ impl DirLock {
             );
         }
         let line = format!("pid {} on {} since {}\n", std::process::id(), this_host(), utc_now());
-        file.set_len(0).and_then(|()| file.seek(SeekFrom::Start(0))).and_then(|_| file.write_all(line.as_bytes())).and_then(|()| file.flush())
+        file.set_len(0)
+            .and_then(|()| file.seek(SeekFrom::Start(0)))
+            .and_then(|_| file.write_all(line.as_bytes()))
+            .and_then(|()| file.flush())
             .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
         Ok(Self { file, dir: dir.to_owned(), made_dir })
     }

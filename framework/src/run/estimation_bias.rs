@@ -336,6 +336,9 @@ mod tests {
         let two = EstimationBias::of(&estimates(&[1.0], Some([&[1.0], &[1.0]])), &[1.0]);
         assert_eq!(two.columns().len(), 7);
         let none = EstimationBias::of(&estimates(&[], Some([&[], &[]])), &[]);
-        assert_eq!(none.columns()[1..], [("bias_mean", None), ("bias_std", None), ("bias_normalized", None), ("q1_bias", None), ("q2_bias", None), ("error_corr", None)]);
+        assert_eq!(
+            none.columns()[1..],
+            [("bias_mean", None), ("bias_std", None), ("bias_normalized", None), ("q1_bias", None), ("q2_bias", None), ("error_corr", None)]
+        );
     }
 }

@@ -38,14 +38,7 @@ impl ResourceSample {
     /// The sample as a CSV line (no newline); unknown values are empty fields.
     pub fn csv_line(&self) -> String {
         let field = |value: Option<f64>, decimals: usize| value.map_or(String::new(), |v| format!("{v:.decimals$}"));
-        format!(
-            "{},{},{},{:.1},{}",
-            self.step,
-            field(self.steps_per_sec, 1),
-            field(self.rss_mib, 1),
-            self.run_dir_mib,
-            field(self.checkpoint_write_s, 3)
-        )
+        format!("{},{},{},{:.1},{}", self.step, field(self.steps_per_sec, 1), field(self.rss_mib, 1), self.run_dir_mib, field(self.checkpoint_write_s, 3))
     }
 }
 

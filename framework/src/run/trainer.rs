@@ -504,7 +504,8 @@ impl Trainer<'_> {
     fn sample_resources(&mut self, dir: &RunDir) -> anyhow::Result<()> {
         let step = self.progress.step;
         let now = Instant::now();
-        let steps_per_sec = self.last_sample.filter(|&(_, at)| step > at).map(|(then, at)| (step - at) as f64 / now.duration_since(then).as_secs_f64().max(1e-9));
+        let steps_per_sec =
+            self.last_sample.filter(|&(_, at)| step > at).map(|(then, at)| (step - at) as f64 / now.duration_since(then).as_secs_f64().max(1e-9));
         let checkpoint_write_s = self.checkpoint_write.filter(|&(at, _)| at == step).map(|(_, secs)| secs);
         dir.record_resources(&ResourceSample { step, steps_per_sec, rss_mib: resident_mib(), run_dir_mib: dir_mib(&self.run_dir), checkpoint_write_s })?;
         self.last_sample = Some((now, step));
