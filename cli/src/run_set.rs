@@ -169,7 +169,8 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
         let record = record.expect("runs without files were skipped or refused above");
         let (label, pooled) = if by.is_empty() { (label, Vec::new()) } else { split_point(&dir, &point, by)? };
         let label = if label.is_empty() { record.config.algo.clone() } else { label };
-        add(&mut set, LabelledRun { record, label, point, pooled })?;
+        // Without `--by`, cells that share a label but not a config are told apart below.
+        add(&mut set, LabelledRun { record, label, point, pooled }, by.is_empty())?;
     }
     anyhow::ensure!(
         !set.cells.is_empty(),
@@ -208,14 +209,13 @@ fn label_differences_outside_the_grid(set: RunSet) -> anyhow::Result<RunSet> {
             }
         }
     }
-    if added.iter().all(Vec::is_empty) {
-        return Ok(set);
-    }
+    // Regrouped even when nothing is added: cells of one label that no added setting tells apart
+    // are refused here, as one cell of two configs.
     let mut regrouped = RunSet { labels: Vec::new(), envs: Vec::new(), cells: Vec::new(), skipped: set.skipped };
     for (cell, added) in set.cells.into_iter().zip(added) {
         let label = if added.is_empty() { cell.label } else { format!("{} {}", cell.label, point_label(&added)) };
         for run in cell.runs {
-            add(&mut regrouped, LabelledRun { label: label.clone(), ..run })?;
+            add(&mut regrouped, LabelledRun { label: label.clone(), ..run }, false)?;
         }
     }
     Ok(regrouped)
@@ -247,8 +247,12 @@ fn may_differ(key: &str, pooled: &[Setting]) -> bool {
     PER_RUN_KEYS.contains(&key) || pooled.iter().any(|s| s.key == key || (s.key == "algo" && key.starts_with("agent.")))
 }
 
-/// Adds a run to its cell after checking it against the cell and the column.
-fn add(set: &mut RunSet, run: LabelledRun) -> anyhow::Result<()> {
+/// Adds a run to its cell after checking it against the cell and the column. A run that differs
+/// from the cells of its label in more than the keys a cell's runs may differ in starts a cell
+/// of its own with the same label when `split` is set (two sweeps' `lambda=2` of which one fixed
+/// `beta = "zero"`: [`label_differences_outside_the_grid`] then tells them apart), and is refused
+/// otherwise.
+fn add(set: &mut RunSet, run: LabelledRun, split: bool) -> anyhow::Result<()> {
     let env = run.record.config.env.clone();
     if let Some(other) = set.cells.iter().filter(|c| c.env == env).flat_map(|c| &c.runs).next() {
         if let Some(diff) = config_differences(&other.record.config, &run.record.config, is_protocol_key).first() {
@@ -259,17 +263,18 @@ fn add(set: &mut RunSet, run: LabelledRun) -> anyhow::Result<()> {
             );
         }
     }
-    match set.cells.iter_mut().find(|c| c.label == run.label && c.env == env) {
-        Some(cell) => {
-            let first = &cell.runs[0];
-            if let Some(diff) = config_differences(&first.record.config, &run.record.config, |k| !may_differ(k, &run.pooled)).first() {
-                anyhow::bail!(
-                    "runs {} and {} are both `{}` on {env} but differ in {diff}: a cell averages seeds of one config; give them different labels (sweep them as grid points) or report them separately",
-                    first.record.dir.display(),
-                    run.record.dir.display(),
-                    run.label
-                );
-            }
+    let mut home = None;
+    let mut conflict = None;
+    for (i, cell) in set.cells.iter().enumerate().filter(|(_, c)| c.label == run.label && c.env == env) {
+        let first = &cell.runs[0];
+        match config_differences(&first.record.config, &run.record.config, |k| !may_differ(k, &run.pooled)).into_iter().next() {
+            None => home = Some(i),
+            Some(diff) => conflict = Some((first.record.dir.clone(), diff)),
+        }
+    }
+    match (home, conflict) {
+        (Some(i), _) => {
+            let cell = &mut set.cells[i];
             if let Some(twin) = cell.runs.iter().find(|r| r.record.config.seed == run.record.config.seed && r.pooled == run.pooled) {
                 anyhow::bail!(
                     "runs {} and {} are both seed {} of `{}` on {env}: a cell averages distinct seeds; leave one out",
@@ -281,7 +286,13 @@ fn add(set: &mut RunSet, run: LabelledRun) -> anyhow::Result<()> {
             }
             cell.runs.push(run);
         }
-        None => {
+        (None, Some((first, diff))) if !split => anyhow::bail!(
+            "runs {} and {} are both `{}` on {env} but differ in {diff}: a cell averages seeds of one config; give them different labels (sweep them as grid points) or report them separately",
+            first.display(),
+            run.record.dir.display(),
+            run.label
+        ),
+        (None, _) => {
             if !set.labels.contains(&run.label) {
                 set.labels.push(run.label.clone());
             }

@@ -545,6 +545,31 @@ fn report_labels_name_what_a_sweep_fixed_outside_its_grid_where_cells_differ_in_
     assert!(targets.contains("| target_precision=f32 |"), "{targets}");
 }
 
+/// Two sweeps with the same grid point, one of them fixing another value outside its grid (issue
+/// 38's layout: lambda in {0, 2} at beta "corr", and lambda 2 with beta "zero"), read as one
+/// folder: the cells that share `lambda=2` are told apart by that value instead of refused.
+#[test]
+fn report_tells_apart_two_sweeps_cells_of_one_grid_point_by_what_they_fixed() {
+    let dir = tempfile::tempdir().unwrap();
+    one_key_sweep(&dir.path().join("studies/corr"), "agent.lambda", &["0", "2"], "beta = \"corr\"\n", &[100.0, 110.0]);
+    one_key_sweep(&dir.path().join("studies/zero"), "agent.lambda", &["2"], "beta = \"zero\"\n", &[130.0]);
+    let out = stdout(&d2q(&["report", "studies", "--baseline", "lambda=2 beta=corr", "--bootstrap-reps", "2000"], dir.path()));
+    // {130, 131, 132} against {110, 111, 112}; {100, 101, 102} against them.
+    assert!(out.contains("| lambda=2 beta=zero | +20.00 (p=0.100"), "{out}");
+    assert!(out.contains("| lambda=0 beta=corr | -10.00 (p=0.100"), "{out}");
+    assert!(!out.lines().any(|l| l.starts_with("| lambda=2 |")), "{out}");
+    // Alone, each sweep's labels are its grid points.
+    let zero = stdout(&d2q(&["report", "studies/zero"], dir.path()));
+    assert!(zero.contains("| lambda=2 |"), "{zero}");
+    // Two cells of one label that nothing outside the grid tells apart (a key one of them does
+    // not set) are still one cell of two configs: refused.
+    one_key_sweep(&dir.path().join("other"), "agent.lambda", &["2"], "lr = 0.01\n", &[130.0]);
+    assert_one_line_error(
+        &d2q(&["report", "studies/corr", "other"], dir.path()),
+        &["both `lambda=2` on Hopper-v5 but differ in `agent.beta` (\"corr\" vs unset)", "a cell averages seeds of one config"],
+    );
+}
+
 #[test]
 fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report() {
     let dir = tempfile::tempdir().unwrap();
