@@ -13,6 +13,7 @@
 //! With `--by KEY`, rows are labelled by those grid keys alone and a row pools the grid points
 //! that differ only in the other grid keys (a factor's main effect over the rest of the grid);
 //! its runs may differ in those keys too, and each run keeps the rest of its point as its stratum.
+//! A `--by` key outside a run's grid point is read from its config (sweeps that fixed it).
 
 use std::path::{Path, PathBuf};
 
@@ -167,7 +168,7 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
             }
         }
         let record = record.expect("runs without files were skipped or refused above");
-        let (label, pooled) = if by.is_empty() { (label, Vec::new()) } else { split_point(&dir, &point, by)? };
+        let (label, pooled) = if by.is_empty() { (label, Vec::new()) } else { split_point(&record, &point, by)? };
         let label = if label.is_empty() { record.config.algo.clone() } else { label };
         // Without `--by`, cells that share a label but not a config are told apart below.
         add(&mut set, LabelledRun { record, label, point, pooled }, by.is_empty())?;
@@ -221,24 +222,38 @@ fn label_differences_outside_the_grid(set: RunSet) -> anyhow::Result<RunSet> {
     Ok(regrouped)
 }
 
-/// The label of `point`'s `by` keys, and the settings of the other keys (`env` aside).
-fn split_point(dir: &Path, point: &[Setting], by: &[String]) -> anyhow::Result<(String, Vec<Setting>)> {
+/// The label of `point`'s `by` keys, and the settings of the other keys (`env` aside). A `by` key
+/// outside the point takes the run's config value, so that sweeps which fixed a key to different
+/// values (one sweep at beta "corr", another at "zero") pool by it.
+fn split_point(record: &RunRecord, point: &[Setting], by: &[String]) -> anyhow::Result<(String, Vec<Setting>)> {
     // A `--by` key names a setting by its grid key or by its label's form.
     let names = |key: &str, s: &Setting| key == s.key || key == short_key(&s.key);
     let chosen = |s: &Setting| by.iter().any(|k| names(k, s));
-    if let Some(missing) = by.iter().find(|k| !point.iter().any(|s| names(k, s))) {
-        let keys: Vec<&str> = point.iter().map(|s| s.key.as_str()).filter(|k| *k != "env").collect();
-        anyhow::bail!(
-            "--by {missing}: run {} has no grid value for it ({}); name a key of the sweep's grid",
-            dir.display(),
-            if keys.is_empty() { "it is not a grid point of a sweep over other keys".to_owned() } else { format!("its grid keys: {}", keys.join(", ")) }
-        );
+    let leaves = config_leaves(&record.config);
+    let mut labelled: Vec<Setting> = point.iter().filter(|s| chosen(s)).cloned().collect();
+    for key in by.iter().filter(|k| !point.iter().any(|s| names(k, s))) {
+        let from_config = leaves.iter().find(|(leaf, _)| leaf == key || (leaf.starts_with("agent.") && short_key(leaf) == key));
+        match from_config {
+            Some((leaf, value)) if !labelled.iter().any(|s| s.key == *leaf) => labelled.push(Setting { key: leaf.clone(), value: value.clone() }),
+            Some(_) => {}
+            None => {
+                let keys: Vec<&str> = point.iter().map(|s| s.key.as_str()).filter(|k| *k != "env").collect();
+                anyhow::bail!(
+                    "--by {key}: run {} has no grid value for it ({}) and its config sets no such key; name a key of the sweep's grid or of the runs' configs",
+                    record.dir.display(),
+                    if keys.is_empty() {
+                        "it is not a grid point of a sweep over other keys".to_owned()
+                    } else {
+                        format!("its grid keys: {}", keys.join(", "))
+                    }
+                );
+            }
+        }
     }
     let pooled = point.iter().filter(|s| !chosen(s) && s.key != "env").cloned().collect();
     // The label lists the keys in the order `--by` gave them, each once.
-    let mut labelled: Vec<&Setting> = point.iter().filter(|s| chosen(s)).collect();
     labelled.sort_by_key(|s| by.iter().position(|k| names(k, s)));
-    Ok((point_label(labelled), pooled))
+    Ok((point_label(&labelled), pooled))
 }
 
 /// Whether the runs of one cell may differ in config key `key`: per-run keys, and the grid keys

@@ -561,6 +561,16 @@ fn report_tells_apart_two_sweeps_cells_of_one_grid_point_by_what_they_fixed() {
     // Alone, each sweep's labels are its grid points.
     let zero = stdout(&d2q(&["report", "studies/zero"], dir.path()));
     assert!(zero.contains("| lambda=2 |"), "{zero}");
+    // `--by beta` reads beta from the configs (no sweep's grid has it) and pools lambda in the
+    // beta=corr row; lambda and beta together give the four cells back.
+    let by_beta = stdout(&d2q(&["report", "studies", "--by", "beta", "--baseline", "beta=corr"], dir.path()));
+    assert!(by_beta.contains("mean ± std over 6 runs (`--by`"), "{by_beta}");
+    assert!(by_beta.lines().any(|l| l.starts_with("| beta=zero |")), "{by_beta}");
+    let both =
+        stdout(&d2q(&["report", "studies", "--by", "lambda", "--by", "beta", "--baseline", "lambda=2 beta=corr", "--bootstrap-reps", "2000"], dir.path()));
+    assert!(both.contains("| lambda=2 beta=zero | +20.00 (p=0.100"), "{both}");
+    // `--by lambda` alone would pool two betas into one row: refused, naming the key.
+    assert_one_line_error(&d2q(&["report", "studies", "--by", "lambda"], dir.path()), &["both `lambda=2` on Hopper-v5 but differ in `agent.beta`"]);
     // Two cells of one label that nothing outside the grid tells apart (a key one of them does
     // not set) are still one cell of two configs: refused.
     one_key_sweep(&dir.path().join("other"), "agent.lambda", &["2"], "lr = 0.01\n", &[130.0]);
