@@ -158,16 +158,17 @@ pub struct Comparison {
 const PERMUTATION_SEED: u64 = 0;
 
 /// Compares `cell` with `baseline` (same env), stratum by stratum: with `--by`, the runs of one
-/// grid point of the other keys are compared only with each other. `None` when no stratum holds
-/// runs of both (pooled rows over different settings of the other keys).
+/// grid point of the other keys are compared only with each other, and a stratum only one of the
+/// two has is left out of the difference, the test and the PoI (in an unbalanced design the
+/// difference is then of like with like, not of the one row's other settings). `None` when no
+/// stratum holds runs of both (pooled rows over different settings of the other keys).
 pub fn compare(cell: &Cell, baseline: &Cell, window: usize) -> Option<Comparison> {
     let (ours, theirs) = (scores_by_stratum(cell, window), scores_by_stratum(baseline, window));
-    let mut strata: Vec<statistics::Stratum> = ours
+    let strata: Vec<statistics::Stratum> = ours
         .iter()
-        .map(|(name, a)| statistics::Stratum { a: a.clone(), b: theirs.iter().find(|(n, _)| n == name).map_or(Vec::new(), |(_, b)| b.clone()) })
+        .filter_map(|(name, a)| theirs.iter().find(|(n, _)| n == name).map(|(_, b)| statistics::Stratum { a: a.clone(), b: b.clone() }))
         .collect();
-    strata.extend(theirs.iter().filter(|(n, _)| !ours.iter().any(|(o, _)| o == n)).map(|(_, b)| statistics::Stratum { a: Vec::new(), b: b.clone() }));
-    if !strata.iter().any(|s| !s.a.is_empty() && !s.b.is_empty()) {
+    if strata.is_empty() {
         return None;
     }
     Some(Comparison {
@@ -366,7 +367,7 @@ pub fn comparison_markdown(set: &RunSet, baseline: &str, comparisons: &[Comparis
         "\n## Against {baseline}\n\nEach row's mean max average return (window {window}) minus `{baseline}`'s; p: two-sided permutation test of \
          that difference (p= over every relabelling of the runs, p≈ over {} random ones where there are more than {}), labels exchanged only between runs of the \
          same stratum (the grid keys `--by` pools over); PoI: probability of improvement, the chance that a run of the row beats a run of \
-         `{baseline}` (ties count half; per stratum, averaged). A dash: no runs of both there (with `--by`: none in a common stratum).{}\n\n",
+         `{baseline}` (ties count half; per stratum, averaged). A dash: no runs of both there (with `--by`: none in a common stratum; strata only one of the two has are left out of the comparison).{}\n\n",
         statistics::PERMUTATION_RESAMPLES,
         statistics::EXACT_PERMUTATIONS,
         if comparisons.len() > 1 {

@@ -566,6 +566,9 @@ fn report_tells_apart_two_sweeps_cells_of_one_grid_point_by_what_they_fixed() {
     let by_beta = stdout(&d2q(&["report", "studies", "--by", "beta", "--baseline", "beta=corr"], dir.path()));
     assert!(by_beta.contains("mean ± std over 6 runs (`--by`"), "{by_beta}");
     assert!(by_beta.lines().any(|l| l.starts_with("| beta=zero |")), "{by_beta}");
+    // The rows share only the lambda=2 stratum, and only it is compared: {130, 131, 132} against
+    // {110, 111, 112}, not against beta=corr's mean over lambda 0 and 2 (106, which gives +25).
+    assert!(by_beta.contains("| beta=zero | +20.00 (p=0.100"), "{by_beta}");
     let both =
         stdout(&d2q(&["report", "studies", "--by", "lambda", "--by", "beta", "--baseline", "lambda=2 beta=corr", "--bootstrap-reps", "2000"], dir.path()));
     assert!(both.contains("| lambda=2 beta=zero | +20.00 (p=0.100"), "{both}");
