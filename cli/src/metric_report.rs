@@ -175,9 +175,10 @@ pub fn metric_markdown(set: &RunSet, key: &str, stats: &[MetricStats], window: u
     );
     out += &table(|s| &s.training);
     if let Some((baseline, comparisons)) = versus {
+        let several = comparisons.len() > 1;
         out += &format!(
-            "\n## `{key}` at the end against {baseline}\n\nEach row's mean end value minus `{baseline}`'s; p: two-sided permutation test, labels exchanged only within a stratum; Holm: adjusted over the {} comparisons.\n\n",
-            comparisons.len()
+            "\n## `{key}` at the end against {baseline}\n\nEach row's mean end value minus `{baseline}`'s, over the strata (with `--by`) both have; p: two-sided permutation test, labels exchanged only within a stratum{}.\n\n",
+            if several { format!("; Holm: adjusted over the {} comparisons", comparisons.len()) } else { String::new() }
         );
         out += &format!("| | {} |\n|---|{}\n", set.envs.join(" | "), "---|".repeat(set.envs.len()));
         for label in set.labels.iter().filter(|l| *l != baseline) {
@@ -186,12 +187,12 @@ pub fn metric_markdown(set: &RunSet, key: &str, stats: &[MetricStats], window: u
                 .iter()
                 .map(|env| match comparisons.iter().find(|c| c.label == *label && c.env == *env) {
                     Some(c) => format!(
-                        "{}{} (p{}{:.3}, Holm {:.3})",
+                        "{}{} (p{}{:.3}{})",
                         if c.test.difference >= 0.0 { "+" } else { "" },
                         significant(c.test.difference),
                         if c.test.exact { "=" } else { "≈" },
                         c.test.p_value,
-                        c.p_holm
+                        if several { format!(", Holm {:.3}", c.p_holm) } else { String::new() }
                     ),
                     None => "–".to_owned(),
                 })

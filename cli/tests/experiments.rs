@@ -732,6 +732,7 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     // Against a baseline: d2q's end bias minus td3's.
     let out = stdout(&d2q(&["report", dir, "--metric", "bias_mean", "--baseline", "td3", "--bootstrap-reps", "100"], root.path()));
     assert!(out.contains("| d2q | +4.000 (p="), "{out}");
+    assert!(!out.contains("Holm"), "one comparison has nothing to adjust over: {out}");
 
     let out = d2q(&["plot", dir, "--metric", "corr", "--out", "corr-figure"], root.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
