@@ -164,10 +164,8 @@ const PERMUTATION_SEED: u64 = 0;
 /// stratum holds runs of both (pooled rows over different settings of the other keys).
 pub fn compare(cell: &Cell, baseline: &Cell, window: usize) -> Option<Comparison> {
     let (ours, theirs) = (scores_by_stratum(cell, window), scores_by_stratum(baseline, window));
-    let strata: Vec<statistics::Stratum> = ours
-        .iter()
-        .filter_map(|(name, a)| theirs.iter().find(|(n, _)| n == name).map(|(_, b)| statistics::Stratum { a: a.clone(), b: b.clone() }))
-        .collect();
+    let strata: Vec<statistics::Stratum> =
+        ours.iter().filter_map(|(name, a)| theirs.iter().find(|(n, _)| n == name).map(|(_, b)| statistics::Stratum { a: a.clone(), b: b.clone() })).collect();
     if strata.is_empty() {
         return None;
     }
