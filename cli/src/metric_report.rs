@@ -9,6 +9,7 @@
 //! permutation test, labels exchanged within strata, Holm-adjusted over the table.
 
 use crate::metric_series;
+use crate::report::csv_number;
 use crate::run_set::{Cell, RunSet};
 use crate::statistics::{self, Interval, PermutationTest, Stratum};
 
@@ -79,7 +80,7 @@ fn by_stratum(runs: &[RunValues], value: impl Fn(&RunValues) -> f64) -> Vec<(Str
 fn summary(runs: &[RunValues], value: impl Fn(&RunValues) -> f64 + Copy, reps: usize) -> (f64, f64, Interval) {
     let strata: Vec<Vec<f64>> = by_stratum(runs, value).into_iter().map(|(_, v)| v).collect();
     let all = strata.concat();
-    (statistics::mean(&all), statistics::std(&all), statistics::stratified_bootstrap(&strata, statistics::mean, reps, 0.95, SEED))
+    (statistics::mean(&all), statistics::std(&all), statistics::bootstrap_interval(&strata, statistics::mean, reps, 0.95, SEED))
 }
 
 /// Every cell's numbers of `key`; cells whose runs do not log it are left out.
@@ -157,7 +158,7 @@ pub fn metric_markdown(set: &RunSet, key: &str, stats: &[MetricStats], window: u
                 .map(|env| match stats.iter().find(|s| s.label == *label && s.env == *env) {
                     Some(s) => {
                         let (mean, std, ci) = part(s);
-                        format!("{} ± {} [{}, {}] (n={})", significant(*mean), significant(*std), significant(ci.low), significant(ci.high), s.runs)
+                        format!("{} ± {} {} (n={})", significant(*mean), significant(*std), ci.bracket(s.runs, significant), s.runs)
                     }
                     None => "–".to_owned(),
                 })
@@ -217,12 +218,12 @@ pub fn metric_csv(stats: &[MetricStats], versus: Option<(&str, &[MetricCompariso
             s.runs,
             e.0,
             e.1,
-            e.2.low,
-            e.2.high,
+            csv_number(e.2.low),
+            csv_number(e.2.high),
             t.0,
             t.1,
-            t.2.low,
-            t.2.high
+            csv_number(t.2.low),
+            csv_number(t.2.high)
         );
         if let Some((baseline, comparisons)) = versus {
             out += &match comparisons.iter().find(|c| c.label == s.label && c.env == s.env) {

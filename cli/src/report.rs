@@ -128,7 +128,7 @@ pub fn cell_stats(cell: &Cell, window: usize, bootstrap_reps: usize, fail_below:
         seeds: scores.len(),
         max_average: (statistics::mean(&scores), statistics::std(&scores)),
         final_return: (statistics::mean(&finals), statistics::std(&finals)),
-        iqm: statistics::stratified_bootstrap(&strata, statistics::interquartile_mean, bootstrap_reps, 0.95, BOOTSTRAP_SEED),
+        iqm: statistics::bootstrap_interval(&strata, statistics::interquartile_mean, bootstrap_reps, 0.95, BOOTSTRAP_SEED),
         failures: fail_below.map(|below| {
             let best = |returns: Vec<f64>| returns.into_iter().fold(f64::NEG_INFINITY, f64::max);
             (below, cell.runs.iter().filter(|r| best(r.record.returns()) < below).count())
@@ -309,7 +309,7 @@ pub fn markdown(set: &RunSet, stats: &[CellStats], window: usize) -> String {
     out += "\n## Final return\n\nReturn of the last evaluation, mean ± std over seeds.\n\n";
     out += &table(set, stats, |s| s.final_return.0, |s| format!("{:.2} ± {:.2}", s.final_return.0, s.final_return.1));
     out += "\n## Interquartile mean\n\nIQM over seeds of the max average return, with its 95% stratified-bootstrap confidence interval (rliable).\n\n";
-    out += &table(set, stats, |s| s.iqm.estimate, |s| format!("{:.2} [{:.2}, {:.2}]", s.iqm.estimate, s.iqm.low, s.iqm.high));
+    out += &table(set, stats, |s| s.iqm.estimate, |s| format!("{:.2} {}", s.iqm.estimate, s.iqm.bracket(s.seeds, |x| format!("{x:.2}"))));
     if stats.iter().any(|s| s.failures.is_some()) {
         out += "\n## Failures\n\nRuns whose best evaluation return stayed under the threshold (`--fail-below`), of the cell's runs; the fewest per env in bold.\n\n";
         let failed = |s: &CellStats| s.failures.map_or(f64::NAN, |(_, n)| -(n as f64));
@@ -343,8 +343,8 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
             s.final_return.0,
             s.final_return.1,
             s.iqm.estimate,
-            s.iqm.low,
-            s.iqm.high
+            csv_number(s.iqm.low),
+            csv_number(s.iqm.high)
         );
         if let Some((baseline, comparisons)) = versus {
             out += &match comparisons.iter().find(|c| c.label == s.label && c.env == s.env) {
@@ -463,6 +463,15 @@ pub(crate) fn csv_field(text: &str) -> String {
         format!("\"{}\"", text.replace('"', "\"\""))
     } else {
         text.to_owned()
+    }
+}
+
+/// A number for a CSV cell: empty for NaN (an interval there is none of).
+pub(crate) fn csv_number(value: f64) -> String {
+    if value.is_nan() {
+        String::new()
+    } else {
+        value.to_string()
     }
 }
 

@@ -79,6 +79,35 @@ pub struct Interval {
     pub high: f64,
 }
 
+impl Interval {
+    /// Whether there is an interval: `false` from [`bootstrap_interval`] when every stratum
+    /// holds one run (`low` and `high` NaN).
+    pub fn is_defined(&self) -> bool {
+        !self.low.is_nan() && !self.high.is_nan()
+    }
+
+    /// `[low, high]` with `number` formatting both ends, or, without an interval, why not (`runs`
+    /// runs, one per stratum).
+    pub fn bracket(&self, runs: usize, number: impl Fn(f64) -> String) -> String {
+        match (self.is_defined(), runs) {
+            (true, _) => format!("[{}, {}]", number(self.low), number(self.high)),
+            (false, 1) => "[no interval: one run]".to_owned(),
+            (false, _) => "[no interval: one run per stratum]".to_owned(),
+        }
+    }
+}
+
+/// [`stratified_bootstrap`], or no interval (`low` and `high` NaN) where no task holds two runs:
+/// every resample would be the data itself, and an interval of zero width would read as
+/// certainty where there is one run of each.
+pub fn bootstrap_interval(tasks: &[Vec<f64>], statistic: fn(&[f64]) -> f64, reps: usize, confidence: f64, seed: u64) -> Interval {
+    if tasks.iter().all(|t| t.len() < 2) {
+        let pooled: Vec<f64> = tasks.concat();
+        return Interval { estimate: statistic(&pooled), low: f64::NAN, high: f64::NAN };
+    }
+    stratified_bootstrap(tasks, statistic, reps, confidence, seed)
+}
+
 /// Stratified bootstrap, `rliable`'s `StratifiedBootstrap` with the percentile interval: each of
 /// `reps` resamples draws, for every task (stratum) separately, as many runs as the task has,
 /// uniformly with replacement; `statistic` is applied to all drawn scores together, and the
@@ -346,6 +375,16 @@ mod tests {
         // task every resample is the data itself.
         let ci = stratified_bootstrap(&[vec![1.0], vec![5.0], vec![9.0]], mean, 200, 0.95, 0);
         assert_eq!(ci, Interval { estimate: 5.0, low: 5.0, high: 5.0 });
+        // Which bootstrap_interval does not call an interval.
+        let none = bootstrap_interval(&[vec![1.0], vec![5.0], vec![9.0]], mean, 200, 0.95, 0);
+        assert!(none.estimate == 5.0 && !none.is_defined(), "{none:?}");
+        assert_eq!(none.bracket(3, |x| format!("{x}")), "[no interval: one run per stratum]");
+        assert_eq!(bootstrap_interval(&[vec![4.0]], mean, 200, 0.95, 0).bracket(1, |x| format!("{x}")), "[no interval: one run]");
+        // One stratum of two runs is enough to resample.
+        let some = bootstrap_interval(&[vec![1.0], vec![5.0, 7.0]], mean, 200, 0.95, 0);
+        assert_eq!(some, stratified_bootstrap(&[vec![1.0], vec![5.0, 7.0]], mean, 200, 0.95, 0));
+        assert!(some.is_defined() && some.low < some.high, "{some:?}");
+        assert_eq!(some.bracket(3, |x| format!("{x:.1}")), format!("[{:.1}, {:.1}]", some.low, some.high));
         let a = stratified_bootstrap(&[vec![1.0, 2.0, 3.0, 10.0]], mean, 500, 0.95, 3);
         assert_eq!(a, stratified_bootstrap(&[vec![1.0, 2.0, 3.0, 10.0]], mean, 500, 0.95, 3), "seeded");
         assert!(a.low < a.estimate && a.estimate < a.high, "{a:?}");

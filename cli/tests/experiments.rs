@@ -72,7 +72,8 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
     assert_eq!(rows[0].join(","), "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best,fail_below,failures");
     let row = |label: &str, env: &str| rows.iter().find(|r| r[0] == label && r[1] == env).unwrap_or_else(|| panic!("{label} {env} in {csv}"));
-    let numbers = |r: &Vec<&str>| -> Vec<f64> { r[3..10].iter().map(|v| v.parse().unwrap()).collect() };
+    // An empty interval end (NaN): a cell of one run has no interval.
+    let numbers = |r: &Vec<&str>| -> Vec<f64> { r[3..10].iter().map(|v| if v.is_empty() { f64::NAN } else { v.parse().unwrap() }).collect() };
     let close = |a: f64, b: f64| (a - b).abs() < 1e-3;
 
     let d2q_hopper = row("d2q", "Hopper-v5");
@@ -90,6 +91,7 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     }
     let reacher = numbers(row("d2q", "Reacher-v5"));
     assert!(close(reacher[0], -6.75) && close(reacher[1], 0.0) && close(reacher[2], -4.5), "{reacher:?}");
+    assert!(close(reacher[4], -6.75) && reacher[5].is_nan() && reacher[6].is_nan(), "one run: its IQM, no interval: {reacher:?}");
     assert_eq!(rows.len(), 4, "three cells: {csv}");
 
     let markdown = fs::read_to_string(dir.path().join("table.md")).unwrap();
@@ -100,6 +102,7 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     assert_eq!(lines[first_table + 3], "| td3 | **120.00 ± 16.33** (n=3) | – |");
     assert!(markdown.contains("| d2q | **142.00 ± 35.44** | **-4.50 ± 0.00** (n=1) |"), "final return: D2Q best on Hopper:\n{markdown}");
     assert!(markdown.contains("| td3 | **120.00 [100.00, 140.00]** (n=3) | – |"), "IQM table:\n{markdown}");
+    assert!(markdown.contains("| **-6.75 [no interval: one run]** (n=1) |"), "IQM of one run:\n{markdown}");
 
     // Without --out the Markdown goes to stdout, and the same numbers come out again (seeded).
     let mut args: Vec<&str> = vec!["report"];
@@ -719,7 +722,7 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     let out = stdout(&d2q(&["report", dir, "--metric", "bias_mean", "--window", "2", "--bootstrap-reps", "100"], root.path()));
     assert!(out.contains("## `bias_mean` at the end") && out.contains("## `bias_mean` over training"), "{out}");
     assert!(out.contains("| d2q | 2.000 ± 1.000 [1.000, 3.000] (n=2) |"), "{out}");
-    assert!(out.contains("| td3 | -2.000 ± 0 [-2.000, -2.000] (n=1) |"), "{out}");
+    assert!(out.contains("| td3 | -2.000 ± 0 [no interval: one run] (n=1) |"), "{out}");
     // corr, a train metric: at the end (window 1) d2q 0.2 ± 0.1; over training (0.5 + 0.1) / 2 and (0.5 + 0.3) / 2.
     let out = stdout(&d2q(&["report", dir, "--metric", "corr", "--window", "1", "--bootstrap-reps", "100", "--csv"], root.path()));
     let d2q_row = out.lines().find(|l| l.starts_with("d2q,")).unwrap();
