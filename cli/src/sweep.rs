@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 
 use d2q_framework::checkpoint::Checkpoints;
 use d2q_framework::config::{Override, RunConfig};
-use d2q_framework::run::dir_lock::{DirLock, LOCK_FILE};
+use d2q_framework::run::dir_lock::{self, DirLock, LOCK_FILE};
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::manifest::{Axis, Manifest, ManifestRun, RunStatus};
@@ -194,6 +194,30 @@ fn find(run_dir: &Path, config: &RunConfig) -> anyhow::Result<Result<Found, RunC
     })
 }
 
+/// What `--dry-run` says of one run: what a sweep would do with it, and for an unfinished run
+/// how far it got, its newest checkpoint, and whether a process trains it right now.
+fn dry_run_line(run_dir: &Path, config: &RunConfig, found: Found) -> anyhow::Result<String> {
+    use indicatif::HumanCount;
+    if matches!(found, Found::Nothing | Found::Finished) {
+        return Ok((if found == Found::Nothing { "train" } else { "skip (finished)" }).to_owned());
+    }
+    let evaluated = RunRecord::read(run_dir).ok().and_then(|r| r.curve.last().map(|&(step, _)| step));
+    let checkpoint = Checkpoints::new(run_dir, 1).list()?.last().map(|(step, _)| *step);
+    let reached = match evaluated {
+        Some(step) => format!("evaluated at step {} of {}", HumanCount(step), HumanCount(config.steps)),
+        None => format!("not yet evaluated, of {} steps", HumanCount(config.steps)),
+    };
+    let saved = match (found, checkpoint) {
+        (Found::Resumable, Some(step)) => format!("newest checkpoint at step {}", HumanCount(step)),
+        _ => "no checkpoint to resume from".to_owned(),
+    };
+    Ok(match dir_lock::holder(run_dir) {
+        Some(holder) => format!("training now (d2q {holder}): {reached}, {saved}"),
+        None if found == Found::Resumable => format!("resume: unfinished, {reached}, {saved}"),
+        None => format!("train again from step 0: unfinished, {reached}, {saved}"),
+    })
+}
+
 /// Runs `d2q sweep`.
 pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.jobs != Some(0), "--jobs 0: at least one run must train at a time; give --jobs 1 or more");
@@ -213,14 +237,11 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
     };
 
     if args.dry_run {
+        if let Some(holder) = dir_lock::holder(&dir) {
+            println!("a sweep is writing {} now (d2q {holder}); where its runs stand:", dir.display());
+        }
         for (run, found) in runs.iter().zip(&found) {
-            let what = match found {
-                Found::Nothing => "train",
-                Found::Resumable => "resume (unfinished, has a checkpoint)",
-                Found::Unfinished => "train again (unfinished)",
-                Found::Finished => "skip (finished)",
-            };
-            println!("{}  {what}", run.name);
+            println!("{}  {}", run.name, dry_run_line(&dir.join("runs").join(&run.name), &run.config, *found)?);
         }
         println!("{} in {}: {} to train, {} finished", count_runs(runs.len()), dir.display(), to_train.len(), runs.len() - to_train.len());
         return Ok(());

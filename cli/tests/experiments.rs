@@ -3,6 +3,7 @@
 //! twice, the paper's sweep file, and bad input (one-line errors, nothing written).
 
 use d2q_framework::config;
+use d2q_framework::run::dir_lock::DirLock;
 use d2q_framework::trainer::{self, TrainOptions};
 use std::fs;
 use std::path::{Path, PathBuf};
@@ -262,11 +263,18 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
     let eval = sweep.join("runs/lambda2_seed1/eval.csv");
     let text = fs::read_to_string(&eval).unwrap();
     fs::write(&eval, text.lines().take(3).map(|l| format!("{l}\n")).collect::<String>()).unwrap();
+    let mut dry_run = args.to_vec();
+    dry_run.push("--dry-run");
+    let printed = stdout(&d2q(&dry_run, dir.path()));
+    assert!(
+        printed.contains("lambda2_seed1  train again from step 0: unfinished, evaluated at step 100 of 300, no checkpoint to resume from"),
+        "its only checkpoint is of the end: {printed}"
+    );
     let printed = stdout(&d2q(&args, dir.path()));
     assert!(printed.contains("4 runs: 1 trained now, 3 already finished, 0 failed"), "{printed}");
     assert_eq!(fs::read_to_string(&eval).unwrap(), text, "the same seed trains to the same curve");
 
-    // A run stopped part-way with a checkpoint resumes from it, to the same curve.
+    // A run stopped part-way (its interrupt checkpoint at 150) resumes from it, to the same curve.
     let run_dir = sweep.join("runs/lambda0_seed0");
     let finished = fs::read_to_string(run_dir.join("eval.csv")).unwrap();
     d2q_cli::link_plugins();
@@ -275,7 +283,19 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
     let err = trainer::train(&config, &run_dir, &options).unwrap_err();
     assert!(err.to_string().starts_with("interrupted after step 150"), "{err}");
     let printed = stdout(&d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--out", "sw", "--dry-run"], dir.path()));
-    assert!(printed.contains("lambda0_seed0  resume (unfinished, has a checkpoint)"), "{printed}");
+    assert!(printed.contains("lambda0_seed0  resume: unfinished, evaluated at step 100 of 300, newest checkpoint at step 150"), "{printed}");
+    // While processes write the run and the sweep directory, the dry run says so and takes
+    // nothing from them (a real sweep would find both locks held).
+    {
+        let _run = DirLock::acquire(&run_dir, "run directory").unwrap();
+        let _sweep = DirLock::acquire(&sweep, "sweep directory").unwrap();
+        let printed = stdout(&d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--out", "sw", "--dry-run"], dir.path()));
+        let holder = format!("(d2q pid {} on ", std::process::id());
+        assert!(printed.starts_with(&format!("a sweep is writing sw now {holder}")), "{printed}");
+        assert!(printed.contains(&format!("lambda0_seed0  training now {holder}")), "{printed}");
+        assert!(printed.contains("): evaluated at step 100 of 300, newest checkpoint at step 150\n"), "{printed}");
+        assert!(printed.contains("lambda2_seed0  skip (finished)\n"), "{printed}");
+    }
     let printed = stdout(&d2q(&args, dir.path()));
     assert!(printed.contains("4 runs: 1 trained now, 3 already finished, 0 failed"), "{printed}");
     assert_eq!(fs::read_to_string(run_dir.join("eval.csv")).unwrap(), finished, "resumed to the same curve");

@@ -89,6 +89,38 @@ impl Drop for DirLock {
     }
 }
 
+/// Who holds `dir`'s lock now: the holder line of its lock file (`pid 1234 on host-a since ...`)
+/// while a process holds the lock, `None` when none does. Read without taking the lock (a probe
+/// that took it could refuse a writer starting at that instant): from Linux's `/proc/locks`, so
+/// `None` also where that file is missing, and for a lock held from another host of a shared
+/// filesystem (this kernel's table lists its own processes' locks only).
+pub fn holder(dir: &Path) -> Option<String> {
+    use std::os::unix::fs::MetadataExt;
+    let path = dir.join(LOCK_FILE);
+    let meta = fs::metadata(&path).ok()?;
+    // /proc/locks names a file as `MAJOR:MINOR:INODE`, the device numbers in hex.
+    let (major, minor) = (libc::major(meta.dev()), libc::minor(meta.dev()));
+    let locks = fs::read_to_string("/proc/locks").ok()?;
+    let held = locks_hold(&locks, major, minor, meta.ino());
+    held.then(|| fs::read_to_string(&path).map(|line| line.trim().to_owned()).unwrap_or_default()).map(|line| {
+        if line.is_empty() {
+            "another process".to_owned()
+        } else {
+            line
+        }
+    })
+}
+
+/// Whether the `/proc/locks` table `locks` lists a granted `flock` on the file `major:minor:inode`.
+fn locks_hold(locks: &str, major: u32, minor: u32, inode: u64) -> bool {
+    let file = format!("{major:02x}:{minor:02x}:{inode}");
+    locks.lines().any(|line| {
+        // `1: FLOCK  ADVISORY  WRITE 16209 fe:00:5457960 0 EOF`; a waiter's line has `->` after the number.
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        fields.get(1) == Some(&"FLOCK") && fields.get(5) == Some(&file.as_str())
+    })
+}
+
 /// This machine's host name (`/proc/sys/kernel/hostname`), or `unknown-host`.
 fn this_host() -> String {
     fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_owned()).ok().filter(|h| !h.is_empty()).unwrap_or_else(|| "unknown-host".into())
@@ -147,6 +179,34 @@ mod tests {
         let again = DirLock::acquire(&run, "run directory").unwrap();
         drop(again);
         assert!(run.join("eval.csv").is_file(), "a directory with files stays");
+    }
+
+    #[test]
+    fn the_holder_is_read_without_taking_the_lock() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = dir.path().join("run");
+        assert_eq!(holder(&run), None, "no lock file");
+        let lock = DirLock::acquire(&run, "run directory").unwrap();
+        fs::write(run.join("eval.csv"), "step\n").unwrap();
+        let held = holder(&run).expect("held by this process");
+        assert!(held.starts_with(&format!("pid {} on ", std::process::id())), "{held}");
+        // Asking took nothing: another writer is still refused, and the holder still holds.
+        assert!(DirLock::acquire(&run, "run directory").is_err());
+        assert_eq!(holder(&run), Some(held));
+        drop(lock);
+        assert_eq!(holder(&run), None, "the file stays, the lock is gone");
+        assert!(run.join(LOCK_FILE).is_file());
+    }
+
+    #[test]
+    fn proc_locks_lines_name_the_file_by_hex_device_and_inode() {
+        let table =
+            "1: FLOCK  ADVISORY  WRITE 16209 fe:00:5457960 0 EOF\n2: POSIX  ADVISORY  WRITE 99 fe:00:77 0 EOF\n3: -> FLOCK  ADVISORY  WRITE 5 fe:00:88 0 EOF\n";
+        assert!(locks_hold(table, 254, 0, 5_457_960));
+        assert!(!locks_hold(table, 254, 1, 5_457_960), "another device");
+        assert!(!locks_hold(table, 254, 0, 77), "a POSIX lock is not d2q's");
+        assert!(!locks_hold(table, 254, 0, 88), "a waiter holds nothing");
+        assert!(!locks_hold("", 254, 0, 5_457_960));
     }
 
     #[test]
