@@ -207,11 +207,13 @@ fn dry_run_line(run_dir: &Path, config: &RunConfig, found: Found) -> anyhow::Res
         Some(step) => format!("evaluated at step {} of {}", HumanCount(step), HumanCount(config.steps)),
         None => format!("not yet evaluated, of {} steps", HumanCount(config.steps)),
     };
+    let holder = dir_lock::holder(run_dir);
     let saved = match (found, checkpoint) {
         (Found::Resumable, Some(step)) => format!("newest checkpoint at step {}", HumanCount(step)),
+        _ if holder.is_some() => "no checkpoint yet".to_owned(),
         _ => "no checkpoint to resume from".to_owned(),
     };
-    Ok(match dir_lock::holder(run_dir) {
+    Ok(match holder {
         Some(holder) => format!("training now (d2q {holder}): {reached}, {saved}"),
         None if found == Found::Resumable => format!("resume: unfinished, {reached}, {saved}"),
         None => format!("train again from step 0: unfinished, {reached}, {saved}"),
