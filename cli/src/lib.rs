@@ -8,6 +8,7 @@
 
 pub mod eval;
 pub mod gif_video;
+pub mod interval_plot;
 pub mod manifest;
 pub mod metric_report;
 pub mod metric_series;

@@ -13,9 +13,11 @@ use std::sync::OnceLock;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
+use crate::interval_plot;
 use crate::manifest::{display_value, Setting, MANIFEST_FILE};
 use crate::metric_series;
 use crate::output_file;
+use crate::report;
 use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics;
 
@@ -37,6 +39,9 @@ pub struct PlotArgs {
     /// Plot this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, return_std, ...) or a metrics.jsonl key (corr, beta, q1_mean, critic_loss, ...), smoothed by --window over its logged values [default FILE: DIR/KEY].
     #[arg(long, value_name = "KEY")]
     pub metric: Option<String>,
+    /// Draw the report's estimates with their 95% intervals instead of curves, a row per label: the IQM of the max average return, or with --metric the metric's mean at the end (over its last --window values) [default FILE: DIR/intervals, DIR/KEY-intervals].
+    #[arg(long, conflicts_with = "seeds")]
+    pub intervals: bool,
 }
 
 /// Pixels of one panel.
@@ -44,9 +49,9 @@ const PANEL: (u32, u32) = (560, 420);
 /// Panels per row.
 const COLUMNS: usize = 3;
 /// The font family the plots use, registered from the embedded DejaVu Sans.
-const FONT: &str = "sans-serif";
+pub(crate) const FONT: &str = "sans-serif";
 /// Line colours (matplotlib's tab10), one per label in order.
-const COLOURS: [RGBColor; 10] = [
+pub(crate) const COLOURS: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -103,13 +108,26 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
             _ => out.clone(),
         },
         None => {
-            let name = args.metric.as_deref().unwrap_or("learning-curves");
+            let name = match (&args.metric, args.intervals) {
+                (Some(key), true) => format!("{key}-intervals"),
+                (Some(key), false) => key.clone(),
+                (None, true) => "intervals".to_owned(),
+                (None, false) => "learning-curves".to_owned(),
+            };
             match args.runs.dirs.as_slice() {
                 [dir] if dir.join(MANIFEST_FILE).is_file() => dir.join(name),
                 _ => PathBuf::from(name),
             }
         }
     };
+    if args.intervals {
+        let figure = match &args.metric {
+            Some(key) => interval_plot::metric_intervals(&set, key, args.runs.window, report::BOOTSTRAP_REPS)?,
+            None => interval_plot::return_intervals(&set, args.runs.window, report::BOOTSTRAP_REPS),
+        };
+        let files = vec![(with_suffix(&stem, "png"), render_png(&figure)?), (with_suffix(&stem, "svg"), render_svg(&figure)?.into_bytes())];
+        return write_and_say(&files);
+    }
     let curves = match &args.metric {
         Some(key) => metric_curves(&set, key, args.runs.window, args.seeds)?,
         None => learning_curves(&set, args.runs.window, args.seeds),
@@ -124,7 +142,12 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
         files.push((with_suffix(stem, "png"), render_png(figure)?));
         files.push((with_suffix(stem, "svg"), render_svg(figure)?.into_bytes()));
     }
-    output_file::write_all_or_nothing(&files)?;
+    write_and_say(&files)
+}
+
+/// Writes every file or none and says which.
+fn write_and_say(files: &[(PathBuf, Vec<u8>)]) -> anyhow::Result<()> {
+    output_file::write_all_or_nothing(files)?;
     let names: Vec<String> = files.iter().map(|(p, _)| p.display().to_string()).collect();
     println!("wrote {}", names.join(", "));
     Ok(())
@@ -266,20 +289,35 @@ fn register_font() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn size(figure: &Figure) -> (u32, u32) {
-    let columns = figure.panels.len().clamp(1, COLUMNS);
-    let rows = figure.panels.len().div_ceil(COLUMNS).max(1);
-    (PANEL.0 * columns as u32, PANEL.1 * rows as u32)
+/// A figure `d2q plot` renders: its size in pixels and how it draws itself.
+pub trait Drawing {
+    /// Width and height in pixels.
+    fn size(&self) -> (u32, u32);
+    /// Draws the figure on `root`.
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>>;
+}
+
+impl Drawing for Figure {
+    /// Panels of [`PANEL`] pixels, [`COLUMNS`] to a row.
+    fn size(&self) -> (u32, u32) {
+        let columns = self.panels.len().clamp(1, COLUMNS);
+        let rows = self.panels.len().div_ceil(COLUMNS).max(1);
+        (PANEL.0 * columns as u32, PANEL.1 * rows as u32)
+    }
+
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+        draw_curves(root, self)
+    }
 }
 
 /// The figure as PNG bytes.
-pub fn render_png(figure: &Figure) -> anyhow::Result<Vec<u8>> {
+pub fn render_png(figure: &impl Drawing) -> anyhow::Result<Vec<u8>> {
     register_font()?;
-    let (width, height) = size(figure);
+    let (width, height) = figure.size();
     let mut pixels = vec![0u8; width as usize * height as usize * 3];
     {
         let root = BitMapBackend::with_buffer(&mut pixels, (width, height)).into_drawing_area();
-        draw(&root, figure).map_err(|e| anyhow::anyhow!("drawing the PNG failed: {e}"))?;
+        figure.draw(&root).map_err(|e| anyhow::anyhow!("drawing the PNG failed: {e}"))?;
         root.present().map_err(|e| anyhow::anyhow!("drawing the PNG failed: {e}"))?;
     }
     let mut bytes = Vec::new();
@@ -293,12 +331,12 @@ pub fn render_png(figure: &Figure) -> anyhow::Result<Vec<u8>> {
 }
 
 /// The figure as an SVG document.
-pub fn render_svg(figure: &Figure) -> anyhow::Result<String> {
+pub fn render_svg(figure: &impl Drawing) -> anyhow::Result<String> {
     register_font()?;
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, size(figure)).into_drawing_area();
-        draw(&root, figure).map_err(|e| anyhow::anyhow!("drawing the SVG failed: {e}"))?;
+        let root = SVGBackend::with_string(&mut svg, figure.size()).into_drawing_area();
+        figure.draw(&root).map_err(|e| anyhow::anyhow!("drawing the SVG failed: {e}"))?;
         root.present().map_err(|e| anyhow::anyhow!("drawing the SVG failed: {e}"))?;
     }
     Ok(svg)
@@ -316,7 +354,7 @@ fn format_steps(x: f64) -> String {
 }
 
 /// Decimals that tell apart the ticks of `range` (about ten of them).
-fn tick_decimals(range: &std::ops::Range<f64>) -> usize {
+pub(crate) fn tick_decimals(range: &std::ops::Range<f64>) -> usize {
     let step = (range.end - range.start).abs() / 10.0;
     if step > 0.0 && step < 1.0 {
         (-step.log10().floor()) as usize
@@ -326,12 +364,12 @@ fn tick_decimals(range: &std::ops::Range<f64>) -> usize {
 }
 
 /// A tick label with `decimals` decimals.
-fn format_tick(value: f64, decimals: usize) -> String {
+pub(crate) fn format_tick(value: f64, decimals: usize) -> String {
     format!("{value:.decimals$}")
 }
 
 /// A range around `[low, high]` with 5% margins (one unit each way when they are equal).
-fn padded(low: f64, high: f64) -> std::ops::Range<f64> {
+pub(crate) fn padded(low: f64, high: f64) -> std::ops::Range<f64> {
     if (high - low).abs() < 1e-12 {
         return low - 1.0..high + 1.0;
     }
@@ -339,7 +377,7 @@ fn padded(low: f64, high: f64) -> std::ops::Range<f64> {
     low - margin..high + margin
 }
 
-fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figure) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
     let columns = figure.panels.len().clamp(1, COLUMNS);
     let rows = figure.panels.len().div_ceil(COLUMNS).max(1);

@@ -38,7 +38,7 @@ pub struct ReportArgs {
     #[arg(long)]
     pub csv: bool,
     /// Bootstrap resamples of the IQM's confidence interval (rliable's default: 50000).
-    #[arg(long, default_value_t = 50_000, value_name = "N")]
+    #[arg(long, default_value_t = BOOTSTRAP_REPS, value_name = "N")]
     pub bootstrap_reps: usize,
     /// Runs whose evaluation curve is not complete: refuse them, skip them, or use what they have.
     #[arg(long, value_enum, default_value_t = Unfinished::Error)]
@@ -99,6 +99,9 @@ pub struct CellStats {
     /// return stayed under it.
     pub failures: Option<(f64, usize)>,
 }
+
+/// Bootstrap resamples of an interval unless `--bootstrap-reps` says otherwise (rliable's).
+pub const BOOTSTRAP_REPS: usize = 50_000;
 
 /// Seed of the bootstrap, fixed so a report is reproducible.
 const BOOTSTRAP_SEED: u64 = 0;

@@ -110,6 +110,16 @@ fn report_gives_the_hand_worked_numbers_of_synthetic_runs() {
     args.extend(runs.iter().map(String::as_str));
     assert_eq!(stdout(&d2q(&args, dir.path())), markdown);
     assert!(!markdown.contains("## Failures"), "no failure table without --fail-below");
+    // The IQM with its interval as a figure: a panel per env, a row per label with its runs.
+    let mut plot: Vec<&str> = vec!["plot", "--intervals", "--out", "iqm"];
+    plot.extend(runs.iter().map(String::as_str));
+    let out = d2q(&plot, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let svg = fs::read_to_string(dir.path().join("iqm.svg")).unwrap();
+    for text in ["Hopper-v5", "Reacher-v5", "d2q (n=5)", "td3 (n=3)", "d2q (n=1)", "IQM of the max average return"] {
+        assert!(svg.contains(text), "{text} in the figure");
+    }
+    assert!(png_facts(&dir.path().join("iqm.png"), [255, 127, 14]).3, "td3's interval [100, 140] is drawn");
 
     // Failures: runs whose best evaluation stays under the env's threshold. D2Q on Hopper: the
     // best evaluations are 500, 120, 130, 140 and 210, so one is under 125; TD3's 100 and 120
@@ -760,6 +770,17 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     let out = d2q(&["plot", dir, "--metric", "corr", "--out", "corr-figure"], root.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(png_facts(&root.path().join("corr-figure.png"), [31, 119, 180]).3, "the first label's line is drawn");
+    // The report's end values as intervals: d2q's two runs (1 and 3) have a bar in its colour,
+    // td3's one run a dot and no bar; the labels carry their runs.
+    let out = d2q(&["plot", dir, "--metric", "bias_mean", "--window", "2", "--intervals", "--out", "bias-intervals"], root.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let png = root.path().join("bias-intervals.png");
+    assert!(png_facts(&png, [31, 119, 180]).3, "d2q's interval is drawn");
+    assert!(!png_facts(&png, [255, 127, 14]).3, "td3's one run has no interval");
+    let svg = fs::read_to_string(root.path().join("bias-intervals.svg")).unwrap();
+    assert!(svg.contains("d2q (n=2)") && svg.contains("td3 (n=1)"), "{svg}");
+    let out = d2q(&["plot", dir, "--intervals", "--seeds"], root.path());
+    assert_one_line_error(&out, &["--intervals", "--seeds"]);
 
     let before = snapshot(root.path());
     let out = d2q(&["report", dir, "--metric", "bias_man"], root.path());
