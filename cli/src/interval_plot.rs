@@ -12,6 +12,7 @@ use crate::metric_report;
 use crate::plot::{format_tick, padded, tick_decimals, Drawing, COLOURS, FONT};
 use crate::report;
 use crate::run_set::RunSet;
+use crate::statistics::Interval;
 
 /// One row of a panel: a label's estimate and its interval.
 #[derive(Clone, Debug, PartialEq)]
@@ -44,28 +45,24 @@ pub struct IntervalFigure {
     pub x_label: String,
 }
 
-fn row(label: &str, colour: usize, runs: usize, ci: &crate::statistics::Interval) -> IntervalRow {
-    IntervalRow { label: format!("{label} (n={runs})"), colour, estimate: ci.estimate, interval: ci.is_defined().then_some((ci.low, ci.high)) }
+/// A panel per env and in it a row per label that `estimate` gives `(runs, interval)` for, in the
+/// labels' order (colours by label index, as in the learning curves).
+fn panels(set: &RunSet, estimate: impl Fn(&str, &str) -> Option<(usize, Interval)>) -> Vec<IntervalPanel> {
+    let row = |colour: usize, label: &str, (runs, ci): (usize, Interval)| IntervalRow {
+        label: format!("{label} (n={runs})"),
+        colour,
+        estimate: ci.estimate,
+        interval: ci.is_defined().then_some((ci.low, ci.high)),
+    };
+    let rows = |env: &str| set.labels.iter().enumerate().filter_map(|(colour, label)| estimate(label, env).map(|e| row(colour, label, e))).collect();
+    set.envs.iter().map(|env| IntervalPanel { title: env.clone(), rows: rows(env) }).collect()
 }
 
 /// The IQM of each cell's max average return over `window` evaluations with its interval, as
 /// `d2q report` computes them (`reps` bootstrap resamples).
 pub fn return_intervals(set: &RunSet, window: usize, reps: usize) -> IntervalFigure {
-    let panels = set
-        .envs
-        .iter()
-        .map(|env| IntervalPanel {
-            title: env.clone(),
-            rows: set
-                .labels
-                .iter()
-                .enumerate()
-                .filter_map(|(colour, label)| set.cell(label, env).map(|cell| (colour, label, report::cell_stats(cell, window, reps, None))))
-                .map(|(colour, label, stats)| row(label, colour, stats.seeds, &stats.iqm))
-                .collect(),
-        })
-        .collect();
-    IntervalFigure { panels, x_label: format!("IQM of the max average return (window {window}), 95% CI") }
+    let iqm = |label: &str, env: &str| set.cell(label, env).map(|cell| report::cell_stats(cell, window, reps, None)).map(|s| (s.seeds, s.iqm));
+    IntervalFigure { panels: panels(set, iqm), x_label: format!("IQM of the max average return (window {window}), 95% CI") }
 }
 
 /// The mean over each cell's runs of `key` at the end (the mean of its last `window` values)
@@ -76,20 +73,8 @@ pub fn return_intervals(set: &RunSet, window: usize, reps: usize) -> IntervalFig
 /// When no run logs `key` (naming what they log), or a log cannot be read.
 pub fn metric_intervals(set: &RunSet, key: &str, window: usize, reps: usize) -> anyhow::Result<IntervalFigure> {
     let stats = metric_report::metric_stats(set, key, window, reps)?;
-    let panels = set
-        .envs
-        .iter()
-        .map(|env| IntervalPanel {
-            title: env.clone(),
-            rows: set
-                .labels
-                .iter()
-                .enumerate()
-                .filter_map(|(colour, label)| stats.iter().find(|s| s.label == *label && s.env == *env).map(|s| row(label, colour, s.runs, &s.end.2)))
-                .collect(),
-        })
-        .collect();
-    Ok(IntervalFigure { panels, x_label: format!("{key}, mean of the last {window} values: mean over runs, 95% CI") })
+    let end = |label: &str, env: &str| stats.iter().find(|s| s.label == label && s.env == env).map(|s| (s.runs, s.end.2));
+    Ok(IntervalFigure { panels: panels(set, end), x_label: format!("{key}, mean of the last {window} values: mean over runs, 95% CI") })
 }
 
 impl Drawing for IntervalFigure {
