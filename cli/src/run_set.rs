@@ -15,6 +15,7 @@
 //! its runs may differ in those keys too, and each run keeps the rest of its point as its stratum.
 //! A `--by` key outside a run's grid point is read from its config (sweeps that fixed it).
 
+use d2q_framework::run::dir_lock;
 use std::path::{Path, PathBuf};
 
 use crate::manifest::{point_label, short_key, Manifest, Setting};
@@ -152,9 +153,13 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
         if !complete {
             match unfinished {
                 Unfinished::Error => anyhow::bail!(
-                    "run {} is unfinished ({}); finish it (running the same d2q sweep again trains it), or pass --unfinished skip or --unfinished include",
+                    "run {} is unfinished ({}); {}, or pass --unfinished skip or --unfinished include",
                     dir.display(),
-                    record.as_ref().map_or("not started".to_owned(), |r| format!("evaluated up to step {} of {}", r.last_step(), r.config.steps))
+                    record.as_ref().map_or("not started".to_owned(), |r| format!("evaluated up to step {} of {}", r.last_step(), r.config.steps)),
+                    match dir_lock::holder(&dir) {
+                        Some(holder) => format!("d2q {holder} is training it now: wait for it"),
+                        None => "finish it (running the same d2q sweep again trains it)".to_owned(),
+                    }
                 ),
                 Unfinished::Skip => {
                     set.skipped += 1;

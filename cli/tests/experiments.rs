@@ -648,7 +648,13 @@ fn report_refuses_runs_that_do_not_belong_in_one_table_and_keeps_the_old_report(
     // An unfinished run, and eval.csv that does not match its config.
     let unfinished = synthetic_run(&root.join("unfinished"), "d2q", "Hopper-v5", 1, &curve, "");
     fs::write(unfinished.join("config.toml"), "algo = \"d2q\"\nenv = \"Hopper-v5\"\nsteps = 20\nseed = 1\neval_every = 5\n").unwrap();
-    assert_one_line_error(&report(&[&a, &unfinished]), &["unfinished", "up to step 10 of 20", "--unfinished skip"]);
+    assert_one_line_error(&report(&[&a, &unfinished]), &["unfinished", "up to step 10 of 20", "running the same d2q sweep again", "--unfinished skip"]);
+    {
+        // While a process trains it, the error says to wait for that process.
+        let _training = DirLock::acquire(&unfinished, "run directory").unwrap();
+        let holder = format!("d2q pid {} on ", std::process::id());
+        assert_one_line_error(&report(&[&a, &unfinished]), &["up to step 10 of 20", &holder, "is training it now: wait for it", "--unfinished skip"]);
+    }
     let garbled = synthetic_run(&root.join("garbled"), "d2q", "Hopper-v5", 1, &curve, "");
     fs::write(garbled.join("eval.csv"), "step,return_mean,return_std,length_mean\n0,1,0,1\n7,2,0,1\n").unwrap();
     assert_one_line_error(&report(&[&a, &garbled]), &["eval.csv: row 3 is step 7", "different runs"]);
