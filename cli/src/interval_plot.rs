@@ -2,7 +2,7 @@
 //! `plot_interval_estimates` draws them: a panel per env, a row per label, a dot at the estimate
 //! and a bar across its stratified-bootstrap interval. Of the return: the IQM of the max average
 //! return (the report's IQM column); with `--metric KEY`: the mean over runs of the metric at the
-//! end (the report's "at the end" table). A cell of one run per stratum has no interval and is
+//! end or, with `--at training`, over training (the report's two tables). A cell of one run per stratum has no interval and is
 //! drawn as a dot alone, as the report writes `[no interval: ...]`.
 
 use plotters::coord::Shift;
@@ -65,16 +65,33 @@ pub fn return_intervals(set: &RunSet, window: usize, reps: usize) -> IntervalFig
     IntervalFigure { panels: panels(set, iqm), x_label: format!("IQM of the max average return (window {window}), 95% CI") }
 }
 
-/// The mean over each cell's runs of `key` at the end (the mean of its last `window` values)
-/// with its interval, as `d2q report --metric` computes them; cells whose runs do not log `key`
-/// are left out.
+/// Which of a run's two values of a metric: as `d2q report --metric`'s two tables.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Part {
+    /// At the end: the mean of its last `--window` logged values.
+    #[default]
+    End,
+    /// Its mean over all its logged values.
+    Training,
+}
+
+/// The mean over each cell's runs of `key` at the end (the mean of its last `window` values) or
+/// over training, with its interval, as `d2q report --metric` computes them; cells whose runs do
+/// not log `key` are left out.
 ///
 /// # Errors
 /// When no run logs `key` (naming what they log), or a log cannot be read.
-pub fn metric_intervals(set: &RunSet, key: &str, window: usize, reps: usize) -> anyhow::Result<IntervalFigure> {
+pub fn metric_intervals(set: &RunSet, key: &str, part: Part, window: usize, reps: usize) -> anyhow::Result<IntervalFigure> {
     let stats = metric_report::metric_stats(set, key, window, reps)?;
-    let end = |label: &str, env: &str| stats.iter().find(|s| s.label == label && s.env == env).map(|s| (s.runs, s.end.2));
-    Ok(IntervalFigure { panels: panels(set, end), x_label: format!("{key}, mean of the last {window} values: mean over runs, 95% CI") })
+    let value = |label: &str, env: &str| {
+        let s = stats.iter().find(|s| s.label == label && s.env == env)?;
+        Some((s.runs, if part == Part::End { s.end.2 } else { s.training.2 }))
+    };
+    let what = match part {
+        Part::End => format!("mean of the last {window} values"),
+        Part::Training => "mean over training".to_owned(),
+    };
+    Ok(IntervalFigure { panels: panels(set, value), x_label: format!("{key}, {what}: mean over runs, 95% CI") })
 }
 
 impl Drawing for IntervalFigure {

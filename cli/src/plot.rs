@@ -42,6 +42,9 @@ pub struct PlotArgs {
     /// Draw the report's estimates with their 95% intervals instead of curves, a row per label: the IQM of the max average return, or with --metric the metric's mean at the end (over its last --window values) [default FILE: DIR/intervals, DIR/KEY-intervals].
     #[arg(long, conflicts_with = "seeds")]
     pub intervals: bool,
+    /// With --intervals and --metric: the metric's value at the end (its last --window values) or its mean over training, as the report's two tables.
+    #[arg(long, value_enum, default_value_t = interval_plot::Part::End, requires = "intervals")]
+    pub at: interval_plot::Part,
 }
 
 /// Pixels of one panel.
@@ -109,6 +112,7 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
         },
         None => {
             let name = match (&args.metric, args.intervals) {
+                (Some(key), true) if args.at == interval_plot::Part::Training => format!("{key}-training-intervals"),
                 (Some(key), true) => format!("{key}-intervals"),
                 (Some(key), false) => key.clone(),
                 (None, true) => "intervals".to_owned(),
@@ -121,8 +125,12 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
         }
     };
     if args.intervals {
+        anyhow::ensure!(
+            args.metric.is_some() || args.at == interval_plot::Part::End,
+            "--at training is the mean of a --metric over training; the return's intervals are of the max average return: add --metric KEY or drop --at"
+        );
         let figure = match &args.metric {
-            Some(key) => interval_plot::metric_intervals(&set, key, args.runs.window, report::BOOTSTRAP_REPS)?,
+            Some(key) => interval_plot::metric_intervals(&set, key, args.at, args.runs.window, report::BOOTSTRAP_REPS)?,
             None => interval_plot::return_intervals(&set, args.runs.window, report::BOOTSTRAP_REPS),
         };
         let files = vec![(with_suffix(&stem, "png"), render_png(&figure)?), (with_suffix(&stem, "svg"), render_svg(&figure)?.into_bytes())];

@@ -787,6 +787,12 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     assert!(svg.contains("d2q (n=2)") && svg.contains("td3 (n=1)"), "{svg}");
     let out = d2q(&["plot", dir, "--intervals", "--seeds"], root.path());
     assert_one_line_error(&out, &["--intervals", "--seeds"]);
+    // Over training: the default file says so; the return has no such part.
+    let out = d2q(&["plot", dir, "--metric", "corr", "--intervals", "--at", "training"], root.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let svg = fs::read_to_string(root.path().join("corr-training-intervals.svg")).unwrap();
+    assert!(svg.contains("corr, mean over training"), "{svg}");
+    assert_one_line_error(&d2q(&["plot", dir, "--intervals", "--at", "training"], root.path()), &["--at training", "--metric KEY"]);
 
     let before = snapshot(root.path());
     let out = d2q(&["report", dir, "--metric", "bias_man"], root.path());
