@@ -112,7 +112,7 @@ fn plan(args: &SweepArgs) -> anyhow::Result<(Vec<GridAxis>, Option<Seeds>, Vec<P
         }
         None => file.seeds,
     };
-    let runs = sweep_plan::plan(&base, &axes, seeds.as_ref())?;
+    let runs = sweep_plan::plan(&base, &axes, &file.points, seeds.as_ref())?;
     Ok((axes, seeds, runs))
 }
 

@@ -12,6 +12,13 @@
 //! algo = ["d2q", "td3", "ddpg"]
 //! env = ["Hopper-v5", "Walker2d-v5"]
 //! agent.lambda = [0, 1, 2, 4]
+//!
+//! [[sweep.points]]         # points added to the grid's, for designs that are not a product:
+//! agent.lambda = 2         # each sets its own keys (here D2Q without the control variate)
+//! agent.beta = "zero"
+//!
+//! [[sweep.points]]
+//! algo = "td3"             # a baseline beside the grid
 //! ```
 //!
 //! The base config becomes one [`Override`] per key, each remembering its file and line, so a bad
@@ -32,7 +39,12 @@ pub struct SweepFile {
     pub grid: Vec<GridAxis>,
     /// `[sweep] seeds`, if set.
     pub seeds: Option<Seeds>,
+    /// The points of `[[sweep.points]]`, in file order: each its keys and values.
+    pub points: Vec<Point>,
 }
+
+/// One `[[sweep.points]]` entry: its dotted keys with their values, in file order.
+pub type Point = Vec<(String, GridValue)>;
 
 /// A key path, its value and the 1-based line of its key.
 type Leaf = (String, toml::Value, usize);
@@ -98,10 +110,41 @@ pub fn read(path: &Path) -> anyhow::Result<SweepFile> {
                 }
             }
             ("grid", _) => anyhow::bail!("{file}:{line}: `sweep.grid` must be a table: [sweep.grid] with one list of values per key"),
-            (other, _) => anyhow::bail!("{file}:{line}: `sweep.{other}`: unknown sweep key, expected `seeds` or `grid`"),
+            ("points", toml::Value::Array(points)) => {
+                let docs = sweep_doc.get("points").expect("toml and toml_edit agree on keys");
+                for (i, point) in points.iter().enumerate() {
+                    let what = format!("{file}:{line}: `sweep.points` entry {}", i + 1);
+                    let (toml::Value::Table(table), Some(doc)) = (point, point_doc(docs, i)) else {
+                        anyhow::bail!("{what}: a point is a table of keys and values, like [[sweep.points]] with agent.lambda = 2");
+                    };
+                    let mut leaves = Vec::new();
+                    flatten(doc, table, "", &text, &mut leaves);
+                    anyhow::ensure!(!leaves.is_empty(), "{what}: a point sets at least one key");
+                    let point = leaves
+                        .into_iter()
+                        .map(|(key, value, line)| {
+                            anyhow::ensure!(key != "seed", "{file}:{line}: `seed` in a point: seeds are not a grid axis; give them with `seeds` in [sweep]");
+                            let origin = format!("{file}:{line}: `{key}` = {}", crate::manifest::display_value(&value));
+                            Ok((key, GridValue { value, origin }))
+                        })
+                        .collect::<anyhow::Result<Point>>()?;
+                    out.points.push(point);
+                }
+            }
+            ("points", _) => anyhow::bail!("{file}:{line}: `sweep.points` must be a list of tables: one [[sweep.points]] per point"),
+            (other, _) => anyhow::bail!("{file}:{line}: `sweep.{other}`: unknown sweep key, expected `seeds`, `grid` or `points`"),
         }
     }
     Ok(out)
+}
+
+/// The `i`th point of `sweep.points` as toml_edit keeps it: a `[[sweep.points]]` table or an
+/// inline table of `points = [{ ... }]`.
+fn point_doc(item: &toml_edit::Item, i: usize) -> Option<&dyn toml_edit::TableLike> {
+    match item {
+        toml_edit::Item::ArrayOfTables(tables) => tables.get(i).map(|t| t as &dyn toml_edit::TableLike),
+        _ => item.as_array()?.get(i)?.as_inline_table().map(|t| t as &dyn toml_edit::TableLike),
+    }
 }
 
 /// Every non-table value under `table` as a dotted key path, in the order of the file (read from
@@ -175,6 +218,26 @@ mod tests {
     }
 
     #[test]
+    fn points_keep_their_keys_values_and_lines_in_file_order() {
+        let text = "[sweep.grid]\nagent.lambda = [0, 8]\n\n[[sweep.points]]\nagent.lambda = 2\nagent.beta = \"zero\"\n\n[[sweep.points]]\nalgo = \"td3\"\n";
+        let file = read_text(text).unwrap();
+        let points: Vec<Vec<(&str, String)>> =
+            file.points.iter().map(|p| p.iter().map(|(k, v)| (k.as_str(), crate::manifest::display_value(&v.value))).collect()).collect();
+        assert_eq!(points, [vec![("agent.lambda", "2".to_owned()), ("agent.beta", "zero".to_owned())], vec![("algo", "td3".to_owned())]]);
+        assert!(file.points[0][1].1.origin.ends_with("s.toml:6: `agent.beta` = zero"), "{}", file.points[0][1].1.origin);
+        // The inline form reads the same.
+        let inline = read_text("[sweep]\npoints = [{ agent = { lambda = 2 } }, { algo = \"td3\" }]\n").unwrap();
+        assert_eq!(inline.points.len(), 2);
+        assert_eq!(inline.points[0][0].0, "agent.lambda");
+        let err = read_text("[sweep]\npoints = [3]\n").unwrap_err().to_string();
+        assert!(err.starts_with("s.toml:2: `sweep.points` entry 1: a point is a table"), "{err}");
+        let err = read_text("[[sweep.points]]\nseed = 3\n").unwrap_err().to_string();
+        assert!(err.starts_with("s.toml:2: `seed` in a point"), "{err}");
+        let err = read_text("[sweep]\npoints = \"td3\"\n").unwrap_err().to_string();
+        assert!(err.contains("`sweep.points` must be a list of tables"), "{err}");
+    }
+
+    #[test]
     fn a_plain_config_file_has_no_grid() {
         let file = read_text("algo = \"td3\"\n").unwrap();
         assert_eq!((file.base.len(), file.grid.len(), file.seeds.is_none()), (1, 0, true));
@@ -183,7 +246,7 @@ mod tests {
     #[test]
     fn bad_sweep_tables_name_their_line() {
         let err = read_text("[sweep]\nseed = [0]\n").unwrap_err().to_string();
-        assert_eq!(err, "s.toml:2: `sweep.seed`: unknown sweep key, expected `seeds` or `grid`");
+        assert_eq!(err, "s.toml:2: `sweep.seed`: unknown sweep key, expected `seeds`, `grid` or `points`");
         let err = read_text("[sweep.grid]\nalgo = \"td3\"\n").unwrap_err().to_string();
         assert!(err.starts_with("s.toml:2: `sweep.grid.algo`: a grid axis is a list"), "{err}");
         let err = read_text("[sweep]\nseeds = [-1]\n").unwrap_err().to_string();

@@ -4,6 +4,7 @@
 use d2q_framework::config::{self, Override, RunConfig};
 
 use crate::manifest::{display_value, Setting};
+use crate::sweep_file::Point;
 
 /// One value of a grid axis, with where it was written (for error messages).
 #[derive(Clone, Debug, PartialEq)]
@@ -122,12 +123,29 @@ pub struct PlannedRun {
 }
 
 /// Crosses every axis value with every other and with every seed (seeds outermost, then the
-/// axes in order, the last fastest) and resolves each run's config: `base`, then the point, then
-/// the seed. The first invalid config fails the whole plan with its one-line error.
-pub fn plan(base: &[Override], axes: &[GridAxis], seeds: Option<&Seeds>) -> anyhow::Result<Vec<PlannedRun>> {
-    let mut points: Vec<Vec<&GridValue>> = vec![Vec::new()];
+/// axes in order, the last fastest), adds the `extra` points after the grid's within each seed,
+/// and resolves each run's config: `base`, then the point, then the seed. Without axes the grid
+/// is the base config alone, a point of its own only when there are no `extra` points. The first
+/// invalid config fails the whole plan with its one-line error, as does a point listed twice.
+pub fn plan(base: &[Override], axes: &[GridAxis], extra: &[Point], seeds: Option<&Seeds>) -> anyhow::Result<Vec<PlannedRun>> {
+    let mut grid: Vec<Vec<&GridValue>> = vec![Vec::new()];
     for axis in axes {
-        points = points.iter().flat_map(|p| axis.values.iter().map(move |v| p.iter().copied().chain([v]).collect())).collect();
+        grid = grid.iter().flat_map(|p| axis.values.iter().map(move |v| p.iter().copied().chain([v]).collect())).collect();
+    }
+    let mut points: Vec<Vec<(&str, &GridValue)>> = match (axes.is_empty(), extra.is_empty()) {
+        (true, false) => Vec::new(),
+        _ => grid.iter().map(|p| axes.iter().map(|a| a.key.as_str()).zip(p.iter().copied()).collect()).collect(),
+    };
+    for point in extra {
+        let settings: Vec<(&str, &GridValue)> = point.iter().map(|(k, v)| (k.as_str(), v)).collect();
+        let same = |other: &Vec<(&str, &GridValue)>| {
+            other.len() == settings.len() && settings.iter().all(|(k, v)| other.iter().any(|(ok, ov)| ok == k && ov.value == v.value))
+        };
+        if let Some(twin) = points.iter().find(|other| same(other)) {
+            let origin = |p: &[(&str, &GridValue)]| p.first().map_or(String::new(), |(_, v)| v.origin.clone());
+            anyhow::bail!("{}: this point is listed twice (also at {}); drop one", origin(&settings), origin(twin));
+        }
+        points.push(settings);
     }
     let seed_overrides: Vec<Option<Override>> = match seeds {
         Some(seeds) => seeds.seeds.iter().map(|&s| Some(Override::new("seed", toml::Value::Integer(s as i64), seeds.origin.clone()))).collect(),
@@ -137,10 +155,10 @@ pub fn plan(base: &[Override], axes: &[GridAxis], seeds: Option<&Seeds>) -> anyh
     for seed in &seed_overrides {
         for point in &points {
             let mut overrides = base.to_vec();
-            overrides.extend(axes.iter().zip(point).map(|(axis, v)| Override::new(&axis.key, v.value.clone(), v.origin.clone())));
+            overrides.extend(point.iter().map(|(key, v)| Override::new(key, v.value.clone(), v.origin.clone())));
             overrides.extend(seed.iter().cloned());
             let resolved = config::load(None, &overrides)?;
-            let point: Vec<Setting> = axes.iter().zip(point).map(|(axis, v)| Setting { key: axis.key.clone(), value: v.value.clone() }).collect();
+            let point: Vec<Setting> = point.iter().map(|(key, v)| Setting { key: (*key).to_owned(), value: v.value.clone() }).collect();
             // Two points can clean to the same name ("a b" and "a-b"): number the later ones.
             let base_name = run_name(&point, resolved.run.seed);
             let mut name = base_name.clone();
@@ -232,5 +250,19 @@ mod tests {
         ];
         assert_eq!(run_name(&point, 3), "d2q_gym-Hopper-v5_lambda2_hidden64-64_seed3");
         assert_eq!(run_name(&[], 0), "seed0");
+    }
+
+    #[test]
+    fn listed_points_without_a_grid_are_the_only_runs() {
+        crate::link_plugins();
+        let value = |v: toml::Value| GridValue { value: v, origin: "test".into() };
+        let points =
+            vec![vec![("algo".to_owned(), value("td3".into()))], vec![("algo".to_owned(), value("d2q".into())), ("agent.lambda".to_owned(), value(8.into()))]];
+        let seeds = Seeds { seeds: vec![0, 1], origin: "test".into() };
+        let names = |runs: Vec<PlannedRun>| runs.into_iter().map(|r| r.name).collect::<Vec<_>>();
+        assert_eq!(names(plan(&[], &[], &points, Some(&seeds)).unwrap()), ["td3_seed0", "d2q_lambda8_seed0", "td3_seed1", "d2q_lambda8_seed1"], "no base run");
+        assert_eq!(names(plan(&[], &[], &[], Some(&seeds)).unwrap()), ["seed0", "seed1"], "without points the base is the grid's one point");
+        let twice = vec![points[0].clone(), points[0].clone()];
+        assert!(plan(&[], &[], &twice, None).unwrap_err().to_string().contains("this point is listed twice"));
     }
 }

@@ -237,6 +237,48 @@ fn plot_with_seeds_draws_every_run_and_no_band() {
 /// A tiny D2Q config on Pendulum-v1 for sweeps: 300 steps, an evaluation every 100.
 const TINY: &str = "algo = \"d2q\"\nenv = \"Pendulum-v1\"\nsteps = 300\nstart_steps = 100\neval_every = 100\neval_episodes = 1\nlog_every = 100\n\n[agent]\nhidden = [16, 16]\n";
 
+/// A design that is not a product (issue 38's ablation): a grid over lambda, lambda 2 without
+/// the control variate, and TD3 beside them, as one sweep: seeds outermost, the extra points
+/// after the grid's, each run labelled by its own point.
+#[test]
+fn a_sweep_adds_its_listed_points_to_the_grid() {
+    let dir = tempfile::tempdir().unwrap();
+    let points = "[sweep]\nseeds = \"0..2\"\n\n[sweep.grid]\nagent.lambda = [0, 8]\n\n[[sweep.points]]\nagent.lambda = 2\nagent.beta = \"zero\"\n\n[[sweep.points]]\nalgo = \"td3\"\n";
+    fs::write(dir.path().join("ablation.toml"), format!("{TINY}\n{points}")).unwrap();
+    let planned = stdout(&d2q(&["sweep", "ablation.toml", "--out", "sw", "--dry-run"], dir.path()));
+    let names: Vec<&str> = planned.lines().filter_map(|l| l.split_once("  ").map(|(name, _)| name)).collect();
+    assert_eq!(
+        names,
+        ["lambda0_seed0", "lambda8_seed0", "lambda2_betazero_seed0", "td3_seed0", "lambda0_seed1", "lambda8_seed1", "lambda2_betazero_seed1", "td3_seed1"],
+        "{planned}"
+    );
+    let printed = stdout(&d2q(&["sweep", "ablation.toml", "--out", "sw", "--jobs", "2", "--quiet"], dir.path()));
+    assert!(printed.contains("8 runs: 8 trained now, 0 already finished, 0 failed"), "{printed}");
+    let config = |run: &str| -> toml::Table { toml::from_str(&fs::read_to_string(dir.path().join("sw/runs").join(run).join("config.toml")).unwrap()).unwrap() };
+    assert_eq!((config("td3_seed1")["algo"].as_str(), config("td3_seed1")["seed"].as_integer()), (Some("td3"), Some(1)));
+    let zero = config("lambda2_betazero_seed0");
+    assert_eq!((zero["algo"].as_str(), zero["agent"]["beta"].as_str(), zero["agent"]["lambda"].as_float()), (Some("d2q"), Some("zero"), Some(2.0)));
+    assert_eq!(config("lambda8_seed0")["agent"]["beta"].as_str(), Some("corr"), "a grid point keeps the base's beta");
+    // One report, a row per point with its two seeds; the grid's rows name their beta, which
+    // the listed point varies.
+    let table = stdout(&d2q(&["report", "sw", "--csv"], dir.path()));
+    let rows: Vec<(&str, &str)> = table
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let fields: Vec<&str> = l.split(',').collect();
+            (fields[0], fields[2])
+        })
+        .collect();
+    assert_eq!(rows, [("lambda=0 beta=corr", "2"), ("lambda=8 beta=corr", "2"), ("lambda=2 beta=zero", "2"), ("td3", "2")], "{table}");
+    // A point the grid already has is refused, naming both lines.
+    fs::write(dir.path().join("twice.toml"), format!("{TINY}\n[sweep.grid]\nagent.lambda = [0, 8]\n\n[[sweep.points]]\nagent.lambda = 8\n")).unwrap();
+    assert_one_line_error(
+        &d2q(&["sweep", "twice.toml", "--dry-run"], dir.path()),
+        &["twice.toml:16: `agent.lambda` = 8: this point is listed twice", "also at twice.toml:13: `agent.lambda` = 8"],
+    );
+}
+
 #[test]
 fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
     let dir = tempfile::tempdir().unwrap();
