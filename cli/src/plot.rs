@@ -133,8 +133,7 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
             Some(key) => interval_plot::metric_intervals(&set, key, args.at, args.runs.window, report::BOOTSTRAP_REPS)?,
             None => interval_plot::return_intervals(&set, args.runs.window, report::BOOTSTRAP_REPS),
         };
-        let files = vec![(with_suffix(&stem, "png"), render_png(&figure)?), (with_suffix(&stem, "svg"), render_svg(&figure)?.into_bytes())];
-        return write_and_say(&files);
+        return write_and_say(&rendered(&stem, &figure)?);
     }
     let curves = match &args.metric {
         Some(key) => metric_curves(&set, key, args.runs.window, args.seeds)?,
@@ -147,10 +146,14 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
     }
     let mut files = Vec::new();
     for (stem, figure) in &figures {
-        files.push((with_suffix(stem, "png"), render_png(figure)?));
-        files.push((with_suffix(stem, "svg"), render_svg(figure)?.into_bytes()));
+        files.extend(rendered(stem, figure)?);
     }
     write_and_say(&files)
+}
+
+/// `figure` as `stem.png` and `stem.svg`.
+fn rendered(stem: &Path, figure: &impl Drawing) -> anyhow::Result<[(PathBuf, Vec<u8>); 2]> {
+    Ok([(with_suffix(stem, "png"), render_png(figure)?), (with_suffix(stem, "svg"), render_svg(figure)?.into_bytes())])
 }
 
 /// Writes every file or none and says which.

@@ -15,8 +15,9 @@
 //! its runs may differ in those keys too, and each run keeps the rest of its point as its stratum.
 //! A `--by` key outside a run's grid point is read from its config (sweeps that fixed it).
 
-use d2q_framework::run::dir_lock;
 use std::path::{Path, PathBuf};
+
+use d2q_framework::run::dir_lock;
 
 use crate::manifest::{point_label, short_key, Manifest, Setting};
 use crate::run_record::{config_differences, config_leaves, is_run_dir, RunRecord};

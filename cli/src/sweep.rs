@@ -198,8 +198,10 @@ fn find(run_dir: &Path, config: &RunConfig) -> anyhow::Result<Result<Found, RunC
 /// how far it got, its newest checkpoint, and whether a process trains it right now.
 fn dry_run_line(run_dir: &Path, config: &RunConfig, found: Found) -> anyhow::Result<String> {
     use indicatif::HumanCount;
-    if matches!(found, Found::Nothing | Found::Finished) {
-        return Ok((if found == Found::Nothing { "train" } else { "skip (finished)" }).to_owned());
+    match found {
+        Found::Nothing => return Ok("train".to_owned()),
+        Found::Finished => return Ok("skip (finished)".to_owned()),
+        Found::Resumable | Found::Unfinished => {}
     }
     let evaluated = RunRecord::read(run_dir).ok().and_then(|r| r.curve.last().map(|&(step, _)| step));
     let checkpoint = Checkpoints::new(run_dir, 1).list()?.last().map(|(step, _)| *step);
