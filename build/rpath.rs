@@ -13,7 +13,8 @@
 
 use std::process::Command;
 
-fn main() {
+/// Emits the rpaths and the Python variables (the whole script for every crate but d2q-cli).
+pub fn main() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     println!("cargo:rerun-if-env-changed=PYO3_PYTHON");

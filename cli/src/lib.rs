@@ -205,6 +205,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
 /// The whole program: parse, run, print a one-line error and exit 1 on failure.
 pub fn main_with_plugins() -> std::process::ExitCode {
     report_file_size_limits_as_errors();
+    if let Some(commit) = option_env!("D2Q_COMMIT") {
+        d2q_framework::run::machine::set_build_commit(commit);
+    }
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         Err(err) => return usage_error(err),

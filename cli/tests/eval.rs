@@ -96,8 +96,16 @@ fn changed_envs_noise_and_bad_requests() {
     assert_eq!(stderr.matches("config.toml").count(), 1, "the file is named once: {stderr}");
     // A plugin binary's run records the binary in machine.log; the error then names it.
     let log = dir.path().join("run/machine.log");
-    let line = fs::read_to_string(&log).unwrap().replacen("step 0: d2q 0.1.0, ", "step 0: d2q 0.1.0 (binary d2q-residual), ", 1);
-    fs::write(&log, line).unwrap();
+    let line = fs::read_to_string(&log).unwrap();
+    // It names the commit d2q was built from (none outside a git checkout).
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let head = std::process::Command::new("git").arg("-C").arg(&repo).args(["rev-parse", "--short=12", "HEAD"]).output().ok().filter(|o| o.status.success());
+    match head {
+        Some(head) => assert!(line.starts_with(&format!("step 0: d2q 0.1.0 commit {}", String::from_utf8_lossy(&head.stdout).trim())), "{line}"),
+        None => assert!(!line.contains(" commit "), "{line}"),
+    }
+    let (version, cpu) = line.split_once(", ").unwrap();
+    fs::write(&log, format!("{version} (binary d2q-residual), {cpu}")).unwrap();
     let out = d2q(&words("eval run --quiet"), dir.path());
     assert_one_line_error(&out, &["unknown critic `residual-mlp`", "run was trained by `d2q-residual`, which has that plugin: `d2q-residual eval run`"]);
 }
@@ -201,4 +209,53 @@ fn steps_out_has_every_steps_values_and_the_python_snippet_rebuilds_the_networks
     let printed = String::from_utf8_lossy(&snippet.stdout);
     assert!(snippet.status.success(), "{printed}{}", String::from_utf8_lossy(&snippet.stderr));
     assert!(printed.contains("the rebuilt networks match d2q's actions and Q values"), "{printed}");
+
+    // The error-correlation snippet's plain correlation is d2q's own.
+    let d2q_line = String::from_utf8_lossy(&out.stdout);
+    let printed = error_correlation_snippet(&repo, dir.path(), "steps.csv");
+    let theirs = number_after(&d2q_line, "correlation of their errors ");
+    let ours = number_after(&printed, "errors' correlation ");
+    assert!((theirs - ours).abs() <= 1.1e-3, "d2q: {d2q_line}, snippet: {printed}");
+}
+
+/// What `examples/python/error_correlation.py FILE` prints, run in `dir` with the venv's python.
+fn error_correlation_snippet(repo: &Path, dir: &Path, file: &str) -> String {
+    let out = std::process::Command::new(repo.join(".venv/bin/python"))
+        .arg(repo.join("examples/python/error_correlation.py"))
+        .arg(file)
+        .current_dir(dir)
+        .output()
+        .expect("the venv's python starts");
+    let printed = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "{printed}{}", String::from_utf8_lossy(&out.stderr));
+    printed
+}
+
+/// The number that follows `label` in `text`.
+fn number_after(text: &str, label: &str) -> f64 {
+    let rest = &text[text.find(label).unwrap_or_else(|| panic!("no `{label}` in {text}")) + label.len()..];
+    let number: String = rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.' || *c == '-').collect();
+    number.parse().unwrap_or_else(|_| panic!("no number after `{label}` in {text}"))
+}
+
+#[test]
+fn the_error_correlation_snippet_takes_the_returns_trend_out_of_both_errors() {
+    // Both critics underestimate by half the return, plus noises of their own that do not
+    // correlate: the plain correlation is near 1 through the shared trend, the one given G near 0.
+    // A row whose return does not count (its tail cut by a time limit) would break both.
+    let dir = tempfile::tempdir().unwrap();
+    let mut csv = String::from("episode,t,obs_0,action_0,reward,return,counted,q,q1,q2\n");
+    for t in 0..400 {
+        let g = t as f64;
+        let (q1, q2) = (0.5 * g + 3.0 * (1.3 * g).sin(), 0.5 * g + 3.0 * (2.9 * g + 1.0).cos());
+        csv += &format!("0,{t},0,0,1,{g},true,{q1},{q1},{q2}\n");
+    }
+    csv += "0,400,0,0,1,5000,false,-5000,-5000,9000\n";
+    fs::write(dir.path().join("made.csv"), csv).unwrap();
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let printed = error_correlation_snippet(&repo, dir.path(), "made.csv");
+    assert!(printed.contains("400 states"), "{printed}");
+    assert!(number_after(&printed, "errors' correlation ") > 0.99, "{printed}");
+    assert!(number_after(&printed, "given G ").abs() < 0.1, "{printed}");
+    assert!((number_after(&printed, "q1 - q2 sd ") - 3.0).abs() < 0.2, "two unit-free noises of amplitude 3: {printed}");
 }

@@ -3,7 +3,19 @@
 //! order; docs/results.md), so `machine.log` in the run directory gets one line each time the
 //! run starts or resumes: a study that mixes machines can tell which runs trained where.
 
+use std::sync::OnceLock;
+
 use crate::nn::layers::cpuinfo_field;
+
+/// The git commit the running binary was built from, as d2q-cli's build script wrote it
+/// (`58a5c03d1e2f`, or `58a5c03d1e2f+changes` for code that differs from it): set once, at start,
+/// by the binary ([`set_build_commit`]); unset in a build outside a git checkout.
+static BUILD_COMMIT: OnceLock<&'static str> = OnceLock::new();
+
+/// Records the commit [`this_machine`] names. Only the first call counts.
+pub fn set_build_commit(commit: &'static str) {
+    let _ = BUILD_COMMIT.set(commit);
+}
 
 /// The instruction-set flags that change what a run computes: MKL's float32 kernels differ
 /// between AVX2 and AVX-512, and bf16 products run natively only with `avx512_bf16` or
@@ -28,16 +40,18 @@ pub fn describe_cpu(cpuinfo: &str) -> String {
     format!("{model}, {cpus} logical CPU{plural}, flags: {flags}")
 }
 
-/// This machine's line for `machine.log`: d2q's version, the binary when it is not `d2q` itself
-/// (a plugin binary: `d2q 0.1.0 (binary d2q-layernorm)`), and [`describe_cpu`] of its
-/// `/proc/cpuinfo` (or the architecture alone where there is none).
+/// This machine's line for `machine.log`: d2q's version and the commit it was built from (two
+/// builds of one version can compute a run to other numbers), the binary when it is not `d2q`
+/// itself (a plugin binary: `d2q 0.1.0 commit 58a5c03d1e2f (binary d2q-layernorm)`), and
+/// [`describe_cpu`] of its `/proc/cpuinfo` (or the architecture alone where there is none).
 pub fn this_machine() -> String {
     let cpu = match std::fs::read_to_string("/proc/cpuinfo") {
         Ok(cpuinfo) => describe_cpu(&cpuinfo),
         Err(_) => format!("{} CPU (no /proc/cpuinfo)", std::env::consts::ARCH),
     };
+    let commit = BUILD_COMMIT.get().map_or(String::new(), |commit| format!(" commit {commit}"));
     let binary = plugin_binary().map_or(String::new(), |name| format!(" (binary {name})"));
-    format!("d2q {}{binary}, {cpu}", env!("CARGO_PKG_VERSION"))
+    format!("d2q {}{commit}{binary}, {cpu}", env!("CARGO_PKG_VERSION"))
 }
 
 /// The name of the binary this process runs when it is not `d2q`: a plugin binary, whose runs
@@ -108,6 +122,10 @@ mod tests {
         assert_eq!(cpu_kind(plugin), cpu_kind(one), "the binary does not change the kind");
         assert_eq!(binary_of(plugin), Some("d2q-layernorm"));
         assert_eq!(binary_of(one), None);
+        let built = "step 0: d2q 0.1.0 commit 58a5c03d1e2f+changes (binary d2q-layernorm), AMD EPYC 7B13, 2 logical CPUs, flags: avx2";
+        assert_eq!(cpu_kind(built), cpu_kind(one), "the commit does not change the kind");
+        assert_eq!(binary_of(built), Some("d2q-layernorm"));
+        assert_eq!(binary_of("step 0: d2q 0.1.0 commit 58a5c03d1e2f, AMD EPYC 7B13, 1 logical CPU, flags: avx2"), None);
         let numbered = "step 0: d2q 0.1.0, AMD EPYC (family 23 model 1), 2 logical CPUs, flags: avx2";
         assert_eq!(cpu_kind(numbered).as_deref(), Some("AMD EPYC (family 23 model 1), flags: avx2"));
         for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
