@@ -1,7 +1,8 @@
 //! d2q-cli's build script: the rpaths every d2q crate's binaries get (`rpath.rs`), and the git
 //! commit the build is made from, as `D2Q_COMMIT` (`58a5c03d1e2f`, `58a5c03d1e2f+changes` when the
 //! code differs from it), which `machine.log` records: a run then names the source that computed
-//! it, not only d2q's version. Unset outside a git checkout (a crate from a registry).
+//! it, not only d2q's version. Unset outside a git checkout (a crate from a registry). And
+//! `D2Q_VERSION`, what `d2q --version` prints: `0.1.0 (commit 58a5c03d1e2f)`, or the version alone.
 //!
 //! The script reruns when the commit can have changed (git's HEAD, the branch, the index) and when
 //! code it builds changes, so `+changes` is true at every build; edits to docs or tests do not
@@ -36,7 +37,11 @@ fn main() {
         let out = Command::new("git").arg("-C").arg(&root).args(args).output().ok()?;
         out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_owned())
     };
-    let Some(commit) = git(&["rev-parse", "--short=12", "HEAD"]) else { return };
+    let version = std::env::var("CARGO_PKG_VERSION").expect("cargo sets CARGO_PKG_VERSION");
+    let Some(commit) = git(&["rev-parse", "--short=12", "HEAD"]) else {
+        println!("cargo:rustc-env=D2Q_VERSION={version}");
+        return;
+    };
     for path in CODE {
         println!("cargo:rerun-if-changed={}", root.join(path).display());
     }
@@ -52,5 +57,7 @@ fn main() {
     let mut status = vec!["status", "--porcelain", "--untracked-files=no", "--"];
     status.extend(CODE);
     let changed = git(&status).is_some_and(|changes| !changes.is_empty());
-    println!("cargo:rustc-env=D2Q_COMMIT={commit}{}", if changed { "+changes" } else { "" });
+    let commit = format!("{commit}{}", if changed { "+changes" } else { "" });
+    println!("cargo:rustc-env=D2Q_COMMIT={commit}");
+    println!("cargo:rustc-env=D2Q_VERSION={version} (commit {commit})");
 }

@@ -36,7 +36,7 @@ use d2q_framework::trainer::{self, Interrupted, TrainOptions};
 
 /// d2q: deep RL for continuous control (D2Q, TD3, DDPG) on libtorch.
 #[derive(Debug, Parser)]
-#[command(name = "d2q", version, about)]
+#[command(name = "d2q", version = env!("D2Q_VERSION"), about)]
 pub struct Cli {
     /// What to do.
     #[command(subcommand)]
@@ -52,9 +52,9 @@ pub enum Command {
     List,
     /// Train a grid of configs over seeds as parallel runs in a sweep directory; again: resume it.
     Sweep(sweep::SweepArgs),
-    /// Tables of results (the paper's Table 1) from run and sweep directories, Markdown and CSV.
+    /// Tables of results (the paper's Table 1, any logged metric, comparisons with intervals) from run and sweep directories, Markdown and CSV.
     Report(report::ReportArgs),
-    /// Learning curves and lambda ablations from run and sweep directories, PNG and SVG.
+    /// Learning curves (of the return or any logged metric), lambda ablations and estimates with intervals, PNG and SVG.
     Plot(plot::PlotArgs),
     /// Evaluate a trained policy: mean ± std of the return over N episodes, one CSV row per episode.
     Eval(eval::EvalArgs),

@@ -17,6 +17,18 @@ fn unknown_algorithm_lists_the_known_ones() {
 }
 
 #[test]
+fn the_version_names_the_commit_d2q_was_built_from() {
+    let out = d2q(&["--version"], Path::new("."));
+    assert!(out.status.success());
+    let printed = String::from_utf8_lossy(&out.stdout);
+    match common::repository_commit() {
+        // `+changes` follows when the code differs from the commit.
+        Some(head) => assert!(printed.starts_with(&format!("d2q 0.1.0 (commit {head}")), "{printed}"),
+        None => assert_eq!(printed.trim(), "d2q 0.1.0"),
+    }
+}
+
+#[test]
 fn unknown_critic_lists_the_known_ones() {
     let dir = tempfile::tempdir().unwrap();
     let out = d2q(&["train", "--algo", "d2q", "--set", "agent.critic=layernorm-mlp"], dir.path());

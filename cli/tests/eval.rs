@@ -5,7 +5,7 @@ mod common;
 use std::fs;
 use std::path::Path;
 
-use common::{assert_one_line_error, d2q, words};
+use common::{assert_one_line_error, d2q, repository_commit, words};
 
 /// A short TD3 run on InvertedPendulum-v5 (its final checkpoint kept), trained into `dir/run`
 /// in float32 on every machine: the video test compares native and Gymnasium episodes of this
@@ -98,10 +98,8 @@ fn changed_envs_noise_and_bad_requests() {
     let log = dir.path().join("run/machine.log");
     let line = fs::read_to_string(&log).unwrap();
     // It names the commit d2q was built from (none outside a git checkout).
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let head = std::process::Command::new("git").arg("-C").arg(&repo).args(["rev-parse", "--short=12", "HEAD"]).output().ok().filter(|o| o.status.success());
-    match head {
-        Some(head) => assert!(line.starts_with(&format!("step 0: d2q 0.1.0 commit {}", String::from_utf8_lossy(&head.stdout).trim())), "{line}"),
+    match repository_commit() {
+        Some(head) => assert!(line.starts_with(&format!("step 0: d2q 0.1.0 commit {head}")), "{line}"),
         None => assert!(!line.contains(" commit "), "{line}"),
     }
     let (version, cpu) = line.split_once(", ").unwrap();

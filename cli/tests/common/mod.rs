@@ -13,6 +13,14 @@ pub fn d2q(args: &[&str], cwd: &Path) -> Output {
     Command::new(env!("CARGO_BIN_EXE_d2q")).args(args).current_dir(cwd).output().expect("d2q starts")
 }
 
+/// The commit of the repository the tests run in, as d2q names it (`git rev-parse --short=12
+/// HEAD`); `None` outside a git checkout, where d2q names none.
+pub fn repository_commit() -> Option<String> {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = Command::new("git").arg("-C").arg(repo).args(["rev-parse", "--short=12", "HEAD"]).output().ok()?;
+    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_owned())
+}
+
 /// A command line split at spaces: `words("train --steps 300")`.
 pub fn words(line: &str) -> Vec<&str> {
     line.split_whitespace().collect()
