@@ -219,7 +219,7 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     markdown += &machines_markdown(&set, &machines);
     let recorded = machines.iter().filter(|m| !m.kinds.is_empty()).count();
     if recorded > 1 {
-        eprintln!("note: the runs trained on {recorded} CPU kinds (machine.log); the report's Machines section says which cells ran where");
+        eprintln!("note: the runs trained on {recorded} CPU kinds or d2q builds (machine.log); the report's Machines section says which cells ran where");
     }
     let csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
     write_report(args, markdown, csv)
@@ -447,8 +447,9 @@ pub fn machines_markdown(set: &RunSet, groups: &[MachineGroup]) -> String {
     let mut out = "
 ## Machines
 
-The CPU kinds the runs trained on (their `machine.log`): the same config and seed train to other numbers on another kind, \
-                   so cells compare like with like when their runs trained on the same kinds.\n\n| CPU | runs | cells |\n|---|---|---|\n"
+The CPU kinds the runs trained on, and the d2q commit that trained them where `machine.log` names it: the same config and \
+                   seed train to other numbers on another kind, and can with another build, so cells compare like with like when their \
+                   runs trained on the same kinds.\n\n| CPU (and d2q build) | runs | cells |\n|---|---|---|\n"
         .to_owned();
     for group in groups {
         let cpu = if group.kinds.is_empty() { "not recorded (trained before d2q wrote machine.log)".to_owned() } else { group.kinds.join(", then ") };

@@ -114,8 +114,9 @@ pub fn config_differences(a: &RunConfig, b: &RunConfig, compared: impl Fn(&str) 
         .collect()
 }
 
-/// The distinct CPU kinds ([`machine::cpu_kind`]) of a `machine.log`, in order; empty when the
-/// file is missing.
+/// The distinct machine kinds of a `machine.log`, in order: each line's CPU kind
+/// ([`machine::cpu_kind`]), followed by the d2q commit it names where it names one (two builds
+/// can compute a run differently); empty when the file is missing.
 fn read_machine_log(path: &Path) -> anyhow::Result<Vec<String>> {
     let text = match fs::read_to_string(path) {
         Ok(text) => text,
@@ -127,6 +128,10 @@ fn read_machine_log(path: &Path) -> anyhow::Result<Vec<String>> {
         let kind = machine::cpu_kind(line).ok_or_else(|| {
             anyhow::anyhow!("{}: line {} is not `step N: d2q VERSION, CPU` as d2q writes it; restore the file or delete it", path.display(), i + 1)
         })?;
+        let kind = match machine::commit_of(line) {
+            Some(commit) => format!("{kind}, d2q commit {commit}"),
+            None => kind,
+        };
         if !kinds.contains(&kind) {
             kinds.push(kind);
         }
@@ -228,6 +233,14 @@ mod tests {
         fs::write(dir.path().join("machine.log"), log).unwrap();
         let machines = RunRecord::read(dir.path()).unwrap().machines;
         assert_eq!(machines, ["Intel(R) Xeon(R) Processor @ 2.00GHz, flags: avx2 avx512f", "AMD EPYC 7B13, flags: avx2"]);
+        let builds = format!("step 0: d2q 0.1.0 commit 62e7670b1c9c, {epyc}\nstep 100: d2q 0.1.0 commit 50f9e97aa1b2+changes (binary d2q-x), {epyc}\n");
+        fs::write(dir.path().join("machine.log"), builds).unwrap();
+        let machines = RunRecord::read(dir.path()).unwrap().machines;
+        assert_eq!(
+            machines,
+            ["AMD EPYC 7B13, flags: avx2, d2q commit 62e7670b1c9c", "AMD EPYC 7B13, flags: avx2, d2q commit 50f9e97aa1b2+changes"],
+            "a build is part of the kind"
+        );
         fs::write(dir.path().join("machine.log"), format!("step 0: d2q 0.1.0, {xeon}\ngarbage\n")).unwrap();
         let err = RunRecord::read(dir.path()).unwrap_err().to_string();
         assert!(err.contains("machine.log: line 2") && err.contains("delete it"), "{err}");

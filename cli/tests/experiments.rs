@@ -154,7 +154,7 @@ fn report_says_which_cpu_kinds_each_cell_trained_on_and_notes_a_mix() {
         "{markdown}"
     );
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("note: the runs trained on 2 CPU kinds"), "{stderr}");
+    assert!(stderr.contains("note: the runs trained on 2 CPU kinds or d2q builds"), "{stderr}");
 
     fs::write(Path::new(&runs[0]).join("machine.log"), "step 0: somewhere\n").unwrap();
     assert_one_line_error(&d2q(&args, dir.path()), &["machine.log: line 1", "delete it"]);

@@ -69,6 +69,14 @@ pub fn binary_of(line: &str) -> Option<&str> {
     version.split_once(" (binary ")?.1.strip_suffix(')')
 }
 
+/// The commit a `machine.log` line names (`58a5c03d1e2f`, `58a5c03d1e2f+changes`); `None` for a
+/// line from before d2q recorded it or from a build outside a git checkout.
+pub fn commit_of(line: &str) -> Option<&str> {
+    let (_, machine) = line.split_once(": ")?;
+    let (version, _) = machine.strip_prefix("d2q ")?.split_once(", ")?;
+    version.split_once(" commit ")?.1.split(' ').next()
+}
+
 /// The `machine.log` line of a run that starts or resumes at `step` on this machine:
 /// `step N: ` and [`this_machine`]. [`cpu_kind`] reads it back.
 pub fn log_line(step: u64) -> String {
@@ -91,7 +99,7 @@ pub fn cpu_kind(line: &str) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{binary_of, cpu_kind, describe_cpu, log_line, this_machine};
+    use super::{binary_of, commit_of, cpu_kind, describe_cpu, log_line, this_machine};
 
     #[test]
     fn a_cpu_is_described_by_its_model_count_and_numeric_flags() {
@@ -125,6 +133,10 @@ mod tests {
         let built = "step 0: d2q 0.1.0 commit 58a5c03d1e2f+changes (binary d2q-layernorm), AMD EPYC 7B13, 2 logical CPUs, flags: avx2";
         assert_eq!(cpu_kind(built), cpu_kind(one), "the commit does not change the kind");
         assert_eq!(binary_of(built), Some("d2q-layernorm"));
+        assert_eq!(commit_of(built), Some("58a5c03d1e2f+changes"));
+        assert_eq!(commit_of("step 0: d2q 0.1.0 commit 58a5c03d1e2f, AMD EPYC 7B13, 1 logical CPU, flags: avx2"), Some("58a5c03d1e2f"));
+        assert_eq!(commit_of(one), None);
+        assert_eq!(commit_of(plugin), None);
         assert_eq!(binary_of("step 0: d2q 0.1.0 commit 58a5c03d1e2f, AMD EPYC 7B13, 1 logical CPU, flags: avx2"), None);
         let numbered = "step 0: d2q 0.1.0, AMD EPYC (family 23 model 1), 2 logical CPUs, flags: avx2";
         assert_eq!(cpu_kind(numbered).as_deref(), Some("AMD EPYC (family 23 model 1), flags: avx2"));
