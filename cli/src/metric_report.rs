@@ -204,15 +204,23 @@ pub fn metric_markdown(set: &RunSet, key: &str, stats: &[MetricStats], window: u
     out
 }
 
-/// One CSV row per cell at full precision; with comparisons, the baseline, difference, p, whether
-/// p is exact, and Holm's p.
-pub fn metric_csv(stats: &[MetricStats], versus: Option<(&str, &[MetricComparison])>) -> String {
-    let mut out = "label,env,runs,end_mean,end_std,end_low,end_high,training_mean,training_std,training_low,training_high".to_owned();
-    out += if versus.is_some() { ",baseline,difference,p_value,p_exact,p_holm\n" } else { "\n" };
+/// The header of the metrics' CSV ([`metric_csv_rows`]), with the comparison columns when the
+/// report has a baseline.
+pub fn metric_csv_header(with_baseline: bool) -> String {
+    let mut out = "metric,label,env,runs,end_mean,end_std,end_low,end_high,training_mean,training_std,training_low,training_high".to_owned();
+    out += if with_baseline { ",baseline,difference,p_value,p_exact,p_holm\n" } else { "\n" };
+    out
+}
+
+/// One CSV row per cell of metric `key` at full precision; with comparisons, the baseline,
+/// difference, p, whether p is exact, and Holm's p.
+pub fn metric_csv_rows(key: &str, stats: &[MetricStats], versus: Option<(&str, &[MetricComparison])>) -> String {
+    let mut out = String::new();
     for s in stats {
         let (e, t) = (&s.end, &s.training);
         out += &format!(
-            "{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            crate::report::csv_field(key),
             crate::report::csv_field(&s.label),
             crate::report::csv_field(&s.env),
             s.runs,

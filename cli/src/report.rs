@@ -49,9 +49,9 @@ pub struct ReportArgs {
     /// Compare every row with the row labelled LABEL (as the tables show it, for example `td3` or `lambda=0`): the difference in mean max average return, a permutation test's p-value and the probability of improvement, per env.
     #[arg(long, value_name = "LABEL")]
     pub baseline: Option<String>,
-    /// Tabulate this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, ...) or a metrics.jsonl key (corr, beta, critic_loss, ...), its value at the end (mean of the last --window logged values) and its mean over training, each with a 95% interval.
+    /// Tabulate this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, ...) or a metrics.jsonl key (corr, beta, critic_loss, ...), its value at the end (mean of the last --window logged values) and its mean over training, each with a 95% interval. Repeatable: one report with a section per metric.
     #[arg(long, value_name = "KEY")]
-    pub metric: Option<String>,
+    pub metric: Vec<String>,
 }
 
 /// A `--fail-below` threshold: for one env, or for every env without one of its own.
@@ -202,8 +202,8 @@ pub fn comparisons(set: &RunSet, baseline: &str, window: usize) -> anyhow::Resul
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
     let set = args.runs.load(args.unfinished)?;
-    if let Some(key) = &args.metric {
-        return report_metric(args, &set, key);
+    if !args.metric.is_empty() {
+        return report_metrics(args, &set);
     }
     let versus = match &args.baseline {
         Some(baseline) => Some((baseline.as_str(), comparisons(&set, baseline, args.runs.window)?)),
@@ -225,16 +225,30 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     write_report(args, markdown, csv)
 }
 
-/// `d2q report --metric KEY`.
-fn report_metric(args: &ReportArgs, set: &RunSet, key: &str) -> anyhow::Result<()> {
+/// `d2q report --metric KEY ...`: each metric's sections in the order given (a key given twice
+/// once), and one CSV whose rows name their metric. Holm's adjustment is over one metric's
+/// comparisons, so a metric's p-values do not depend on which others the report holds.
+fn report_metrics(args: &ReportArgs, set: &RunSet) -> anyhow::Result<()> {
     let window = args.runs.window;
-    let stats = metric_report::metric_stats(set, key, window, args.bootstrap_reps)?;
-    let versus = match &args.baseline {
-        Some(baseline) => Some((baseline.as_str(), metric_report::metric_comparisons(set, key, baseline, window)?)),
-        None => None,
-    };
-    let versus = versus.as_ref().map(|(b, c)| (*b, c.as_slice()));
-    write_report(args, metric_report::metric_markdown(set, key, &stats, window, versus), metric_report::metric_csv(&stats, versus))
+    let mut keys: Vec<&str> = Vec::new();
+    for key in &args.metric {
+        if !keys.contains(&key.as_str()) {
+            keys.push(key);
+        }
+    }
+    let mut markdown = Vec::new();
+    let mut csv = metric_report::metric_csv_header(args.baseline.is_some());
+    for key in keys {
+        let stats = metric_report::metric_stats(set, key, window, args.bootstrap_reps)?;
+        let versus = match &args.baseline {
+            Some(baseline) => Some((baseline.as_str(), metric_report::metric_comparisons(set, key, baseline, window)?)),
+            None => None,
+        };
+        let versus = versus.as_ref().map(|(b, c)| (*b, c.as_slice()));
+        markdown.push(metric_report::metric_markdown(set, key, &stats, window, versus));
+        csv += &metric_report::metric_csv_rows(key, &stats, versus);
+    }
+    write_report(args, markdown.join("\n"), csv)
 }
 
 /// Prints the report, or writes its Markdown and CSV files with `--out`.

@@ -803,8 +803,9 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     assert!(out.contains("| td3 | -2.000 ± 0 [no interval: one run] (n=1) |"), "{out}");
     // corr, a train metric: at the end (window 1) d2q 0.2 ± 0.1; over training (0.5 + 0.1) / 2 and (0.5 + 0.3) / 2.
     let out = stdout(&d2q(&["report", dir, "--metric", "corr", "--window", "1", "--bootstrap-reps", "100", "--csv"], root.path()));
-    let d2q_row = out.lines().find(|l| l.starts_with("d2q,")).unwrap();
-    let fields: Vec<f64> = d2q_row.split(',').skip(2).map(|f| f.parse().unwrap()).collect();
+    assert!(out.starts_with("metric,label,env,runs,end_mean,"), "{out}");
+    let d2q_row = out.lines().find(|l| l.starts_with("corr,d2q,")).unwrap();
+    let fields: Vec<f64> = d2q_row.split(',').skip(3).map(|f| f.parse().unwrap()).collect();
     let close = |got: f64, want: f64| assert!((got - want).abs() < 1e-12, "{got} vs {want} in {d2q_row}");
     close(fields[0], 2.0);
     close(fields[1], 0.2);
@@ -814,6 +815,16 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     let out = stdout(&d2q(&["report", dir, "--metric", "bias_mean", "--baseline", "td3", "--bootstrap-reps", "100"], root.path()));
     assert!(out.contains("| d2q | +4.000 (p="), "{out}");
     assert!(!out.contains("Holm"), "one comparison has nothing to adjust over: {out}");
+    // Several metrics: one report, their sections in the order given, a key given twice once,
+    // each with the numbers it has alone; the CSV's rows name their metric.
+    let args = ["report", dir, "--metric", "corr", "--metric", "bias_mean", "--metric", "corr", "--window", "2", "--bootstrap-reps", "100"];
+    let out = stdout(&d2q(&args, root.path()));
+    let (corr_at, bias_at) = (out.find("## `corr` at the end").unwrap(), out.find("## `bias_mean` at the end").unwrap());
+    assert!(corr_at < bias_at && out.matches("## `corr` at the end").count() == 1, "{out}");
+    assert!(out[bias_at..].contains("| d2q | 2.000 ± 1.000 [1.000, 3.000] (n=2) |"), "{out}");
+    let csv = stdout(&d2q(&[&args[..], &["--csv"]].concat(), root.path()));
+    let metrics: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
+    assert_eq!(metrics, ["corr", "corr", "bias_mean", "bias_mean"], "{csv}");
 
     let out = d2q(&["plot", dir, "--metric", "corr", "--out", "corr-figure"], root.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -839,6 +850,8 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     let before = snapshot(root.path());
     let out = d2q(&["report", dir, "--metric", "bias_man"], root.path());
     assert_one_line_error(&out, &["--metric bias_man: no run logs `bias_man`", "return_mean", "bias_mean", "corr"]);
+    let out = d2q(&["report", dir, "--metric", "corr", "--metric", "bias_man", "--out", "both"], root.path());
+    assert_one_line_error(&out, &["--metric bias_man: no run logs `bias_man`"]);
     let out = d2q(&["plot", dir, "--metric", "bias_man"], root.path());
     assert_one_line_error(&out, &["no run logs `bias_man`"]);
     assert_eq!(snapshot(root.path()), before, "nothing written");
