@@ -17,9 +17,10 @@ use crate::statistics::{self, Interval, PermutationTest, Stratum};
 /// reproducible.
 const SEED: u64 = 0;
 
-/// One run's two numbers and its stratum.
+/// One run's two numbers, its stratum and its seed.
 struct RunValues {
     stratum: String,
+    seed: u64,
     end: f64,
     training: f64,
 }
@@ -61,7 +62,7 @@ fn run_values(cell: &Cell, key: &str, window: usize) -> anyhow::Result<Vec<RunVa
         }
         let series: Vec<f64> = points.iter().map(|&(_, v)| v).collect();
         let (end, training) = metric_series::end_and_training_mean(&series, window);
-        values.push(RunValues { stratum: run.stratum(), end, training });
+        values.push(RunValues { stratum: run.stratum(), seed: run.record.config.seed, end, training });
     }
     Ok(values)
 }
@@ -144,6 +145,85 @@ pub fn significant(value: f64) -> String {
     }
     let decimals = (3 - value.abs().log10().floor() as i64).clamp(0, 8) as usize;
     format!("{value:.decimals$}")
+}
+
+/// One run's numbers of a metric, for `--seeds`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunMetric {
+    /// Row label of its cell.
+    pub label: String,
+    /// Env.
+    pub env: String,
+    /// The stratum it belongs to with `--by` (the pooled grid settings; empty without).
+    pub stratum: String,
+    /// Its seed.
+    pub seed: u64,
+    /// Its value at the end (mean of its last `--window` values).
+    pub end: f64,
+    /// Its mean over training.
+    pub training: f64,
+}
+
+/// Every run's numbers of `key`, cell by cell and in each cell's order; runs that do not log it
+/// are left out.
+///
+/// # Errors
+/// When a log cannot be read.
+pub fn run_metrics(set: &RunSet, key: &str, window: usize) -> anyhow::Result<Vec<RunMetric>> {
+    let mut out = Vec::new();
+    for cell in &set.cells {
+        for run in run_values(cell, key, window)? {
+            out.push(RunMetric {
+                label: cell.label.clone(),
+                env: cell.env.clone(),
+                stratum: run.stratum,
+                seed: run.seed,
+                end: run.end,
+                training: run.training,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The `--seeds` table: a row per label, seed and stratum, a column per env, each run's value at
+/// the end and its mean over training.
+pub fn run_metrics_markdown(set: &RunSet, key: &str, runs: &[RunMetric], window: usize) -> String {
+    let mut out = format!(
+        "\n## `{key}` per run\n\nEach run's `{key}` at the end (the mean of its last {window} logged values) / its mean over training.\n\n| | {} |\n|---|{}\n",
+        set.envs.join(" | "),
+        "---|".repeat(set.envs.len())
+    );
+    let mut rows: Vec<(&str, &str, u64)> = Vec::new();
+    for label in &set.labels {
+        for run in runs.iter().filter(|r| r.label == *label) {
+            if !rows.contains(&(label.as_str(), run.stratum.as_str(), run.seed)) {
+                rows.push((label, &run.stratum, run.seed));
+            }
+        }
+    }
+    for (label, stratum, seed) in rows {
+        let cells: Vec<String> = set
+            .envs
+            .iter()
+            .map(|env| match runs.iter().find(|r| r.label == label && r.stratum == stratum && r.seed == seed && r.env == *env) {
+                Some(r) => format!("{} / {}", significant(r.end), significant(r.training)),
+                None => "–".to_owned(),
+            })
+            .collect();
+        let name = if stratum.is_empty() { format!("{label} seed {seed}") } else { format!("{label} ({stratum}) seed {seed}") };
+        out += &format!("| {name} | {} |\n", cells.join(" | "));
+    }
+    out
+}
+
+/// The header of the `--seeds` CSV ([`run_metrics_csv_rows`]).
+pub const RUN_METRICS_CSV_HEADER: &str = "metric,label,env,stratum,seed,end,training\n";
+
+/// One CSV row per run of metric `key`, at full precision.
+pub fn run_metrics_csv_rows(key: &str, runs: &[RunMetric]) -> String {
+    let field = crate::report::csv_field;
+    runs.iter().map(|r| format!("{},{},{},{},{},{},{}\n", field(key), field(&r.label), field(&r.env), field(&r.stratum), r.seed, r.end, r.training)).collect()
 }
 
 /// The metric's Markdown: a table of the end values and one of the means over training, and with

@@ -52,6 +52,9 @@ pub struct ReportArgs {
     /// Tabulate this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, ...) or a metrics.jsonl key (corr, beta, critic_loss, ...), its value at the end (mean of the last --window logged values) and its mean over training, each with a 95% interval. Repeatable: one report with a section per metric.
     #[arg(long, value_name = "KEY")]
     pub metric: Vec<String>,
+    /// With --metric: also a table of every run's values (a row per label and seed), and a CSV with a row per run instead of per cell.
+    #[arg(long)]
+    pub seeds: bool,
 }
 
 /// A `--fail-below` threshold: for one env, or for every env without one of its own.
@@ -202,6 +205,10 @@ pub fn comparisons(set: &RunSet, baseline: &str, window: usize) -> anyhow::Resul
 pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.bootstrap_reps >= 1, "--bootstrap-reps 0: the interval needs at least 1 resample (rliable: 50000)");
     let set = args.runs.load(args.unfinished)?;
+    anyhow::ensure!(
+        !args.seeds || !args.metric.is_empty(),
+        "--seeds lists each run's values of a logged metric: add --metric KEY (return_mean for the evaluation return)"
+    );
     if !args.metric.is_empty() {
         return report_metrics(args, &set);
     }
@@ -237,7 +244,7 @@ fn report_metrics(args: &ReportArgs, set: &RunSet) -> anyhow::Result<()> {
         }
     }
     let mut markdown = Vec::new();
-    let mut csv = metric_report::metric_csv_header(args.baseline.is_some());
+    let mut csv = if args.seeds { metric_report::RUN_METRICS_CSV_HEADER.to_owned() } else { metric_report::metric_csv_header(args.baseline.is_some()) };
     for key in keys {
         let stats = metric_report::metric_stats(set, key, window, args.bootstrap_reps)?;
         let versus = match &args.baseline {
@@ -245,8 +252,15 @@ fn report_metrics(args: &ReportArgs, set: &RunSet) -> anyhow::Result<()> {
             None => None,
         };
         let versus = versus.as_ref().map(|(b, c)| (*b, c.as_slice()));
-        markdown.push(metric_report::metric_markdown(set, key, &stats, window, versus));
-        csv += &metric_report::metric_csv_rows(key, &stats, versus);
+        let mut section = metric_report::metric_markdown(set, key, &stats, window, versus);
+        if args.seeds {
+            let runs = metric_report::run_metrics(set, key, window)?;
+            section += &metric_report::run_metrics_markdown(set, key, &runs, window);
+            csv += &metric_report::run_metrics_csv_rows(key, &runs);
+        } else {
+            csv += &metric_report::metric_csv_rows(key, &stats, versus);
+        }
+        markdown.push(section);
     }
     write_report(args, markdown.join("\n"), csv)
 }

@@ -825,6 +825,16 @@ fn report_and_plot_take_any_logged_metric_and_name_the_logged_ones_for_an_unknow
     let csv = stdout(&d2q(&[&args[..], &["--csv"]].concat(), root.path()));
     let metrics: Vec<&str> = csv.lines().skip(1).map(|l| l.split(',').next().unwrap()).collect();
     assert_eq!(metrics, ["corr", "corr", "bias_mean", "bias_mean"], "{csv}");
+    // Every run's own values: corr ends at 0.1 and 0.3 for d2q's seeds, 0 for td3's; over
+    // training (0.5 + end) / 2. The CSV then has a row per run.
+    let args = ["report", dir, "--metric", "corr", "--window", "1", "--seeds", "--bootstrap-reps", "100"];
+    let out = stdout(&d2q(&args, root.path()));
+    for row in ["| d2q seed 0 | 0.1000 / 0.3000 |", "| d2q seed 1 | 0.3000 / 0.4000 |", "| td3 seed 0 | 0 / 0.2500 |"] {
+        assert!(out.contains(row), "{row} in {out}");
+    }
+    let csv = stdout(&d2q(&[&args[..], &["--csv"]].concat(), root.path()));
+    assert!(csv.starts_with("metric,label,env,stratum,seed,end,training\n") && csv.contains("\ncorr,d2q,Hopper-v5,,1,0.3,0.4\n"), "{csv}");
+    assert_one_line_error(&d2q(&["report", dir, "--seeds"], root.path()), &["--seeds", "add --metric KEY"]);
 
     let out = d2q(&["plot", dir, "--metric", "corr", "--out", "corr-figure"], root.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
