@@ -5,8 +5,9 @@
 //! `D2Q_VERSION`, what `d2q --version` prints: `0.1.0 (commit 58a5c03d1e2f)`, or the version alone.
 //!
 //! The script reruns when the commit can have changed (git's HEAD, the branch, the index) and when
-//! code it builds changes, so `+changes` is true at every build; edits to docs or tests do not
-//! count as changes to the code, nor do they rebuild anything.
+//! code it builds changes, so `+changes` is up to date at every build. Edits to docs or tests do
+//! not count as changes to the code; staging or committing them reruns it (and rebuilds d2q-cli),
+//! since the commit it names changes.
 
 #[path = "rpath.rs"]
 mod rpath;

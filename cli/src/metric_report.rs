@@ -6,7 +6,8 @@
 //! label and env, over the runs: mean ± std (population) and the 95% stratified-bootstrap interval
 //! of the mean (with `--by`, resampled within each pooled grid point, as the return tables' IQM
 //! is). With `--baseline`, each row's difference of the end value from the baseline's with a
-//! permutation test, labels exchanged within strata, Holm-adjusted over the table.
+//! permutation test, labels exchanged within strata, Holm-adjusted over the table. With
+//! `--seeds`, every run's two numbers too ([`run_metrics`]).
 
 use crate::metric_series;
 use crate::report::csv_number;
