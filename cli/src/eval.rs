@@ -116,6 +116,9 @@ pub fn eval(args: &EvalArgs) -> anyhow::Result<()> {
     if let Some(line) = evaluation.states.as_ref().and_then(|states| bias_line(&states.bias())) {
         println!("{line}");
     }
+    if let Some(note) = machine_note(&args.run_dir) {
+        eprintln!("{note}");
+    }
     if let (Some(video), Some(path)) = (video, &args.video) {
         if let Some(why) = &evaluation.not_filmed {
             anyhow::bail!("no video written to {}: {why}", path.display());
@@ -145,6 +148,22 @@ fn plugin_hint(err: anyhow::Error, run_dir: &std::path::Path) -> anyhow::Error {
             run_dir.display()
         ),
     }
+}
+
+/// A note when the run last trained on another CPU kind or with another d2q build than this
+/// process: its policy then acts in other last bits here, so episodes can part from the run's own
+/// evaluations after a while. `None` when nothing differs or machine.log cannot tell.
+fn machine_note(run_dir: &std::path::Path) -> Option<String> {
+    let log = std::fs::read_to_string(run_dir.join(d2q_framework::run_dir::MACHINE_LOG)).ok()?;
+    let trained = log.lines().rev().find(|line| !line.trim().is_empty())?;
+    let differences = d2q_framework::run::machine::numeric_differences(trained, &d2q_framework::run::machine::log_line(0));
+    (!differences.is_empty()).then(|| {
+        format!(
+            "note: {} trained with {}: its actions here can differ in the last bits, and its episodes part from its own evaluations after a while",
+            run_dir.display(),
+            differences.join(" and ")
+        )
+    })
 }
 
 /// The estimation bias as one line: `Q - G` over the counted states, and for twin critics each

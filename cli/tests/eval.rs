@@ -47,6 +47,18 @@ fn the_runs_own_settings_give_its_final_evaluation_and_the_weights_can_come_from
     let column = |name: &str| last[header.iter().position(|h| *h == name).unwrap()].parse::<f64>().unwrap();
     let expected = format!("estimation bias Q - G: {:+.2} ± {:.2} over {} states", column("bias_mean"), column("bias_std"), column("bias_states"));
     assert!(stdout.contains(&expected), "{expected} in {stdout}");
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("note:"), "the machine and build that trained it: no note");
+    // A run trained on another CPU kind: evaluated all the same, with a note saying why its
+    // episodes can part from its own evaluations.
+    let log = dir.path().join("run/machine.log");
+    let line = fs::read_to_string(&log).unwrap();
+    let (version, _) = line.split_once(", ").unwrap();
+    fs::write(&log, format!("{version}, Made-up CPU, 2 logical CPUs, flags: avx2\n")).unwrap();
+    let out = d2q(&words("eval run --quiet --episodes 1"), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("note: run trained with CPU Made-up CPU, flags: avx2, not ") && stderr.contains("part from its own evaluations"), "{stderr}");
+    fs::write(&log, line).unwrap();
 
     // The final checkpoint holds the same agent; without the final weights it is the fallback.
     let checkpoint = "run/checkpoints/step-000000002000.ckpt";

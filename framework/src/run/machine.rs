@@ -77,6 +77,31 @@ pub fn commit_of(line: &str) -> Option<&str> {
     version.split_once(" commit ")?.1.split(' ').next()
 }
 
+/// What differs between two `machine.log` lines that changes what a run computes: the CPU kind
+/// ([`cpu_kind`]) and the d2q commit ([`commit_of`]), each as `A, not B` (`trained`'s first);
+/// empty when both agree, and a commit missing from either line is not counted as a difference.
+pub fn numeric_differences(trained: &str, here: &str) -> Vec<String> {
+    let mut out = Vec::new();
+    if let (Some(a), Some(b)) = (cpu_kind(trained), cpu_kind(here)) {
+        // Lines from before d2q wrote the family and model numbers name the same CPU without them.
+        let without_numbers = |kind: &str| match (kind.find(" (family "), kind.find(")")) {
+            (Some(start), Some(end)) if end > start => format!("{}{}", &kind[..start], &kind[end + 1..]),
+            _ => kind.to_owned(),
+        };
+        let numbered = |kind: &str| kind.contains(" (family ");
+        let same = if numbered(&a) == numbered(&b) { a == b } else { without_numbers(&a) == without_numbers(&b) };
+        if !same {
+            out.push(format!("CPU {a}, not {b}"));
+        }
+    }
+    if let (Some(a), Some(b)) = (commit_of(trained), commit_of(here)) {
+        if a != b {
+            out.push(format!("d2q commit {a}, not {b}"));
+        }
+    }
+    out
+}
+
 /// The `machine.log` line of a run that starts or resumes at `step` on this machine:
 /// `step N: ` and [`this_machine`]. [`cpu_kind`] reads it back.
 pub fn log_line(step: u64) -> String {
@@ -99,7 +124,7 @@ pub fn cpu_kind(line: &str) -> Option<String> {
 
 #[cfg(test)]
 mod tests {
-    use super::{binary_of, commit_of, cpu_kind, describe_cpu, log_line, this_machine};
+    use super::{binary_of, commit_of, cpu_kind, describe_cpu, log_line, numeric_differences, this_machine};
 
     #[test]
     fn a_cpu_is_described_by_its_model_count_and_numeric_flags() {
@@ -138,7 +163,19 @@ mod tests {
         assert_eq!(commit_of(one), None);
         assert_eq!(commit_of(plugin), None);
         assert_eq!(binary_of("step 0: d2q 0.1.0 commit 58a5c03d1e2f, AMD EPYC 7B13, 1 logical CPU, flags: avx2"), None);
+        assert_eq!(numeric_differences(built, &built.replace("step 0", "step 9")), Vec::<String>::new(), "the step changes nothing");
+        assert_eq!(numeric_differences(built, one), Vec::<String>::new(), "a line without a commit is not a difference");
+        let other_build = built.replace("58a5c03d1e2f+changes", "62e7670b1c9c");
+        assert_eq!(numeric_differences(built, &other_build), ["d2q commit 58a5c03d1e2f+changes, not 62e7670b1c9c"]);
+        let xeon = "step 0: d2q 0.1.0 commit 62e7670b1c9c, Intel Xeon, 2 logical CPUs, flags: avx2 avx512f";
+        assert_eq!(
+            numeric_differences(built, xeon),
+            ["CPU AMD EPYC 7B13, flags: avx2, not Intel Xeon, flags: avx2 avx512f", "d2q commit 58a5c03d1e2f+changes, not 62e7670b1c9c"]
+        );
         let numbered = "step 0: d2q 0.1.0, AMD EPYC (family 23 model 1), 2 logical CPUs, flags: avx2";
+        let unnumbered = "step 0: d2q 0.1.0, AMD EPYC, 2 logical CPUs, flags: avx2";
+        assert_eq!(numeric_differences(unnumbered, numbered), Vec::<String>::new(), "a line without the numbers may be the same CPU");
+        assert_eq!(numeric_differences(numbered, &numbered.replace("model 1", "model 49")).len(), 1, "another generation is another kind");
         assert_eq!(cpu_kind(numbered).as_deref(), Some("AMD EPYC (family 23 model 1), flags: avx2"));
         for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
             assert_eq!(cpu_kind(bad), None, "{bad:?}");
