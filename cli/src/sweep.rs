@@ -18,6 +18,7 @@ use std::time::{Duration, Instant};
 use d2q_framework::checkpoint::Checkpoints;
 use d2q_framework::config::{Override, RunConfig};
 use d2q_framework::run::dir_lock::{self, DirLock, LOCK_FILE};
+use d2q_framework::run::run_dir::has_final_weights;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 use crate::manifest::{Axis, Manifest, ManifestRun, RunStatus};
@@ -184,6 +185,16 @@ fn find(run_dir: &Path, config: &RunConfig) -> anyhow::Result<Result<Found, RunC
     }
     Ok(match RunRecord::read(run_dir) {
         Ok(record) if record.is_finished() && record.config != *config => Err(record.config),
+        // A complete curve without the final weights: stopped while writing them. Its final
+        // checkpoint writes them on resume; without one (a committed run, weights left out) it
+        // is finished as it stands.
+        Ok(record)
+            if record.is_finished()
+                && !has_final_weights(run_dir)
+                && Checkpoints::new(run_dir, 1).list()?.last().is_some_and(|(step, _)| *step == config.steps) =>
+        {
+            Ok(Found::Resumable)
+        }
         Ok(record) if record.is_finished() => Ok(Found::Finished),
         // An interrupted run continues from its newest checkpoint; half-written files without
         // one are trained again.

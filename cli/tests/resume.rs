@@ -211,3 +211,31 @@ fn bad_input_gives_one_line_and_leaves_every_file_untouched() {
         assert!(snapshot(cwd) == before, "`d2q {}` changed a file", args.join(" "));
     }
 }
+
+#[test]
+fn a_run_stopped_before_its_final_weights_gets_them_from_its_final_checkpoint() {
+    // Killed after its last checkpoint, before its final weights were written (a Ray test's
+    // killed driver hit this under load): the curve is complete and the weights are missing. A
+    // sweep resumes it, and the resume writes the weights the run would have written.
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = "algo = \"td3\"\nenv = \"Pendulum-v1\"\nsteps = 600\nstart_steps = 200\neval_every = 300\neval_episodes = 1\ncheckpoint_every = 300\n\n[agent]\nhidden = [16, 16]\n\n[sweep]\nseeds = \"0\"\n";
+    fs::write(dir.path().join("one.toml"), sweep).unwrap();
+    let args = ["sweep", "one.toml", "--jobs", "1", "--out", "sw", "--quiet"];
+    assert!(d2q(&args, dir.path()).status.success());
+    let run = dir.path().join("sw/runs/seed0");
+    let weights: Vec<(PathBuf, Vec<u8>)> = snapshot(&run).into_iter().filter(|(path, _)| path.extension().is_some_and(|e| e == "safetensors")).collect();
+    assert_eq!(weights.len(), 4, "actor, critic and their targets");
+    for (path, _) in &weights {
+        fs::remove_file(path).unwrap();
+    }
+    let dry = String::from_utf8_lossy(&d2q(&[&args[..], &["--dry-run"]].concat(), dir.path()).stdout).into_owned();
+    assert!(dry.contains("seed0  resume"), "{dry}");
+    let out = d2q(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for (path, bytes) in &weights {
+        assert!(fs::read(path).unwrap() == *bytes, "{} as the run wrote it", path.display());
+    }
+    assert!(!run.join(".final-weights").exists(), "no staging folder left");
+    let dry = String::from_utf8_lossy(&d2q(&[&args[..], &["--dry-run"]].concat(), dir.path()).stdout).into_owned();
+    assert!(dry.contains("seed0  skip (finished)"), "{dry}");
+}

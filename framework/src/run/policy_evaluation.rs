@@ -237,7 +237,7 @@ fn load_weights(agent: &mut dyn Agent, run_dir: &Path, run: &RunConfig, checkpoi
         restore(agent, &State::read(path)?, path)?;
         return Ok(format!("checkpoint {}", path.display()));
     }
-    if run_dir.join("actor.safetensors").is_file() {
+    if crate::run::run_dir::has_final_weights(run_dir) {
         agent.load(run_dir)?;
         return Ok(format!("final weights in {}", run_dir.display()));
     }

@@ -35,6 +35,35 @@ use event_file::{EventFile, EVENT_FILE_PREFIX};
 /// Where a run records the machines it ran on, one [`machine::log_line`] per start or resume.
 pub const MACHINE_LOG: &str = "machine.log";
 
+/// The file of a run's final weights that is written last ([`save_final_weights`]), so its
+/// presence means the whole set is there: the actor's, which every d2q agent saves.
+pub const FINAL_WEIGHTS_LAST: &str = "actor.safetensors";
+
+/// Whether `dir` holds a run's final weights, all of them.
+pub fn has_final_weights(dir: &Path) -> bool {
+    dir.join(FINAL_WEIGHTS_LAST).is_file()
+}
+
+/// Writes `agent`'s final weights into the run directory `dir` as one set: saved into a staging
+/// folder first, then renamed into place with [`FINAL_WEIGHTS_LAST`] last, so a process killed
+/// while saving leaves either the earlier files or the whole set, never an actor beside missing
+/// critics (a sweep counts a run with a complete curve but no final weights as unfinished).
+pub fn save_final_weights(agent: &dyn crate::api::agent::Agent, dir: &Path) -> anyhow::Result<()> {
+    let staging = dir.join(".final-weights");
+    if staging.exists() {
+        fs::remove_dir_all(&staging).with_context(|| format!("cannot remove {}", staging.display()))?;
+    }
+    fs::create_dir(&staging).with_context(|| format!("cannot create {}", staging.display()))?;
+    agent.save(&staging)?;
+    let mut files: Vec<PathBuf> = fs::read_dir(&staging)?.map(|entry| entry.map(|e| e.path())).collect::<Result<_, _>>()?;
+    files.sort_by_key(|path| path.file_name().is_some_and(|name| name == FINAL_WEIGHTS_LAST));
+    for file in files {
+        let target = dir.join(file.file_name().expect("a file in the staging folder has a name"));
+        fs::rename(&file, &target).with_context(|| format!("cannot move {} to {}", file.display(), target.display()))?;
+    }
+    fs::remove_dir(&staging).with_context(|| format!("cannot remove {}", staging.display()))
+}
+
 /// Files a run writes; an existing directory holding any of them is refused unless forced.
 const RUN_FILES: [&str; 3] = ["config.toml", "metrics.jsonl", "eval.csv"];
 

@@ -46,7 +46,7 @@ use crate::run::dir_lock::DirLock;
 use crate::run::estimation_bias::EstimationBias;
 use crate::run::policy_evaluation::run_episode;
 use crate::run::resource_usage::{dir_mib, resident_mib, ResourceSample, RESOURCES_EVERY};
-use crate::run::run_dir::{EvalResult, LogLengths, RunDir};
+use crate::run::run_dir::{has_final_weights, save_final_weights, EvalResult, LogLengths, RunDir};
 
 /// Offset of the evaluation env's seed from the run seed (the TD3 reference's `seed + 100`).
 pub const EVAL_SEED_OFFSET: u64 = 100;
@@ -315,7 +315,14 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
         Some((state, progress)) => {
             trainer.restore(&state, progress)?;
             if trainer.progress.step == run.steps {
-                eprintln!("{} already finished its {} steps; pass a larger --steps to train on", run_dir.display(), run.steps);
+                if !has_final_weights(run_dir) {
+                    // Stopped after its last checkpoint, before its final weights were all written.
+                    save_final_weights(trainer.agent.as_ref(), run_dir).context("saving the final weights")?;
+                    trainer.checkpoints.prune(1)?;
+                    eprintln!("{} had finished its {} steps without its final weights; wrote them from its final checkpoint", run_dir.display(), run.steps);
+                } else {
+                    eprintln!("{} already finished its {} steps; pass a larger --steps to train on", run_dir.display(), run.steps);
+                }
                 return Ok(TrainSummary { evals: trainer.progress.evals, steps_trained: 0, steps_per_sec: 0.0 });
             }
             let logs = trainer.progress.logs.clone().context("the checkpoint does not record the log files' lengths")?;
@@ -456,7 +463,7 @@ impl Trainer<'_> {
         let flushed = dir.flush();
         result?;
         flushed?;
-        self.agent.save(dir.path()).context("saving the final weights")?;
+        save_final_weights(self.agent.as_ref(), dir.path()).context("saving the final weights")?;
         self.checkpoints.prune(1)?;
         let steps_trained = self.run.steps - first_step;
         let elapsed = started.elapsed().max(Duration::from_nanos(1)).as_secs_f64();
