@@ -84,9 +84,9 @@ pub fn numeric_differences(trained: &str, here: &str) -> Vec<String> {
     let mut out = Vec::new();
     if let (Some(a), Some(b)) = (cpu_kind(trained), cpu_kind(here)) {
         // Lines from before d2q wrote the family and model numbers name the same CPU without them.
-        let without_numbers = |kind: &str| match (kind.find(" (family "), kind.find(")")) {
-            (Some(start), Some(end)) if end > start => format!("{}{}", &kind[..start], &kind[end + 1..]),
-            _ => kind.to_owned(),
+        let without_numbers = |kind: &str| match kind.find(" (family ").and_then(|start| kind[start..].find(')').map(|end| (start, start + end))) {
+            Some((start, end)) => format!("{}{}", &kind[..start], &kind[end + 1..]),
+            None => kind.to_owned(),
         };
         let numbered = |kind: &str| kind.contains(" (family ");
         let same = if numbered(&a) == numbered(&b) { a == b } else { without_numbers(&a) == without_numbers(&b) };
@@ -175,6 +175,9 @@ mod tests {
         let numbered = "step 0: d2q 0.1.0, AMD EPYC (family 23 model 1), 2 logical CPUs, flags: avx2";
         let unnumbered = "step 0: d2q 0.1.0, AMD EPYC, 2 logical CPUs, flags: avx2";
         assert_eq!(numeric_differences(unnumbered, numbered), Vec::<String>::new(), "a line without the numbers may be the same CPU");
+        let intel = "step 0: d2q 0.1.0, Intel(R) Xeon(R) CPU @ 2.20GHz, 2 logical CPUs, flags: avx2";
+        let intel_numbered = intel.replace("2.20GHz,", "2.20GHz (family 6 model 79),");
+        assert_eq!(numeric_differences(intel, &intel_numbered), Vec::<String>::new(), "a name with parentheses of its own, too");
         assert_eq!(numeric_differences(numbered, &numbered.replace("model 1", "model 49")).len(), 1, "another generation is another kind");
         assert_eq!(cpu_kind(numbered).as_deref(), Some("AMD EPYC (family 23 model 1), flags: avx2"));
         for bad in ["", "d2q 0.1.0, x", "step x: d2q 0.1.0, cpu", "step 0: torch 2.5, cpu", "step 0: d2q 0.1.0"] {
