@@ -317,8 +317,7 @@ pub fn train(config: &ResolvedConfig, run_dir: &Path, options: &TrainOptions) ->
             if trainer.progress.step == run.steps {
                 if !has_final_weights(run_dir) {
                     // Stopped after its last checkpoint, before its final weights were all written.
-                    save_final_weights(trainer.agent.as_ref(), run_dir).context("saving the final weights")?;
-                    trainer.checkpoints.prune(1)?;
+                    trainer.write_final_weights(run_dir)?;
                     eprintln!("{} had finished its {} steps without its final weights; wrote them from its final checkpoint", run_dir.display(), run.steps);
                 } else {
                     eprintln!("{} already finished its {} steps; pass a larger --steps to train on", run_dir.display(), run.steps);
@@ -408,6 +407,12 @@ impl Trainer<'_> {
         evaluate(self.agent.as_mut(), self.eval_env.as_mut(), self.run.eval_episodes, seed, step)
     }
 
+    /// A finished run's end: its final weights as one set, and its final checkpoint alone kept.
+    fn write_final_weights(&self, run_dir: &Path) -> anyhow::Result<()> {
+        save_final_weights(self.agent.as_ref(), run_dir).context("saving the final weights")?;
+        self.checkpoints.prune(1)
+    }
+
     /// A new run: creates the run directory, evaluates the untrained policy, resets the env.
     fn start(&mut self, force: bool) -> anyhow::Result<RunDir> {
         let mut dir = RunDir::create(&self.run_dir, &self.run.to_toml(), force)?;
@@ -463,8 +468,7 @@ impl Trainer<'_> {
         let flushed = dir.flush();
         result?;
         flushed?;
-        save_final_weights(self.agent.as_ref(), dir.path()).context("saving the final weights")?;
-        self.checkpoints.prune(1)?;
+        self.write_final_weights(dir.path())?;
         let steps_trained = self.run.steps - first_step;
         let elapsed = started.elapsed().max(Duration::from_nanos(1)).as_secs_f64();
         Ok(TrainSummary { evals: self.progress.evals, steps_trained, steps_per_sec: steps_trained as f64 / elapsed })
