@@ -65,25 +65,28 @@ pub fn logged_keys(dir: &Path) -> anyhow::Result<Vec<String>> {
 /// The steps a cell's runs all logged a key at, and each run's values at those steps.
 pub type CellSeries = (Vec<u64>, Vec<Vec<f64>>);
 
-/// A cell's runs' series of `key` on the steps all of them logged it at, in order: one
-/// `Vec` of values per run that logs it, with those steps. `None` when no run of the cell logs it.
-pub fn cell_series(cell: &Cell, key: &str) -> anyhow::Result<Option<CellSeries>> {
+/// Runs' series ([`run_series`]) on the steps all of them logged at, in order: the steps and
+/// one `Vec` of values per run.
+pub fn on_common_steps(series: &[Vec<(u64, f64)>]) -> CellSeries {
+    let Some((first, rest)) = series.split_first() else { return (Vec::new(), Vec::new()) };
+    let mut steps: Vec<u64> = first.iter().map(|&(s, _)| s).collect();
+    for points in rest {
+        steps.retain(|s| points.iter().any(|(p, _)| p == s));
+    }
+    let values =
+        series.iter().map(|points| steps.iter().map(|s| points.iter().find(|(p, _)| p == s).map(|&(_, v)| v).expect("a common step")).collect()).collect();
+    (steps, values)
+}
+
+/// Every `(step, value)` of `key` of each run of the cell that logs it, in the cells' run order.
+pub fn run_series(cell: &Cell, key: &str) -> anyhow::Result<Vec<Vec<(u64, f64)>>> {
     let mut series = Vec::new();
     for run in &cell.runs {
         if let Some(points) = read(&run.record.dir, key)? {
             series.push(points);
         }
     }
-    if series.is_empty() {
-        return Ok(None);
-    }
-    let mut steps: Vec<u64> = series[0].iter().map(|&(s, _)| s).collect();
-    for points in &series[1..] {
-        steps.retain(|s| points.iter().any(|(p, _)| p == s));
-    }
-    let values =
-        series.iter().map(|points| steps.iter().map(|s| points.iter().find(|(p, _)| p == s).map(|&(_, v)| v).expect("a common step")).collect()).collect();
-    Ok(Some((steps, values)))
+    Ok(series)
 }
 
 /// Checks that some run of `cells` logs `key`.
@@ -168,6 +171,15 @@ mod tests {
             fs::write(dir.path().join("metrics.jsonl"), metrics).unwrap();
         }
         dir
+    }
+
+    #[test]
+    fn runs_meet_on_the_steps_all_of_them_logged() {
+        let finished = vec![(0, 1.0), (10, 2.0), (20, 3.0)];
+        let unfinished = vec![(0, 5.0), (10, 6.0)];
+        assert_eq!(on_common_steps(&[finished.clone(), unfinished]), (vec![0, 10], vec![vec![1.0, 2.0], vec![5.0, 6.0]]));
+        assert_eq!(on_common_steps(&[finished]).0, vec![0, 10, 20]);
+        assert_eq!(on_common_steps(&[]), (Vec::new(), Vec::new()));
     }
 
     #[test]

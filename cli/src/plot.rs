@@ -33,7 +33,7 @@ pub struct PlotArgs {
     /// Runs whose evaluation curve is not complete: use what they have (a cell's curve ends with its shortest run), skip them, or refuse them.
     #[arg(long, value_enum, default_value_t = Unfinished::Include)]
     pub unfinished: Unfinished,
-    /// Draw every run's smoothed curve as a thin line under its label's mean, instead of the ± std band: when seeds split (some learn, some stay stuck) the band hides it.
+    /// Draw every run's smoothed curve as a thin line under its label's mean, instead of the ± std band: when seeds split (some learn, some stay stuck) the band hides it. Each run's line goes as far as that run got; the mean stops with the shortest.
     #[arg(long)]
     pub seeds: bool,
     /// Plot this logged metric instead of the return: an eval.csv column (bias_mean, error_corr, return_std, ...) or a metrics.jsonl key (corr, beta, q1_mean, critic_loss, ...), smoothed by --window over its logged values [default FILE: DIR/KEY].
@@ -175,34 +175,41 @@ fn with_suffix(stem: &Path, ext: &str) -> PathBuf {
 type CellCurves = (Vec<(f64, f64, f64)>, Vec<Vec<(f64, f64)>>);
 
 /// Mean ± std over a cell's seeds of its smoothed curves, cut to its shortest run, and with
-/// `each_run` every run's smoothed curve.
+/// `each_run` every run's smoothed curve as far as that run got (an unfinished seed does not cut
+/// its finished seeds' lines short).
 fn cell_curve(cell: &Cell, window: usize, each_run: bool) -> CellCurves {
     let steps = cell.steps();
     let returns: Vec<Vec<f64>> = cell.runs.iter().map(|r| r.record.returns()[..steps.len()].to_vec()).collect();
-    smoothed_curves(&steps, &returns, window, each_run)
+    let mean = smoothed_mean(&steps, &returns, window);
+    let runs = match each_run {
+        true => cell.runs.iter().map(|run| each_run_line(&run.record.curve, window)).collect(),
+        false => Vec::new(),
+    };
+    (mean, runs)
 }
 
-/// Mean ± std over runs of each run's values at `steps`, smoothed by a trailing `window`, and
-/// with `each_run` every run's smoothed curve.
-fn smoothed_curves(steps: &[u64], runs: &[Vec<f64>], window: usize, each_run: bool) -> CellCurves {
+/// One run's `(step, value)` points smoothed by a trailing `window`, as a line to draw.
+fn each_run_line(points: &[(u64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let values: Vec<f64> = points.iter().map(|&(_, v)| v).collect();
+    points.iter().zip(statistics::trailing_average(&values, window)).map(|(&(step, _), y)| (step as f64, y)).collect()
+}
+
+/// Mean ± std over runs of each run's values at `steps`, smoothed by a trailing `window`.
+fn smoothed_mean(steps: &[u64], runs: &[Vec<f64>], window: usize) -> Vec<(f64, f64, f64)> {
     let smoothed: Vec<Vec<f64>> = runs.iter().map(|values| statistics::trailing_average(values, window)).collect();
-    let mean = steps
+    steps
         .iter()
         .enumerate()
         .map(|(i, &step)| {
             let at: Vec<f64> = smoothed.iter().map(|curve| curve[i]).collect();
             (step as f64, statistics::mean(&at), statistics::std(&at))
         })
-        .collect();
-    let runs = match each_run {
-        true => smoothed.iter().map(|curve| steps.iter().zip(curve).map(|(&step, &y)| (step as f64, y)).collect()).collect(),
-        false => Vec::new(),
-    };
-    (mean, runs)
+        .collect()
 }
 
 /// The figure of one logged metric ([`metric_series`]): a panel per env, a line per label over
-/// the steps all its runs logged the metric at; labels whose runs do not log it are left out.
+/// the steps all its runs logged the metric at (with `each_run`, each run's line to its own last
+/// value); labels whose runs do not log it are left out.
 ///
 /// # Errors
 /// When no run logs `key` (the message lists what they log), or a log cannot be read.
@@ -213,9 +220,16 @@ pub fn metric_curves(set: &RunSet, key: &str, window: usize, each_run: bool) -> 
         let mut lines = Vec::new();
         for (colour, label) in set.labels.iter().enumerate() {
             let Some(cell) = set.cell(label, env) else { continue };
-            let Some((steps, runs)) = metric_series::cell_series(cell, key)? else { continue };
-            let (points, runs_drawn) = smoothed_curves(&steps, &runs, window, each_run);
-            lines.push(Line { label: format!("{label} (n={})", runs.len()), colour, points, runs: runs_drawn });
+            let series = metric_series::run_series(cell, key)?;
+            if series.is_empty() {
+                continue;
+            }
+            let (steps, values) = metric_series::on_common_steps(&series);
+            let runs = match each_run {
+                true => series.iter().map(|points| each_run_line(points, window)).collect(),
+                false => Vec::new(),
+            };
+            lines.push(Line { label: format!("{label} (n={})", series.len()), colour, points: smoothed_mean(&steps, &values, window), runs });
         }
         panels.push(Panel { title: env.clone(), lines });
     }
@@ -394,8 +408,9 @@ fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figur
     let rows = figure.panels.len().div_ceil(COLUMNS).max(1);
     let areas = root.split_evenly((rows, columns));
     for (panel, area) in figure.panels.iter().zip(&areas) {
-        let points = panel.lines.iter().flat_map(|l| &l.points);
-        let (x_low, x_high) = points.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+        // Every run's own line may go past its label's mean (an unfinished seed cuts only the mean).
+        let xs = panel.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0).chain(l.runs.iter().flatten().map(|p| p.0)));
+        let (x_low, x_high) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
         // The band's extent, or with every run drawn, the runs' (the band is not drawn then).
         let spread = |line: &Line, p: &(f64, f64, f64)| if line.runs.is_empty() { p.2 } else { 0.0 };
         let extent = panel.lines.iter().flat_map(|l| l.points.iter().map(move |p| (p.1 - spread(l, p), p.1 + spread(l, p))));
@@ -466,6 +481,27 @@ mod tests {
         assert_eq!(tick_decimals(&(0.0..4.0)), 1);
         assert_eq!(tick_decimals(&(-4.0..-3.5)), 2);
         assert_eq!(format_tick(1.5, 1), "1.5");
+    }
+
+    #[test]
+    fn each_seed_is_drawn_as_far_as_it_got_and_the_mean_to_the_shortest() {
+        let run = |seed: u64, curve: Vec<(u64, f64)>| {
+            let record = crate::run_record::RunRecord {
+                dir: PathBuf::from(format!("seed{seed}")),
+                config: d2q_framework::config::RunConfig::default(),
+                curve,
+                machines: Vec::new(),
+            };
+            crate::run_set::LabelledRun { record, label: "td3".into(), point: Vec::new(), pooled: Vec::new() }
+        };
+        let finished = run(0, vec![(0, 0.0), (100, 2.0), (200, 4.0)]);
+        let started = run(1, vec![(0, 2.0)]);
+        let cell = Cell { label: "td3".into(), env: "Hopper-v5".into(), runs: vec![finished, started] };
+        let (mean, runs) = cell_curve(&cell, 2, true);
+        assert_eq!(mean, vec![(0.0, 1.0, 1.0)], "the mean stops where the shortest run does");
+        assert_eq!(runs, vec![vec![(0.0, 0.0), (100.0, 1.0), (200.0, 3.0)], vec![(0.0, 2.0)]], "each seed's own smoothed line, to its end");
+        let (_, none) = cell_curve(&cell, 2, false);
+        assert!(none.is_empty());
     }
 
     #[test]
