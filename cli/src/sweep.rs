@@ -18,6 +18,7 @@ use std::time::{Duration, Instant};
 use d2q_framework::checkpoint::Checkpoints;
 use d2q_framework::config::{Override, RunConfig};
 use d2q_framework::run::dir_lock::{self, DirLock, LOCK_FILE};
+use d2q_framework::run::resource_usage::{training_time, TrainingTime, RESOURCES_EVERY, RESOURCES_FILE};
 use d2q_framework::run::run_dir::has_final_weights;
 use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 
@@ -226,11 +227,83 @@ fn dry_run_line(run_dir: &Path, config: &RunConfig, found: Found) -> anyhow::Res
         _ if holder.is_some() => "no checkpoint yet".to_owned(),
         _ => "no checkpoint to resume from".to_owned(),
     };
+    let pace = match training_time_of(run_dir) {
+        Some(TrainingTime { last_step, last_rate: Some(rate), .. }) if holder.is_some() => {
+            format!("; {rate:.0} steps/s lately, about {} left", rough_duration(config.steps.saturating_sub(last_step) as f64 / rate))
+        }
+        _ => String::new(),
+    };
     Ok(match holder {
-        Some(holder) => format!("training now (d2q {holder}): {reached}, {saved}"),
+        Some(holder) => format!("training now (d2q {holder}): {reached}, {saved}{pace}"),
         None if found == Found::Resumable => format!("resume: unfinished, {reached}, {saved}"),
         None => format!("train again from step 0: unfinished, {reached}, {saved}"),
     })
+}
+
+/// A run's [`TrainingTime`] from its `resources.csv`; `None` without one (a run from before d2q
+/// wrote it, or not started).
+fn training_time_of(run_dir: &Path) -> Option<TrainingTime> {
+    training_time(&fs::read_to_string(run_dir.join(RESOURCES_FILE)).ok()?)
+}
+
+/// The dry run's estimate of what is left: the steps its unfinished runs still have to train and,
+/// at the pace of its runs training now (else of its finished runs), about how long that takes
+/// one run at a time and with `--jobs`. `None` when nothing is left to train.
+fn time_left(dir: &Path, runs: &[PlannedRun], found: &[Found], jobs: Option<usize>) -> Option<String> {
+    use indicatif::HumanCount;
+    let (mut steps_left, mut finished, mut training) = (0_u64, (0_u64, 0.0), (0_u64, 0.0));
+    for (run, found) in runs.iter().zip(found) {
+        let run_dir = dir.join("runs").join(&run.name);
+        let time = training_time_of(&run_dir);
+        let done = match (found, dir_lock::holder(&run_dir).is_some()) {
+            (Found::Finished, _) => {
+                if let Some(time) = time {
+                    finished = (finished.0 + time.steps, finished.1 + time.seconds);
+                }
+                continue;
+            }
+            // Training now: as far as its newest sample, whose rate is today's pace once the
+            // sample's window is all updates (past the random steps).
+            (_, true) => {
+                if let Some(rate) = time.filter(|t| t.last_step >= run.config.start_steps + RESOURCES_EVERY).and_then(|t| t.last_rate) {
+                    training = (training.0 + 1, training.1 + rate);
+                }
+                time.map_or(0, |t| t.last_step)
+            }
+            (Found::Resumable, false) => Checkpoints::new(&run_dir, 1).list().ok().and_then(|list| list.last().map(|(step, _)| *step)).unwrap_or(0),
+            (Found::Nothing | Found::Unfinished, false) => 0,
+        };
+        steps_left += run.config.steps.saturating_sub(done);
+    }
+    if steps_left == 0 {
+        return None;
+    }
+    let left = format!("{} steps left", HumanCount(steps_left));
+    // The runs training now tell the machine's pace today (another load, another machine); the
+    // finished runs' average, random steps included, is the fallback.
+    let (rate, whose) = match (training, finished) {
+        ((count, rates), _) if count > 0 => {
+            (rates / count as f64, if count == 1 { "the pace of the run training now" } else { "the pace of the runs training now" })
+        }
+        (_, (steps, seconds)) if steps > 0 && seconds > 0.0 => (steps as f64 / seconds, "its finished runs' pace"),
+        _ => return Some(left),
+    };
+    let one_at_a_time = steps_left as f64 / rate;
+    let with_jobs = match jobs {
+        Some(jobs) if jobs > 1 => format!(", {} with --jobs {jobs}", rough_duration(one_at_a_time / jobs as f64)),
+        _ => String::new(),
+    };
+    Some(format!("{left}, about {} one run at a time at {whose} ({rate:.0} steps/s){with_jobs}", rough_duration(one_at_a_time)))
+}
+
+/// A duration as a person reads an estimate, in whole minutes: `3 h 20 min`, `14 min`, `1 min`
+/// (the least it says).
+fn rough_duration(seconds: f64) -> String {
+    let minutes = ((seconds / 60.0).round() as u64).max(1);
+    match minutes {
+        ..60 => format!("{minutes} min"),
+        _ => format!("{} h {} min", minutes / 60, minutes % 60),
+    }
 }
 
 /// Runs `d2q sweep`.
@@ -258,7 +331,8 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
         for (run, found) in runs.iter().zip(&found) {
             println!("{}  {}", run.name, dry_run_line(&dir.join("runs").join(&run.name), &run.config, *found)?);
         }
-        println!("{} in {}: {} to train, {} finished", count_runs(runs.len()), dir.display(), to_train.len(), runs.len() - to_train.len());
+        let left = time_left(&dir, &runs, &found, args.jobs).map_or(String::new(), |left| format!("; {left}"));
+        println!("{} in {}: {} to train, {} finished{left}", count_runs(runs.len()), dir.display(), to_train.len(), runs.len() - to_train.len());
         return Ok(());
     }
 
@@ -653,7 +727,14 @@ impl LiveView {
 
 #[cfg(test)]
 mod tests {
-    use super::count_runs;
+    use super::{count_runs, rough_duration};
+
+    #[test]
+    fn an_estimate_reads_in_whole_minutes() {
+        assert_eq!(rough_duration(5.0), "1 min");
+        assert_eq!(rough_duration(14.4 * 60.0), "14 min");
+        assert_eq!(rough_duration(3.0 * 3600.0 + 20.0 * 60.0 + 10.0), "3 h 20 min");
+    }
 
     #[test]
     fn a_count_of_one_run_is_singular() {

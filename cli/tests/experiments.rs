@@ -322,6 +322,8 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
         printed.contains("lambda2_seed1  train again from step 0: unfinished, evaluated at step 100 of 300, no checkpoint to resume from"),
         "its only checkpoint is of the end: {printed}"
     );
+    // What is left, at the pace of the finished runs (their resources.csv): its 300 steps.
+    assert!(printed.contains("4 runs in sw: 1 to train, 3 finished; 300 steps left, about 1 min one run at a time at its finished runs' pace ("), "{printed}");
     let printed = stdout(&d2q(&args, dir.path()));
     assert!(printed.contains("4 runs: 1 trained now, 3 already finished, 0 failed"), "{printed}");
     assert_eq!(fs::read_to_string(&eval).unwrap(), text, "the same seed trains to the same curve");
@@ -336,6 +338,7 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
     assert!(err.to_string().starts_with("interrupted after step 150"), "{err}");
     let printed = stdout(&d2q(&["sweep", "tiny.toml", "--seeds", "0..2", "--grid", "agent.lambda=0,2", "--out", "sw", "--dry-run"], dir.path()));
     assert!(printed.contains("lambda0_seed0  resume: unfinished, evaluated at step 100 of 300, newest checkpoint at step 150"), "{printed}");
+    assert!(printed.contains("1 to train, 3 finished; 150 steps left, about 1 min"), "from its checkpoint: {printed}");
     // While processes write the run and the sweep directory, the dry run says so and takes
     // nothing from them (a real sweep would find both locks held).
     {
@@ -345,7 +348,8 @@ fn a_four_point_sweep_runs_and_running_it_again_trains_nothing_new() {
         let holder = format!("(d2q pid {} on ", std::process::id());
         assert!(printed.starts_with(&format!("a sweep is writing sw now {holder}")), "{printed}");
         assert!(printed.contains(&format!("lambda0_seed0  training now {holder}")), "{printed}");
-        assert!(printed.contains("): evaluated at step 100 of 300, newest checkpoint at step 150\n"), "{printed}");
+        assert!(printed.contains("): evaluated at step 100 of 300, newest checkpoint at step 150; "), "{printed}");
+        assert!(printed.contains(" steps/s lately, about 1 min left\n"), "its pace, from its resources.csv: {printed}");
         assert!(printed.contains("lambda2_seed0  skip (finished)\n"), "{printed}");
     }
     let printed = stdout(&d2q(&args, dir.path()));

@@ -71,9 +71,63 @@ pub fn dir_mib(dir: &Path) -> f64 {
     bytes(dir) as f64 / (1024.0 * 1024.0)
 }
 
+/// The training time a `resources.csv` accounts for: the steps its samples cover and the
+/// wall-clock seconds they took (each sample with a rate covers the steps since the sample before
+/// it, so a resumed process's first sample adds nothing), and the newest sample's step and rate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TrainingTime {
+    /// Steps trained over all the samples with a rate (steps trained twice after a kill count twice).
+    pub steps: u64,
+    /// Seconds those steps took.
+    pub seconds: f64,
+    /// The step of the newest sample.
+    pub last_step: u64,
+    /// The newest sample's rate, the pace of the last up to [`RESOURCES_EVERY`] steps.
+    pub last_rate: Option<f64>,
+}
+
+/// [`TrainingTime`] of a `resources.csv` text; `None` when it has no sample. Lines that are not
+/// `step,steps_per_sec,...` (the header, a line cut short by a kill) are passed over.
+pub fn training_time(csv: &str) -> Option<TrainingTime> {
+    let samples: Vec<(u64, Option<f64>)> = csv
+        .lines()
+        .filter(|line| line.split(',').count() == RESOURCES_HEADER.split(',').count())
+        .filter_map(|line| {
+            let mut fields = line.split(',');
+            let step = fields.next()?.trim().parse::<u64>().ok()?;
+            let rate = fields.next()?.trim();
+            let rate = if rate.is_empty() { None } else { Some(rate.parse::<f64>().ok().filter(|r| r.is_finite() && *r > 0.0)?) };
+            Some((step, rate))
+        })
+        .collect();
+    let &(last_step, last_rate) = samples.last()?;
+    let mut time = TrainingTime { steps: 0, seconds: 0.0, last_step, last_rate };
+    for pair in samples.windows(2) {
+        let ((before, _), (step, rate)) = (pair[0], pair[1]);
+        if let Some(rate) = rate {
+            let steps = step.saturating_sub(before);
+            time.steps += steps;
+            time.seconds += steps as f64 / rate;
+        }
+    }
+    Some(time)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_training_time_adds_each_samples_steps_over_its_rate() {
+        // 10k random steps at 2000/s, 10k at 100/s, killed and resumed at 15k (its first sample
+        // has no rate), 5k at 50/s.
+        let csv = format!("{RESOURCES_HEADER}\n0,,300.0,0.0,\n10000,2000.0,350.0,0.0,\n20000,100.0,350.0,8.0,0.1\n15000,,310.0,8.0,\n20000,50.0,320.0,8.0,\n");
+        let time = training_time(&csv).unwrap();
+        assert_eq!(time, TrainingTime { steps: 25_000, seconds: 5.0 + 100.0 + 100.0, last_step: 20_000, last_rate: Some(50.0) });
+        let cut_short = format!("{RESOURCES_HEADER}\n0,,300.0,0.0,\n10000,20");
+        assert_eq!(training_time(&cut_short), Some(TrainingTime { steps: 0, seconds: 0.0, last_step: 0, last_rate: None }));
+        assert_eq!(training_time(RESOURCES_HEADER), None);
+    }
 
     #[test]
     fn resident_memory_is_read_from_the_vmrss_line() {
