@@ -78,7 +78,7 @@ pub fn on_common_steps(series: &[Vec<(u64, f64)>]) -> CellSeries {
     (steps, values)
 }
 
-/// Every `(step, value)` of `key` of each run of the cell that logs it, in the cells' run order.
+/// Every `(step, value)` of `key` of each run of the cell that logs it, in the cell's run order.
 pub fn run_series(cell: &Cell, key: &str) -> anyhow::Result<Vec<Vec<(u64, f64)>>> {
     let mut series = Vec::new();
     for run in &cell.runs {
