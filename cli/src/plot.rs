@@ -14,7 +14,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::interval_plot;
-use crate::manifest::{display_value, Setting, MANIFEST_FILE};
+use crate::manifest::{Setting, MANIFEST_FILE};
 use crate::metric_series;
 use crate::output_file;
 use crate::report;
@@ -263,7 +263,7 @@ pub fn learning_curves(set: &RunSet, window: usize, each_run: bool) -> Figure {
 
 /// The lambda ablation figure, if any run comes from a sweep with an `agent.lambda` axis: a panel
 /// per env, x = lambda, y = mean ± std over seeds of the max average return, a line per setting
-/// of the other grid keys.
+/// of the cell label's other settings (the algorithm where there are none).
 pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
     let lambda_of =
         |point: &[Setting]| point.iter().find(|s| s.key == "agent.lambda").and_then(|s| s.value.as_float().or(s.value.as_integer().map(|i| i as f64)));
@@ -274,11 +274,10 @@ pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
         for cell in set.cells.iter().filter(|c| c.env == *env) {
             let point = &cell.runs[0].point;
             let Some(lambda) = lambda_of(point) else { continue };
-            let others: Vec<String> = point
-                .iter()
-                .filter(|s| s.key != "agent.lambda" && s.key != "env")
-                .map(|s| format!("{}={}", s.key.strip_prefix("agent.").unwrap_or(&s.key), display_value(&s.value)))
-                .collect();
+            // Named by the label, not the run's own grid point: two sweeps that fixed `beta` to
+            // different values in their configs have the same point `lambda=2`, and only the label
+            // (`lambda=2 beta=zero`) tells their lines apart. A label is `key=value` words.
+            let others: Vec<&str> = cell.label.split(' ').filter(|word| !word.starts_with("lambda=")).collect();
             let name = if others.is_empty() { cell.runs[0].record.config.algo.clone() } else { others.join(" ") };
             let colour = series.iter().position(|s| *s == name).unwrap_or_else(|| {
                 series.push(name.clone());
@@ -502,6 +501,32 @@ mod tests {
         assert_eq!(runs, vec![vec![(0.0, 0.0), (100.0, 1.0), (200.0, 3.0)], vec![(0.0, 2.0)]], "each seed's own smoothed line, to its end");
         let (_, none) = cell_curve(&cell, 2, false);
         assert!(none.is_empty());
+    }
+
+    #[test]
+    fn ablation_lines_follow_the_cell_labels_not_the_runs_own_grid_points() {
+        use d2q_framework::config::RunConfig;
+        // Two sweeps over lambda: one fixed beta = "corr", the other ran lambda 2 alone with beta
+        // = "zero". Their runs' grid points name lambda only; their labels name beta too.
+        let run = |lambda: i64, best: f64| {
+            let config = RunConfig { algo: "d2q".into(), ..RunConfig::default() };
+            let record = crate::run_record::RunRecord { dir: PathBuf::from("run"), config, curve: vec![(0, best)], machines: Vec::new() };
+            let point = vec![Setting { key: "agent.lambda".into(), value: toml::Value::Integer(lambda) }];
+            crate::run_set::LabelledRun { record, label: String::new(), point, pooled: Vec::new() }
+        };
+        let cell = |label: &str, lambda: i64, best: f64| Cell { label: label.into(), env: "Hopper-v5".into(), runs: vec![run(lambda, best)] };
+        let cells = vec![
+            cell("lambda=8 beta=corr", 8, 3.0),
+            cell("lambda=0 beta=corr", 0, 1.0),
+            cell("lambda=2 beta=zero", 2, 5.0),
+            cell("lambda=2 beta=corr", 2, 2.0),
+        ];
+        let labels = cells.iter().map(|c| c.label.clone()).collect();
+        let set = RunSet { labels, envs: vec!["Hopper-v5".into()], cells, skipped: 0 };
+        let figure = lambda_ablation(&set, 1).unwrap();
+        let lines: Vec<(&str, Vec<(f64, f64)>)> =
+            figure.panels[0].lines.iter().map(|l| (l.label.as_str(), l.points.iter().map(|p| (p.0, p.1)).collect())).collect();
+        assert_eq!(lines, vec![("beta=corr", vec![(0.0, 1.0), (2.0, 2.0), (8.0, 3.0)]), ("beta=zero", vec![(2.0, 5.0)])]);
     }
 
     #[test]
