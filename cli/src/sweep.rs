@@ -206,56 +206,74 @@ fn find(run_dir: &Path, config: &RunConfig) -> anyhow::Result<Result<Found, RunC
     })
 }
 
+/// Where one run stands, as `--dry-run` reports it: read once per run from its directory.
+struct RunState {
+    /// What the sweep would do with it.
+    found: Found,
+    /// The step of its last evaluation.
+    evaluated: Option<u64>,
+    /// The step of its newest checkpoint.
+    checkpoint: Option<u64>,
+    /// The process training it now, if any ([`dir_lock::holder`]).
+    holder: Option<String>,
+    /// Its pace and progress from its `resources.csv`.
+    time: Option<TrainingTime>,
+}
+
+impl RunState {
+    /// Reads the state of the run in `run_dir`, which [`survey`] found to be `found`.
+    fn read(run_dir: &Path, found: Found) -> anyhow::Result<RunState> {
+        let unfinished = matches!(found, Found::Resumable | Found::Unfinished);
+        Ok(RunState {
+            found,
+            evaluated: if unfinished { RunRecord::read(run_dir).ok().and_then(|r| r.curve.last().map(|&(step, _)| step)) } else { None },
+            checkpoint: if unfinished { Checkpoints::new(run_dir, 1).list()?.last().map(|(step, _)| *step) } else { None },
+            holder: dir_lock::holder(run_dir),
+            time: fs::read_to_string(run_dir.join(RESOURCES_FILE)).ok().and_then(|text| training_time(&text)),
+        })
+    }
+}
+
 /// What `--dry-run` says of one run: what a sweep would do with it, and for an unfinished run
 /// how far it got, its newest checkpoint, and whether a process trains it right now.
-fn dry_run_line(run_dir: &Path, config: &RunConfig, found: Found) -> anyhow::Result<String> {
+fn dry_run_line(state: &RunState, config: &RunConfig) -> String {
     use indicatif::HumanCount;
-    match found {
-        Found::Nothing => return Ok("train".to_owned()),
-        Found::Finished => return Ok("skip (finished)".to_owned()),
+    match state.found {
+        Found::Nothing => return "train".to_owned(),
+        Found::Finished => return "skip (finished)".to_owned(),
         Found::Resumable | Found::Unfinished => {}
     }
-    let evaluated = RunRecord::read(run_dir).ok().and_then(|r| r.curve.last().map(|&(step, _)| step));
-    let checkpoint = Checkpoints::new(run_dir, 1).list()?.last().map(|(step, _)| *step);
-    let reached = match evaluated {
+    let reached = match state.evaluated {
         Some(step) => format!("evaluated at step {} of {}", HumanCount(step), HumanCount(config.steps)),
         None => format!("not yet evaluated, of {} steps", HumanCount(config.steps)),
     };
-    let holder = dir_lock::holder(run_dir);
-    let saved = match (found, checkpoint) {
+    let saved = match (state.found, state.checkpoint) {
         (Found::Resumable, Some(step)) => format!("newest checkpoint at step {}", HumanCount(step)),
-        _ if holder.is_some() => "no checkpoint yet".to_owned(),
+        _ if state.holder.is_some() => "no checkpoint yet".to_owned(),
         _ => "no checkpoint to resume from".to_owned(),
     };
-    let pace = match training_time_of(run_dir) {
-        Some(TrainingTime { last_step, last_rate: Some(rate), .. }) if holder.is_some() => {
+    let pace = match state.time {
+        Some(TrainingTime { last_step, last_rate: Some(rate), .. }) if state.holder.is_some() => {
             format!("; {rate:.0} steps/s lately, about {} left", rough_duration(config.steps.saturating_sub(last_step) as f64 / rate))
         }
         _ => String::new(),
     };
-    Ok(match holder {
+    match &state.holder {
         Some(holder) => format!("training now (d2q {holder}): {reached}, {saved}{pace}"),
-        None if found == Found::Resumable => format!("resume: unfinished, {reached}, {saved}"),
+        None if state.found == Found::Resumable => format!("resume: unfinished, {reached}, {saved}"),
         None => format!("train again from step 0: unfinished, {reached}, {saved}"),
-    })
-}
-
-/// A run's [`TrainingTime`] from its `resources.csv`; `None` without one (a run from before d2q
-/// wrote it, or not started).
-fn training_time_of(run_dir: &Path) -> Option<TrainingTime> {
-    training_time(&fs::read_to_string(run_dir.join(RESOURCES_FILE)).ok()?)
+    }
 }
 
 /// The dry run's estimate of what is left: the steps its unfinished runs still have to train and,
 /// at the pace of its runs training now (else of its finished runs), about how long that takes
 /// one run at a time and with `--jobs`. `None` when nothing is left to train.
-fn time_left(dir: &Path, runs: &[PlannedRun], found: &[Found], jobs: Option<usize>) -> Option<String> {
+fn time_left(runs: &[PlannedRun], states: &[RunState], jobs: Option<usize>) -> Option<String> {
     use indicatif::HumanCount;
     let (mut steps_left, mut finished, mut training) = (0_u64, (0_u64, 0.0), (0_u64, 0.0));
-    for (run, found) in runs.iter().zip(found) {
-        let run_dir = dir.join("runs").join(&run.name);
-        let time = training_time_of(&run_dir);
-        let done = match (found, dir_lock::holder(&run_dir).is_some()) {
+    for (run, state) in runs.iter().zip(states) {
+        let time = state.time;
+        let done = match (state.found, state.holder.is_some()) {
             (Found::Finished, _) => {
                 if let Some(time) = time {
                     finished = (finished.0 + time.steps, finished.1 + time.seconds);
@@ -270,7 +288,7 @@ fn time_left(dir: &Path, runs: &[PlannedRun], found: &[Found], jobs: Option<usiz
                 }
                 time.map_or(0, |t| t.last_step)
             }
-            (Found::Resumable, false) => Checkpoints::new(&run_dir, 1).list().ok().and_then(|list| list.last().map(|(step, _)| *step)).unwrap_or(0),
+            (Found::Resumable, false) => state.checkpoint.unwrap_or(0),
             (Found::Nothing | Found::Unfinished, false) => 0,
         };
         steps_left += run.config.steps.saturating_sub(done);
@@ -328,10 +346,12 @@ pub fn sweep(args: &SweepArgs) -> anyhow::Result<()> {
         if let Some(holder) = dir_lock::holder(&dir) {
             println!("a sweep is writing {} now (d2q {holder}); where its runs stand:", dir.display());
         }
-        for (run, found) in runs.iter().zip(&found) {
-            println!("{}  {}", run.name, dry_run_line(&dir.join("runs").join(&run.name), &run.config, *found)?);
+        let states =
+            runs.iter().zip(&found).map(|(run, found)| RunState::read(&dir.join("runs").join(&run.name), *found)).collect::<anyhow::Result<Vec<_>>>()?;
+        for (run, state) in runs.iter().zip(&states) {
+            println!("{}  {}", run.name, dry_run_line(state, &run.config));
         }
-        let left = time_left(&dir, &runs, &found, args.jobs).map_or(String::new(), |left| format!("; {left}"));
+        let left = time_left(&runs, &states, args.jobs).map_or(String::new(), |left| format!("; {left}"));
         println!("{} in {}: {} to train, {} finished{left}", count_runs(runs.len()), dir.display(), to_train.len(), runs.len() - to_train.len());
         return Ok(());
     }
