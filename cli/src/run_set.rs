@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 
 use d2q_framework::run::dir_lock;
 
-use crate::manifest::{point_label, short_key, Manifest, Setting};
+use crate::manifest::{display_value, point_label, short_key, Manifest, Setting};
 use crate::run_record::{config_differences, config_leaves, is_run_dir, RunRecord};
 
 /// The runs `d2q plot` and `d2q report` read, and the smoothing window both apply.
@@ -34,6 +34,9 @@ pub struct RunsArgs {
     /// Label rows by these grid keys alone (repeatable), pooling the grid points that differ only in the other grid keys into one row: a factor's main effect over the rest of the grid. As in the grid (`agent.lambda`) or as labels show it (`lambda`).
     #[arg(long = "by", value_name = "KEY")]
     pub by: Vec<String>,
+    /// Only the runs whose config sets KEY to VALUE (repeatable: all must hold), as in `--where lambda=2`; a run whose config has no KEY is left out. KEY as in the config (`agent.lambda`) or as labels show it (`lambda`).
+    #[arg(long = "where", value_name = "KEY=VALUE")]
+    pub filters: Vec<String>,
 }
 
 impl RunsArgs {
@@ -43,7 +46,50 @@ impl RunsArgs {
     /// A window of 0, or what [`load`] refuses.
     pub fn load(&self, unfinished: Unfinished) -> anyhow::Result<RunSet> {
         anyhow::ensure!(self.window >= 1, "--window 0: the smoothing window holds at least 1 evaluation (the paper: 10)");
-        load(&self.dirs, unfinished, &self.by)
+        let filters = self.filters.iter().map(|f| Filter::parse(f)).collect::<anyhow::Result<Vec<_>>>()?;
+        load(&self.dirs, unfinished, &self.by, &filters)
+    }
+}
+
+/// One `--where KEY=VALUE`: the runs it keeps have `KEY` set to `VALUE` in their config.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Filter {
+    /// The key as given (`agent.lambda` or `lambda`).
+    pub key: String,
+    /// The value as given; numbers match numerically (`2` matches `2.0`).
+    pub value: String,
+}
+
+impl Filter {
+    /// Parses `KEY=VALUE`.
+    ///
+    /// # Errors
+    /// Text without `=`, or with nothing on either side of it.
+    pub fn parse(text: &str) -> anyhow::Result<Filter> {
+        match text.split_once('=') {
+            Some((key, value)) if !key.trim().is_empty() && !value.trim().is_empty() => {
+                Ok(Filter { key: key.trim().to_owned(), value: value.trim().to_owned() })
+            }
+            _ => anyhow::bail!("--where {text}: give KEY=VALUE, a config key and the value to keep (for example --where lambda=2)"),
+        }
+    }
+
+    /// The run's value of the key: its config's, else (a run not started) its grid point's.
+    fn value_of(&self, record: Option<&RunRecord>, point: &[Setting]) -> Option<toml::Value> {
+        let names = |key: &str| key == self.key || (key.starts_with("agent.") && short_key(key) == self.key);
+        match record {
+            Some(record) => config_leaves(&record.config).into_iter().find(|(key, _)| names(key)).map(|(_, value)| value),
+            None => point.iter().find(|s| names(&s.key)).map(|s| s.value.clone()),
+        }
+    }
+
+    /// Whether `value` is the one this filter keeps.
+    fn keeps(&self, value: &toml::Value) -> bool {
+        let number = |v: &toml::Value| v.as_float().or(v.as_integer().map(|i| i as f64));
+        match (number(value), self.value.parse::<f64>()) {
+            (Some(have), Ok(want)) => have == want,
+            _ => display_value(value) == self.value.trim_matches('"'),
+        }
     }
 }
 
@@ -123,9 +169,9 @@ impl RunSet {
 /// Keys that may differ between the seeds of one cell.
 const PER_RUN_KEYS: [&str; 3] = ["seed", "threads", "log_every"];
 
-/// Reads and checks every run under `dirs`; `by` are the `--by` keys (empty: a row per grid
-/// point).
-pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::Result<RunSet> {
+/// Reads and checks every run under `dirs` that all of `filters` keep; `by` are the `--by` keys
+/// (empty: a row per grid point).
+pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String], filters: &[Filter]) -> anyhow::Result<RunSet> {
     anyhow::ensure!(
         !dirs.is_empty(),
         "no directories given: name run directories, sweep directories, or folders of them (for example runs/ or sweeps/ablation)"
@@ -148,8 +194,21 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
     });
 
     let mut set = RunSet { labels: Vec::new(), envs: Vec::new(), cells: Vec::new(), skipped: 0 };
+    // Each filter's values among the runs it left out, for the error when none is kept.
+    let mut left_out: Vec<Vec<String>> = vec![Vec::new(); filters.len()];
+    let total = found.len();
     for (dir, label, point) in found {
         let record = if is_run_dir(&dir) { Some(RunRecord::read(&dir)?) } else { None };
+        let failed = filters.iter().enumerate().find_map(|(i, filter)| match filter.value_of(record.as_ref(), &point) {
+            Some(value) if filter.keeps(&value) => None,
+            value => Some((i, value.map_or("unset".to_owned(), |v| display_value(&v)))),
+        });
+        if let Some((i, value)) = failed {
+            if !left_out[i].contains(&value) {
+                left_out[i].push(value);
+            }
+            continue;
+        }
         let complete = record.as_ref().is_some_and(RunRecord::is_finished);
         if !complete {
             match unfinished {
@@ -179,12 +238,18 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String]) -> anyhow::
         // Without `--by`, cells that share a label but not a config are told apart below.
         add(&mut set, LabelledRun { record, label, point, pooled }, by.is_empty())?;
     }
-    anyhow::ensure!(
-        !set.cells.is_empty(),
-        "none of the {} runs found under {} is finished; wait for them, or pass --unfinished include",
-        set.skipped,
-        dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
-    );
+    let named = dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ");
+    if set.cells.is_empty() && set.skipped == 0 && !filters.is_empty() {
+        let given: Vec<String> = filters.iter().map(|f| format!("--where {}={}", f.key, f.value)).collect();
+        let seen: Vec<String> =
+            filters.iter().zip(&left_out).filter(|(_, values)| !values.is_empty()).map(|(f, values)| format!("{} {}", f.key, values.join(", "))).collect();
+        anyhow::bail!(
+            "{} keeps none of the {total} runs under {named} (the runs left out have {}); give values the runs have",
+            given.join(" "),
+            seen.join("; ")
+        );
+    }
+    anyhow::ensure!(!set.cells.is_empty(), "none of the {} runs found under {} is finished; wait for them, or pass --unfinished include", set.skipped, named);
     // A pooled row's runs differ in the pooled keys by design; its label names only `--by`'s.
     if by.is_empty() {
         set = label_differences_outside_the_grid(set)?;
@@ -370,4 +435,33 @@ fn collect(dir: &Path, depth: usize, out: &mut Vec<(PathBuf, String, Vec<Setting
         anyhow::bail!("{} {}: {what}", dir.display(), if empty { "is empty" } else { "holds no runs" });
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_filter_matches_numbers_by_value_and_the_rest_by_text() {
+        let filter = Filter::parse("lambda = 2").unwrap();
+        assert_eq!(filter, Filter { key: "lambda".into(), value: "2".into() });
+        assert!(filter.keeps(&toml::Value::Float(2.0)) && filter.keeps(&toml::Value::Integer(2)) && filter.keeps(&toml::Value::String("2".into())));
+        assert!(!filter.keeps(&toml::Value::Float(2.5)) && !filter.keeps(&toml::Value::Integer(20)));
+        let beta = Filter::parse("agent.beta=\"zero\"").unwrap();
+        assert!(beta.keeps(&toml::Value::String("zero".into())) && !beta.keeps(&toml::Value::String("corr".into())));
+        assert!(Filter::parse("flag=true").unwrap().keeps(&toml::Value::Boolean(true)));
+        for bad in ["lambda", "=2", "lambda="] {
+            assert!(Filter::parse(bad).unwrap_err().to_string().starts_with(&format!("--where {bad}: give KEY=VALUE")), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_filter_reads_the_config_and_a_run_not_started_by_its_grid_point() {
+        let config = d2q_framework::config::RunConfig { seed: 3, ..Default::default() };
+        let record = RunRecord { dir: PathBuf::from("run"), config, curve: Vec::new(), machines: Vec::new() };
+        assert_eq!(Filter::parse("seed=3").unwrap().value_of(Some(&record), &[]), Some(toml::Value::Integer(3)));
+        let point = [Setting { key: "agent.lambda".into(), value: toml::Value::Integer(8) }];
+        assert_eq!(Filter::parse("lambda=8").unwrap().value_of(None, &point), Some(toml::Value::Integer(8)));
+        assert_eq!(Filter::parse("nothing=1").unwrap().value_of(Some(&record), &point), None, "the config, not the point, where there is one");
+    }
 }

@@ -648,6 +648,16 @@ fn report_tells_apart_two_sweeps_cells_of_one_grid_point_by_what_they_fixed() {
     // The rows share only the lambda=2 stratum, and only it is compared: {130, 131, 132} against
     // {110, 111, 112}, not against beta=corr's mean over lambda 0 and 2 (106, which gives +25).
     assert!(by_beta.contains("| beta=zero | +20.00 (p=0.100"), "{by_beta}");
+    // `--where lambda=2` keeps that stratum alone, so the rows are the means the test compares.
+    let within = stdout(&d2q(&["report", "studies", "--by", "beta", "--where", "lambda=2", "--baseline", "beta=corr"], dir.path()));
+    assert!(within.contains("mean ± std over 3 runs"), "{within}");
+    assert!(within.contains("| beta=corr | 111.00 ± 0.82 |") && within.contains("| beta=zero | **131.00 ± 0.82** |"), "not 106 pooled: {within}");
+    assert_one_line_error(&d2q(&["report", "studies", "--where", "lambda"], dir.path()), &["--where lambda: give KEY=VALUE"]);
+    assert_one_line_error(
+        &d2q(&["plot", "studies", "--where", "lambda=5", "--out", "fig"], dir.path()),
+        &["--where lambda=5 keeps none of the 9 runs under studies (the runs left out have lambda 0, 2)"],
+    );
+    assert!(!dir.path().join("fig.png").exists());
     let both =
         stdout(&d2q(&["report", "studies", "--by", "lambda", "--by", "beta", "--baseline", "lambda=2 beta=corr", "--bootstrap-reps", "2000"], dir.path()));
     assert!(both.contains("| lambda=2 beta=zero | +20.00 (p=0.100"), "{both}");
