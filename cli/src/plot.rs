@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use plotters::coord::Shift;
+use plotters::element::ErrorBar;
 use plotters::prelude::*;
 
 use crate::interval_plot;
@@ -78,6 +79,9 @@ pub struct Line {
     pub points: Vec<(f64, f64, f64)>,
     /// Each run's `(x, y)` curve, drawn thin instead of the std band; empty for the band.
     pub runs: Vec<Vec<(f64, f64)>>,
+    /// A level to compare with rather than a curve: its one point's mean drawn dashed across the
+    /// panel, its x unused (TD3 in the lambda figure, which has no lambda).
+    pub reference: bool,
 }
 
 /// One panel: a title and its lines.
@@ -229,7 +233,7 @@ pub fn metric_curves(set: &RunSet, key: &str, window: usize, each_run: bool) -> 
                 true => series.iter().map(|points| each_run_line(points, window)).collect(),
                 false => Vec::new(),
             };
-            lines.push(Line { label: format!("{label} (n={})", series.len()), colour, points: smoothed_mean(&steps, &values, window), runs });
+            lines.push(Line { label: format!("{label} (n={})", series.len()), colour, points: smoothed_mean(&steps, &values, window), runs, reference: false });
         }
         panels.push(Panel { title: env.clone(), lines });
     }
@@ -252,7 +256,7 @@ pub fn learning_curves(set: &RunSet, window: usize, each_run: bool) -> Figure {
                 .filter_map(|(colour, label)| {
                     let cell = set.cell(label, env)?;
                     let (points, runs) = cell_curve(cell, window, each_run);
-                    Some(Line { label: format!("{label} (n={})", cell.runs.len()), colour, points, runs })
+                    Some(Line { label: format!("{label} (n={})", cell.runs.len()), colour, points, runs, reference: false })
                 })
                 .collect(),
         })
@@ -263,7 +267,8 @@ pub fn learning_curves(set: &RunSet, window: usize, each_run: bool) -> Figure {
 
 /// The lambda ablation figure, if any run comes from a sweep with an `agent.lambda` axis: a panel
 /// per env, x = lambda, y = mean ± std over seeds of the max average return, a line per setting
-/// of the cell label's other settings (the algorithm where there are none).
+/// of the cell label's other settings (the algorithm where there are none); the env's cells
+/// without a lambda (TD3) as dashed reference levels.
 pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
     let lambda_of =
         |point: &[Setting]| point.iter().find(|s| s.key == "agent.lambda").and_then(|s| s.value.as_float().or(s.value.as_integer().map(|i| i as f64)));
@@ -271,29 +276,39 @@ pub fn lambda_ablation(set: &RunSet, window: usize) -> Option<Figure> {
     let mut panels = Vec::new();
     for env in &set.envs {
         let mut lines: Vec<Line> = Vec::new();
+        let mut references: Vec<Line> = Vec::new();
         for cell in set.cells.iter().filter(|c| c.env == *env) {
-            let point = &cell.runs[0].point;
-            let Some(lambda) = lambda_of(point) else { continue };
+            let mut colour_of = |name: &str| {
+                series.iter().position(|s| s == name).unwrap_or_else(|| {
+                    series.push(name.to_owned());
+                    series.len() - 1
+                })
+            };
+            let scores: Vec<f64> = cell.runs.iter().map(|r| statistics::max_average_return(&r.record.returns(), window)).collect();
+            let (mean, std) = (statistics::mean(&scores), statistics::std(&scores));
+            let Some(lambda) = lambda_of(&cell.runs[0].point) else {
+                let label = format!("{} (n={})", cell.label, cell.runs.len());
+                let colour = colour_of(&cell.label);
+                references.push(Line { label, colour, points: vec![(f64::NAN, mean, std)], runs: Vec::new(), reference: true });
+                continue;
+            };
             // Named by the label, not the run's own grid point: two sweeps that fixed `beta` to
             // different values in their configs have the same point `lambda=2`, and only the label
             // (`lambda=2 beta=zero`) tells their lines apart. A label is `key=value` words.
             let others: Vec<&str> = cell.label.split(' ').filter(|word| !word.starts_with("lambda=")).collect();
             let name = if others.is_empty() { cell.runs[0].record.config.algo.clone() } else { others.join(" ") };
-            let colour = series.iter().position(|s| *s == name).unwrap_or_else(|| {
-                series.push(name.clone());
-                series.len() - 1
-            });
-            let scores: Vec<f64> = cell.runs.iter().map(|r| statistics::max_average_return(&r.record.returns(), window)).collect();
-            let point = (lambda, statistics::mean(&scores), statistics::std(&scores));
+            let colour = colour_of(&name);
             match lines.iter_mut().find(|l| l.label == name) {
-                Some(line) => line.points.push(point),
-                None => lines.push(Line { label: name, colour, points: vec![point], runs: Vec::new() }),
+                Some(line) => line.points.push((lambda, mean, std)),
+                None => lines.push(Line { label: name, colour, points: vec![(lambda, mean, std)], runs: Vec::new(), reference: false }),
             }
         }
         for line in &mut lines {
             line.points.sort_by(|a, b| a.0.total_cmp(&b.0));
         }
+        // References only where the panel has a lambda line to compare them with.
         if !lines.is_empty() {
+            lines.extend(references);
             panels.push(Panel { title: env.clone(), lines });
         }
     }
@@ -408,7 +423,8 @@ fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figur
     let areas = root.split_evenly((rows, columns));
     for (panel, area) in figure.panels.iter().zip(&areas) {
         // Every run's own line may go past its label's mean (an unfinished seed cuts only the mean).
-        let xs = panel.lines.iter().flat_map(|l| l.points.iter().map(|p| p.0).chain(l.runs.iter().flatten().map(|p| p.0)));
+        let curves = || panel.lines.iter().filter(|l| !l.reference);
+        let xs = curves().flat_map(|l| l.points.iter().map(|p| p.0).chain(l.runs.iter().flatten().map(|p| p.0)));
         let (x_low, x_high) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
         // The band's extent, or with every run drawn, the runs' (the band is not drawn then).
         let spread = |line: &Line, p: &(f64, f64, f64)| if line.runs.is_empty() { p.2 } else { 0.0 };
@@ -436,7 +452,19 @@ fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figur
             .draw()?;
         for line in &panel.lines {
             let colour = COLOURS[line.colour % COLOURS.len()];
-            if line.runs.is_empty() {
+            if line.reference {
+                let (low, high) = (chart.x_range().start, chart.x_range().end);
+                let level = line.points[0].1;
+                chart
+                    .draw_series(DashedLineSeries::new([(low, level), (high, level)], 8, 5, colour.stroke_width(2)))?
+                    .label(&line.label)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                continue;
+            }
+            // Between lambdas there is nothing to interpolate: a bar of ± std at each point.
+            if !figure.x_is_steps {
+                chart.draw_series(line.points.iter().map(|p| ErrorBar::new_vertical(p.0, p.1 - p.2, p.1, p.1 + p.2, colour.stroke_width(1), 10)))?;
+            } else if line.runs.is_empty() {
                 let band: Vec<(f64, f64)> = line.points.iter().map(|p| (p.0, p.1 + p.2)).chain(line.points.iter().rev().map(|p| (p.0, p.1 - p.2))).collect();
                 chart.draw_series(std::iter::once(Polygon::new(band, colour.mix(0.2).filled())))?;
             }
@@ -504,10 +532,10 @@ mod tests {
     }
 
     #[test]
-    fn ablation_lines_follow_the_cell_labels_not_the_runs_own_grid_points() {
+    fn ablation_lines_follow_the_cell_labels_and_cells_without_lambda_are_levels() {
         use d2q_framework::config::RunConfig;
         // Two sweeps over lambda: one fixed beta = "corr", the other ran lambda 2 alone with beta
-        // = "zero". Their runs' grid points name lambda only; their labels name beta too.
+        // = "zero". Their runs' grid points name lambda only; their labels name beta too. And TD3.
         let run = |lambda: i64, best: f64| {
             let config = RunConfig { algo: "d2q".into(), ..RunConfig::default() };
             let record = crate::run_record::RunRecord { dir: PathBuf::from("run"), config, curve: vec![(0, best)], machines: Vec::new() };
@@ -515,8 +543,11 @@ mod tests {
             crate::run_set::LabelledRun { record, label: String::new(), point, pooled: Vec::new() }
         };
         let cell = |label: &str, lambda: i64, best: f64| Cell { label: label.into(), env: "Hopper-v5".into(), runs: vec![run(lambda, best)] };
+        let mut td3 = cell("td3", 0, 4.0);
+        td3.runs[0].point.clear();
         let cells = vec![
             cell("lambda=8 beta=corr", 8, 3.0),
+            td3,
             cell("lambda=0 beta=corr", 0, 1.0),
             cell("lambda=2 beta=zero", 2, 5.0),
             cell("lambda=2 beta=corr", 2, 2.0),
@@ -524,9 +555,12 @@ mod tests {
         let labels = cells.iter().map(|c| c.label.clone()).collect();
         let set = RunSet { labels, envs: vec!["Hopper-v5".into()], cells, skipped: 0 };
         let figure = lambda_ablation(&set, 1).unwrap();
-        let lines: Vec<(&str, Vec<(f64, f64)>)> =
-            figure.panels[0].lines.iter().map(|l| (l.label.as_str(), l.points.iter().map(|p| (p.0, p.1)).collect())).collect();
-        assert_eq!(lines, vec![("beta=corr", vec![(0.0, 1.0), (2.0, 2.0), (8.0, 3.0)]), ("beta=zero", vec![(2.0, 5.0)])]);
+        let (curves, references): (Vec<&Line>, Vec<&Line>) = figure.panels[0].lines.iter().partition(|l| !l.reference);
+        let curves: Vec<(&str, Vec<(f64, f64)>)> = curves.iter().map(|l| (l.label.as_str(), l.points.iter().map(|p| (p.0, p.1)).collect())).collect();
+        assert_eq!(curves, vec![("beta=corr", vec![(0.0, 1.0), (2.0, 2.0), (8.0, 3.0)]), ("beta=zero", vec![(2.0, 5.0)])]);
+        // TD3 has no lambda: a level to compare with, not a point at some lambda.
+        let levels: Vec<(&str, f64)> = references.iter().map(|l| (l.label.as_str(), l.points[0].1)).collect();
+        assert_eq!(levels, vec![("td3 (n=1)", 4.0)]);
     }
 
     #[test]
