@@ -553,7 +553,7 @@ mod tests {
             cell("lambda=2 beta=corr", 2, 2.0),
         ];
         let labels = cells.iter().map(|c| c.label.clone()).collect();
-        let set = RunSet { labels, envs: vec!["Hopper-v5".into()], cells, skipped: 0 };
+        let set = RunSet { labels, envs: vec!["Hopper-v5".into()], cells, ..RunSet::default() };
         let figure = lambda_ablation(&set, 1).unwrap();
         let (curves, references): (Vec<&Line>, Vec<&Line>) = figure.panels[0].lines.iter().partition(|l| !l.reference);
         let curves: Vec<(&str, Vec<(f64, f64)>)> = curves.iter().map(|l| (l.label.as_str(), l.points.iter().map(|p| (p.0, p.1)).collect())).collect();

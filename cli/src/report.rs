@@ -262,7 +262,7 @@ fn report_metrics(args: &ReportArgs, set: &RunSet) -> anyhow::Result<()> {
         }
         markdown.push(section);
     }
-    write_report(args, markdown.join("\n"), csv)
+    write_report(args, markdown.join("\n") + &set.left_out_note(), csv)
 }
 
 /// Prints the report, or writes its Markdown and CSV files with `--out`.
@@ -346,11 +346,7 @@ pub fn markdown(set: &RunSet, stats: &[CellStats], window: usize) -> String {
         let failed = |s: &CellStats| s.failures.map_or(f64::NAN, |(_, n)| -(n as f64));
         out += &table(set, stats, failed, |s| s.failures.map_or("–".to_owned(), |(below, n)| format!("{n}/{} (< {below})", s.seeds)));
     }
-    match set.skipped {
-        0 => {}
-        1 => out += "\n1 unfinished run was left out.\n",
-        n => out += &format!("\n{n} unfinished runs were left out.\n"),
-    }
+    out += &set.left_out_note();
     out
 }
 
@@ -518,7 +514,7 @@ mod tests {
 
     #[test]
     fn the_best_per_env_is_bold_ties_included_and_missing_cells_show_a_dash() {
-        let set = RunSet { labels: vec!["d2q".into(), "td3".into()], envs: vec!["Hopper-v5".into(), "Reacher-v5".into()], cells: vec![], skipped: 0 };
+        let set = RunSet { labels: vec!["d2q".into(), "td3".into()], envs: vec!["Hopper-v5".into(), "Reacher-v5".into()], cells: vec![], ..RunSet::default() };
         let stats = vec![cell("d2q", "Hopper-v5", 3364.34), cell("td3", "Hopper-v5", 3223.75), cell("td3", "Reacher-v5", -3.6)];
         let table = table(&set, &stats, |s| s.max_average.0, |s| format!("{:.2}", s.max_average.0));
         assert_eq!(table, "| | Hopper-v5 | Reacher-v5 |\n|---|---|---|\n| d2q | **3364.34** | – |\n| td3 | 3223.75 | **-3.60** |\n");
@@ -570,7 +566,7 @@ mod tests {
             cell("f32", vec![run_on("f32", &[]), run_on("f32", &[xeon]), run_on("f32", &[xeon])]),
             cell("bf16", vec![run_on("bf16", &[xeon, epyc]), run_on("bf16", &[xeon]), run_on("bf16", &[])]),
         ];
-        let set = RunSet { labels: vec!["f32".into(), "bf16".into()], envs: vec!["Hopper-v5".into()], cells, skipped: 0 };
+        let set = RunSet { labels: vec!["f32".into(), "bf16".into()], envs: vec!["Hopper-v5".into()], cells, ..RunSet::default() };
         let groups = machines_by_kind(&set);
         assert_eq!(groups.len(), 3);
         assert_eq!(

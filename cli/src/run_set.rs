@@ -147,7 +147,7 @@ impl Cell {
 }
 
 /// Cells in order: labels and envs in the order they first appear.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct RunSet {
     /// Row labels.
     pub labels: Vec<String>,
@@ -157,9 +157,32 @@ pub struct RunSet {
     pub cells: Vec<Cell>,
     /// Unfinished runs left out (with [`Unfinished::Skip`]).
     pub skipped: usize,
+    /// The `--where` filters, and how many runs they left out.
+    pub filtered: (Vec<Filter>, usize),
 }
 
 impl RunSet {
+    /// What a report says of the runs it left out (the unfinished ones, those `--where` did not
+    /// keep), a sentence each; empty when none was.
+    pub fn left_out_note(&self) -> String {
+        let mut note = match self.skipped {
+            0 => String::new(),
+            1 => "\n1 unfinished run was left out.\n".to_owned(),
+            n => format!("\n{n} unfinished runs were left out.\n"),
+        };
+        let (filters, count) = &self.filtered;
+        if !filters.is_empty() {
+            let given: Vec<String> = filters.iter().map(|f| format!("--where {}={}", f.key, f.value)).collect();
+            let runs = match count {
+                0 => "no run".to_owned(),
+                1 => "1 run".to_owned(),
+                n => format!("{n} runs"),
+            };
+            note += &format!("\n`{}` left out {runs}: the tables hold the runs whose config has those values.\n", given.join(" "));
+        }
+        note
+    }
+
     /// The cell of `label` on `env`, if any run is there.
     pub fn cell(&self, label: &str, env: &str) -> Option<&Cell> {
         self.cells.iter().find(|c| c.label == label && c.env == env)
@@ -193,7 +216,7 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String], filters: &[
         }
     });
 
-    let mut set = RunSet { labels: Vec::new(), envs: Vec::new(), cells: Vec::new(), skipped: 0 };
+    let mut set = RunSet { filtered: (filters.to_vec(), 0), ..RunSet::default() };
     // Each filter's values among the runs it left out, for the error when none is kept.
     let mut left_out: Vec<Vec<String>> = vec![Vec::new(); filters.len()];
     let total = found.len();
@@ -204,6 +227,7 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String], filters: &[
             value => Some((i, value.map_or("unset".to_owned(), |v| display_value(&v)))),
         });
         if let Some((i, value)) = failed {
+            set.filtered.1 += 1;
             if !left_out[i].contains(&value) {
                 left_out[i].push(value);
             }
@@ -283,7 +307,7 @@ fn label_differences_outside_the_grid(set: RunSet) -> anyhow::Result<RunSet> {
     }
     // Regrouped even when nothing is added: cells of one label that no added setting tells apart
     // are refused here, as one cell of two configs.
-    let mut regrouped = RunSet { labels: Vec::new(), envs: Vec::new(), cells: Vec::new(), skipped: set.skipped };
+    let mut regrouped = RunSet { skipped: set.skipped, filtered: set.filtered.clone(), ..RunSet::default() };
     for (cell, added) in set.cells.into_iter().zip(added) {
         let label = if added.is_empty() { cell.label } else { format!("{} {}", cell.label, point_label(&added)) };
         for run in cell.runs {

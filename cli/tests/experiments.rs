@@ -650,8 +650,10 @@ fn report_tells_apart_two_sweeps_cells_of_one_grid_point_by_what_they_fixed() {
     assert!(by_beta.contains("| beta=zero | +20.00 (p=0.100"), "{by_beta}");
     // `--where lambda=2` keeps that stratum alone, so the rows are the means the test compares.
     let within = stdout(&d2q(&["report", "studies", "--by", "beta", "--where", "lambda=2", "--baseline", "beta=corr"], dir.path()));
-    assert!(within.contains("mean ± std over 3 runs"), "{within}");
+    assert!(within.contains("mean ± std over 3 runs") && within.contains("\n`--where lambda=2` left out 3 runs: "), "{within}");
     assert!(within.contains("| beta=corr | 111.00 ± 0.82 |") && within.contains("| beta=zero | **131.00 ± 0.82** |"), "not 106 pooled: {within}");
+    let metric = stdout(&d2q(&["report", "studies", "--where", "lambda=2", "--where", "beta=zero", "--metric", "return_mean"], dir.path()));
+    assert!(metric.ends_with("\n`--where lambda=2 --where beta=zero` left out 6 runs: the tables hold the runs whose config has those values.\n"), "{metric}");
     assert_one_line_error(&d2q(&["report", "studies", "--where", "lambda"], dir.path()), &["--where lambda: give KEY=VALUE"]);
     assert_one_line_error(
         &d2q(&["plot", "studies", "--where", "lambda=5", "--out", "fig"], dir.path()),
