@@ -15,6 +15,7 @@ pub mod metric_series;
 pub mod new_plugin;
 pub mod output_file;
 pub mod plot;
+pub mod published_results;
 pub mod report;
 pub mod run_record;
 pub mod run_set;

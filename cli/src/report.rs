@@ -22,6 +22,7 @@ use std::path::PathBuf;
 
 use crate::metric_report;
 use crate::output_file;
+use crate::published_results::{AgainstPublished, PublishedResult, PublishedTable};
 use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics::{self, Interval};
 
@@ -55,6 +56,9 @@ pub struct ReportArgs {
     /// With --metric: also a table of every run's values (a row per label and seed), and a CSV with a row per run instead of per cell.
     #[arg(long)]
     pub seeds: bool,
+    /// Set a published table beside the report's (a TOML file: configs/references/paper-table1.toml is the D2Q paper's Table 1): its max average returns, and each row whose label is one of its algorithms against it, the difference and Welch's t-test on the summaries.
+    #[arg(long, value_name = "FILE")]
+    pub reference: Option<PathBuf>,
 }
 
 /// A `--fail-below` threshold: for one env, or for every env without one of its own.
@@ -210,8 +214,10 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
         "--seeds lists each run's values of a logged metric: add --metric KEY (return_mean for the evaluation return)"
     );
     if !args.metric.is_empty() {
+        anyhow::ensure!(args.reference.is_none(), "--reference sets published max average returns beside the report's; drop --metric to use it");
         return report_metrics(args, &set);
     }
+    let reference = args.reference.as_deref().map(PublishedTable::read).transpose()?;
     let versus = match &args.baseline {
         Some(baseline) => Some((baseline.as_str(), comparisons(&set, baseline, args.runs.window)?)),
         None => None,
@@ -222,13 +228,20 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     if let Some((baseline, comparisons)) = &versus {
         markdown += &comparison_markdown(&set, baseline, comparisons, args.runs.window);
     }
+    let against = reference.as_ref().map(|table| (table, table.compare(&stats)));
+    if let Some((table, against)) = &against {
+        markdown += &published_markdown(&set, table, against, args.runs.window);
+    }
     let machines = machines_by_kind(&set);
     markdown += &machines_markdown(&set, &machines);
     let recorded = machines.iter().filter(|m| !m.kinds.is_empty()).count();
     if recorded > 1 {
         eprintln!("note: the runs trained on {recorded} CPU kinds or d2q builds (machine.log); the report's Machines section says which cells ran where");
     }
-    let csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
+    let mut csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
+    if let Some((table, against)) = &against {
+        csv = with_published_columns(&csv, &stats, table, against);
+    }
     write_report(args, markdown, csv)
 }
 
@@ -382,6 +395,70 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
             };
         }
         out.push('\n');
+    }
+    out
+}
+
+/// The "Beside NAME" section of `--reference`: the published rows on the report's envs, then
+/// each report row of a published algorithm minus its published row, with Welch's test.
+pub fn published_markdown(set: &RunSet, table: &PublishedTable, against: &[AgainstPublished], window: usize) -> String {
+    let name = &table.name;
+    let mut out = format!(
+        "\n## Beside {name}\n\n{} ({name}: mean ± std over {} seeds, as published; tasks matched by name whatever their version), beside this \
+         report's max average return (window {window}). Minus {name}: a row's mean minus the published mean of its label's algorithm; p: \
+         Welch's two-sided t-test from the two means, sample stds and seed counts (this report's population std taken to the sample std); \
+         none where either side has one seed or no std.\n\n| | {} |\n|---|{}\n",
+        table.source,
+        table.seeds,
+        set.envs.join(" | "),
+        "---|".repeat(set.envs.len())
+    );
+    for algo in table.algos_on(&set.envs) {
+        let cells: Vec<String> = set
+            .envs
+            .iter()
+            .map(|env| match table.find(algo, env) {
+                Some(PublishedResult { mean, std: Some(std), .. }) => format!("{mean:.2} ± {std:.2}"),
+                Some(PublishedResult { mean, std: None, .. }) => format!("{mean:.2}"),
+                None => "–".to_owned(),
+            })
+            .collect();
+        out += &format!("| {algo} ({name}) | {} |\n", cells.join(" | "));
+    }
+    for label in set.labels.iter().filter(|l| against.iter().any(|a| a.label == **l)) {
+        let cells: Vec<String> = set
+            .envs
+            .iter()
+            .map(|env| match against.iter().find(|a| a.label == *label && a.env == *env) {
+                Some(AgainstPublished { difference, test: Some(test), .. }) => format!("{difference:+.2} (p={:.3})", test.p_value),
+                Some(AgainstPublished { difference, test: None, .. }) => format!("{difference:+.2} (no test)"),
+                None => "–".to_owned(),
+            })
+            .collect();
+        out += &format!("| {label} minus {name} | {} |\n", cells.join(" | "));
+    }
+    out
+}
+
+/// The report's CSV with five more columns for `--reference`: the published mean, std and seeds
+/// of the row's algorithm, the difference and Welch's p (empty where there is none).
+fn with_published_columns(csv: &str, stats: &[CellStats], table: &PublishedTable, against: &[AgainstPublished]) -> String {
+    let mut lines = csv.lines();
+    let mut out = format!("{},published,published_mean,published_std,published_seeds,published_difference,published_p\n", lines.next().unwrap_or_default());
+    for (line, cell) in lines.zip(stats) {
+        let extra = match against.iter().find(|a| a.label == cell.label && a.env == cell.env) {
+            Some(a) => format!(
+                "{},{},{},{},{},{}",
+                csv_field(&table.name),
+                a.published.mean,
+                a.published.std.map_or(String::new(), |s| s.to_string()),
+                table.seeds,
+                a.difference,
+                a.test.map_or(String::new(), |t| t.p_value.to_string())
+            ),
+            None => format!("{},,,,,", csv_field(&table.name)),
+        };
+        out += &format!("{line},{extra}\n");
     }
     out
 }

@@ -305,9 +305,164 @@ pub fn holm_adjusted(p_values: &[f64]) -> Vec<f64> {
     adjusted
 }
 
+/// A group as published: the mean, the sample standard deviation (n - 1) and the number of runs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Summary {
+    /// Mean over the runs.
+    pub mean: f64,
+    /// Sample standard deviation over the runs.
+    pub std: f64,
+    /// Runs.
+    pub n: usize,
+}
+
+/// Welch's t-test of two means from their summaries.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WelchTest {
+    /// `a`'s mean minus `b`'s.
+    pub difference: f64,
+    /// The t statistic.
+    pub t: f64,
+    /// Welch-Satterthwaite degrees of freedom.
+    pub df: f64,
+    /// Two-sided p-value.
+    pub p_value: f64,
+}
+
+/// Welch's unequal-variances t-test of `a`'s mean against `b`'s, from summaries alone: the test
+/// to compare with a published mean ± std (Henderson et al. 2018, "Deep Reinforcement Learning
+/// that Matters", compare results so). `t = (m_a - m_b) / se` with `se^2 = s_a^2/n_a + s_b^2/n_b`
+/// and `df = se^4 / ((s_a^2/n_a)^2/(n_a-1) + (s_b^2/n_b)^2/(n_b-1))`. `None` when a group has
+/// fewer than 2 runs or both spreads are 0 (no variance to test against).
+pub fn welch_t_test(a: Summary, b: Summary) -> Option<WelchTest> {
+    if a.n < 2 || b.n < 2 {
+        return None;
+    }
+    let (va, vb) = (a.std.powi(2) / a.n as f64, b.std.powi(2) / b.n as f64);
+    let se2 = va + vb;
+    if se2 <= 0.0 || !se2.is_finite() {
+        return None;
+    }
+    let difference = a.mean - b.mean;
+    let t = difference / se2.sqrt();
+    let df = se2.powi(2) / (va.powi(2) / (a.n - 1) as f64 + vb.powi(2) / (b.n - 1) as f64);
+    Some(WelchTest { difference, t, df, p_value: student_t_two_sided_p(t, df) })
+}
+
+/// `P(|T| >= |t|)` for Student's t with `df` degrees of freedom (any real `df > 0`):
+/// `I_x(df/2, 1/2)` at `x = df / (df + t^2)`, the regularized incomplete beta function.
+pub fn student_t_two_sided_p(t: f64, df: f64) -> f64 {
+    regularized_incomplete_beta(df / (df + t * t), df / 2.0, 0.5)
+}
+
+/// `I_x(a, b)` by its continued fraction (Numerical Recipes, 3rd ed., 6.4: `betai`/`betacf`,
+/// modified Lentz), using the symmetry `I_x(a, b) = 1 - I_{1-x}(b, a)` where it converges faster.
+fn regularized_incomplete_beta(x: f64, a: f64, b: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    if x >= 1.0 {
+        return 1.0;
+    }
+    let front = (ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln()).exp();
+    if x < (a + 1.0) / (a + b + 2.0) {
+        front * beta_continued_fraction(x, a, b) / a
+    } else {
+        1.0 - front * beta_continued_fraction(1.0 - x, b, a) / b
+    }
+}
+
+/// The continued fraction of [`regularized_incomplete_beta`], to a relative 1e-15.
+fn beta_continued_fraction(x: f64, a: f64, b: f64) -> f64 {
+    const TINY: f64 = 1e-300;
+    let (qab, qap, qam) = (a + b, a + 1.0, a - 1.0);
+    let mut c = 1.0;
+    let mut d = 1.0 - qab * x / qap;
+    d = 1.0 / if d.abs() < TINY { TINY } else { d };
+    let mut h = d;
+    for m in 1..=300 {
+        let m = m as f64;
+        let m2 = 2.0 * m;
+        for coefficient in [m * (b - m) * x / ((qam + m2) * (a + m2)), -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))] {
+            d = 1.0 + coefficient * d;
+            d = 1.0 / if d.abs() < TINY { TINY } else { d };
+            c = 1.0 + coefficient / c;
+            c = if c.abs() < TINY { TINY } else { c };
+            h *= d * c;
+        }
+        if (d * c - 1.0).abs() < 1e-15 {
+            break;
+        }
+    }
+    h
+}
+
+/// `ln Γ(x)` for `x > 0` by the Lanczos approximation (g = 7, 9 coefficients; relative error
+/// below 1e-15), with the reflection formula below 0.5.
+fn ln_gamma(x: f64) -> f64 {
+    const G: f64 = 7.0;
+    const COEFFICIENTS: [f64; 9] = [
+        0.999_999_999_999_809_9,
+        676.520_368_121_885_1,
+        -1_259.139_216_722_402_8,
+        771.323_428_777_653_1,
+        -176.615_029_162_140_6,
+        12.507_343_278_686_905,
+        -0.138_571_095_265_720_12,
+        9.984_369_578_019_572e-6,
+        1.505_632_735_149_311_6e-7,
+    ];
+    if x < 0.5 {
+        return (std::f64::consts::PI / (std::f64::consts::PI * x).sin()).ln() - ln_gamma(1.0 - x);
+    }
+    let x = x - 1.0;
+    let sum = COEFFICIENTS[1..].iter().enumerate().fold(COEFFICIENTS[0], |sum, (i, c)| sum + c / (x + i as f64 + 1.0));
+    let t = x + G + 0.5;
+    0.5 * (2.0 * std::f64::consts::PI).ln() + (x + 0.5) * t.ln() - t + sum.ln()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn ln_gamma_matches_factorials_and_the_half() {
+        for (x, gamma) in
+            [(1.0, 1.0), (2.0, 1.0), (5.0, 24.0), (10.0, 362_880.0), (0.5, std::f64::consts::PI.sqrt()), (2.5, 0.75 * std::f64::consts::PI.sqrt())]
+        {
+            assert!((ln_gamma(x) - f64::ln(gamma)).abs() < 1e-12, "ln Γ({x})");
+        }
+    }
+
+    #[test]
+    fn student_t_p_values_match_closed_forms_and_tables() {
+        // df 1 is Cauchy: P(|T| >= 1) = 1/2. df 2: P(|T| >= t) = 1 - t / sqrt(2 + t^2).
+        assert!((student_t_two_sided_p(1.0, 1.0) - 0.5).abs() < 1e-12);
+        for t in [0.5, 2.0, 7.0] {
+            assert!((student_t_two_sided_p(t, 2.0) - (1.0 - t / (2.0 + t * t).sqrt())).abs() < 1e-12, "df 2, t {t}");
+        }
+        // The tables' two-sided 5% points: 2.570582 (df 5), 2.228139 (df 10), 2.042272 (df 30);
+        // towards the normal's 1.959964 as df grows.
+        for (t, df) in [(2.570_581_836, 5.0), (2.228_138_852, 10.0), (2.042_272_456, 30.0)] {
+            assert!((student_t_two_sided_p(t, df) - 0.05).abs() < 1e-8, "df {df}");
+        }
+        assert!((student_t_two_sided_p(1.959_963_985, 1e5) - 0.05).abs() < 1e-4);
+        assert_eq!(student_t_two_sided_p(0.0, 4.0), 1.0);
+        assert!((student_t_two_sided_p(-2.0, 2.0) - student_t_two_sided_p(2.0, 2.0)).abs() < 1e-15, "two-sided");
+    }
+
+    #[test]
+    fn welch_t_test_by_hand() {
+        // se^2 = 4/4 + 9/5 = 2.8, t = 2 / sqrt(2.8), df = 2.8^2 / (1/3 + 1.8^2/4) = 7.84 / 1.143333.
+        let test = welch_t_test(Summary { mean: 10.0, std: 2.0, n: 4 }, Summary { mean: 8.0, std: 3.0, n: 5 }).unwrap();
+        assert!((test.difference - 2.0).abs() < 1e-12);
+        assert!((test.t - 2.0 / 2.8_f64.sqrt()).abs() < 1e-12);
+        assert!((test.df - 7.84 / (1.0 / 3.0 + 0.81)).abs() < 1e-12);
+        assert!((test.p_value - student_t_two_sided_p(test.t, test.df)).abs() < 1e-15);
+        assert!(test.p_value > 0.2 && test.p_value < 0.3, "t 1.2 on ~7 df: {}", test.p_value);
+        assert_eq!(welch_t_test(Summary { mean: 1.0, std: 1.0, n: 1 }, Summary { mean: 0.0, std: 1.0, n: 5 }), None, "one run");
+        assert_eq!(welch_t_test(Summary { mean: 1.0, std: 0.0, n: 3 }, Summary { mean: 0.0, std: 0.0, n: 5 }), None, "no spread");
+    }
 
     fn close(a: f64, b: f64) -> bool {
         (a - b).abs() < 1e-9

@@ -898,3 +898,50 @@ fn metrics_of_committed_result_folders_report_and_plot_old_ones_included() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(figure.with_extension("svg").is_file());
 }
+
+#[test]
+fn report_sets_a_published_table_beside_its_rows_and_tests_each_against_its_algorithm() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = synthetic_table(dir.path());
+    let reference = "name = \"paper\"\nsource = \"A paper's Table 1\"\nseeds = 5\n\n[max_average_return.td3]\nHopper = [100, 20]\n\n\
+                     [max_average_return.d2q]\nReacher = [-3.0, 0.5]\nAnt = [5000, 600]\n\n[max_average_return.ppo]\nHopper = 90\n";
+    fs::write(dir.path().join("paper.toml"), reference).unwrap();
+    let mut args: Vec<&str> = vec!["report"];
+    args.extend(runs.iter().map(String::as_str));
+    args.extend(["--reference", "paper.toml"]);
+    let printed = stdout(&d2q(&args, dir.path()));
+    let section = &printed[printed.find("## Beside paper").expect("the section")..];
+    assert!(section.contains("A paper's Table 1 (paper: mean ± std over 5 seeds, as published;"), "{section}");
+    // Published rows on the report's envs only (no Ant column), the mean alone where no std is given.
+    assert!(section.contains("| d2q (paper) | – | -3.00 ± 0.50 |") && section.contains("| ppo (paper) | 90.00 | – |"), "{section}");
+    assert!(section.contains("| td3 (paper) | 100.00 ± 20.00 | – |"), "{section}");
+    // TD3's flat seeds at 100, 120, 140: mean 120, sample std 20 over 3, against 100 ± 20 over 5.
+    let welch = d2q_cli::statistics::welch_t_test(
+        d2q_cli::statistics::Summary { mean: 120.0, std: 20.0, n: 3 },
+        d2q_cli::statistics::Summary { mean: 100.0, std: 20.0, n: 5 },
+    )
+    .unwrap();
+    assert!(section.contains(&format!("| td3 minus paper | +20.00 (p={:.3}) | – |", welch.p_value)), "{section}");
+    // D2Q's one Reacher seed has max average return -6.75 (-10 + 0.5 i: the mean of i = 2..11).
+    assert!(section.contains("| d2q minus paper | – | -3.75 (no test) |"), "{section}");
+    // The CSV gains the published columns, empty where the row's algorithm has no published result.
+    args.push("--csv");
+    let csv = stdout(&d2q(&args, dir.path()));
+    assert!(csv.lines().next().unwrap().ends_with(",published,published_mean,published_std,published_seeds,published_difference,published_p"), "{csv}");
+    let td3 = csv.lines().find(|l| l.starts_with("td3,Hopper-v5,")).unwrap();
+    assert!(td3.ends_with(&format!(",paper,100,20,5,20,{}", welch.p_value)), "{td3}");
+    let d2q_hopper = csv.lines().find(|l| l.starts_with("d2q,Hopper-v5,")).unwrap();
+    assert!(d2q_hopper.ends_with(",paper,,,,,"), "{d2q_hopper}");
+
+    // Bad input: one line, nothing written.
+    let mut bad = args.clone();
+    bad.pop();
+    bad.extend(["--metric", "return_std"]);
+    assert_one_line_error(&d2q(&bad, dir.path()), &["--reference sets published max average returns", "drop --metric"]);
+    fs::write(dir.path().join("paper.toml"), reference.replace("[100, 20]", "[100, -1]")).unwrap();
+    let mut written = args.clone();
+    written.pop();
+    written.extend(["--out", "table"]);
+    assert_one_line_error(&d2q(&written, dir.path()), &["--reference paper.toml: `max_average_return.td3.Hopper` = [100, -1]"]);
+    assert!(!dir.path().join("table.md").exists() && !dir.path().join("table.csv").exists());
+}
