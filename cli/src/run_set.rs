@@ -60,6 +60,13 @@ pub struct Filter {
     pub value: String,
 }
 
+impl std::fmt::Display for Filter {
+    /// As given on the command line: `--where lambda=2`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "--where {}={}", self.key, self.value)
+    }
+}
+
 impl Filter {
     /// Parses `KEY=VALUE`.
     ///
@@ -172,7 +179,7 @@ impl RunSet {
         };
         let (filters, count) = &self.filtered;
         if !filters.is_empty() {
-            let given: Vec<String> = filters.iter().map(|f| format!("--where {}={}", f.key, f.value)).collect();
+            let given: Vec<String> = filters.iter().map(Filter::to_string).collect();
             let runs = match count {
                 0 => "no run".to_owned(),
                 1 => "1 run".to_owned(),
@@ -264,7 +271,7 @@ pub fn load(dirs: &[PathBuf], unfinished: Unfinished, by: &[String], filters: &[
     }
     let named = dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ");
     if set.cells.is_empty() && set.skipped == 0 && !filters.is_empty() {
-        let given: Vec<String> = filters.iter().map(|f| format!("--where {}={}", f.key, f.value)).collect();
+        let given: Vec<String> = filters.iter().map(Filter::to_string).collect();
         let seen: Vec<String> =
             filters.iter().zip(&left_out).filter(|(_, values)| !values.is_empty()).map(|(f, values)| format!("{} {}", f.key, values.join(", "))).collect();
         anyhow::bail!(
