@@ -18,6 +18,7 @@ use crate::interval_plot;
 use crate::manifest::{Setting, MANIFEST_FILE};
 use crate::metric_series;
 use crate::output_file;
+use crate::published_results::PublishedTable;
 use crate::report;
 use crate::run_set::{Cell, RunSet, RunsArgs, Unfinished};
 use crate::statistics;
@@ -46,6 +47,9 @@ pub struct PlotArgs {
     /// With --intervals and --metric: the metric's value at the end (its last --window values) or its mean over training, as the report's two tables.
     #[arg(long, value_enum, default_value_t = interval_plot::Part::End, requires = "intervals")]
     pub at: interval_plot::Part,
+    /// Draw a published table's max average returns on the learning curves (a TOML file, as for `d2q report --reference`): a dashed level per label that is one of its algorithms, in the label's colour.
+    #[arg(long, value_name = "FILE")]
+    pub reference: Option<PathBuf>,
 }
 
 /// Pixels of one panel.
@@ -128,6 +132,11 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
             }
         }
     };
+    anyhow::ensure!(
+        args.reference.is_none() || (args.metric.is_none() && !args.intervals),
+        "--reference draws published max average returns on the learning curves; drop --metric and --intervals to use it"
+    );
+    let reference = args.reference.as_deref().map(PublishedTable::read).transpose()?;
     if args.intervals {
         anyhow::ensure!(
             args.metric.is_some() || args.at == interval_plot::Part::End,
@@ -139,10 +148,13 @@ pub fn plot(args: &PlotArgs) -> anyhow::Result<()> {
         };
         return write_and_say(&rendered(&stem, &figure)?);
     }
-    let curves = match &args.metric {
+    let mut curves = match &args.metric {
         Some(key) => metric_curves(&set, key, args.runs.window, args.seeds)?,
         None => learning_curves(&set, args.runs.window, args.seeds),
     };
+    if let Some(table) = &reference {
+        add_published_levels(&mut curves, &set, table);
+    }
     let mut figures = vec![(stem.clone(), curves)];
     if let Some(ablation) = lambda_ablation(&set, args.runs.window).filter(|_| args.metric.is_none()) {
         let name = format!("{}-lambda", stem.file_name().map_or("plot".into(), |n| n.to_string_lossy()));
@@ -263,6 +275,20 @@ pub fn learning_curves(set: &RunSet, window: usize, each_run: bool) -> Figure {
         .collect();
     let y_label = if window > 1 { format!("return (average of the last {window} evaluations)") } else { "return".into() };
     Figure { panels, x_label: "environment steps".into(), y_label, x_is_steps: true }
+}
+
+/// Adds to each panel of the learning curves a dashed level per label with a published result
+/// on its env, in the label's colour: the published max average return, which a curve smoothed
+/// by the same window reaches at its best.
+pub fn add_published_levels(figure: &mut Figure, set: &RunSet, table: &PublishedTable) {
+    for panel in &mut figure.panels {
+        for (colour, label) in set.labels.iter().enumerate() {
+            let Some(published) = set.cell(label, &panel.title).and_then(|_| table.find(label, &panel.title)) else { continue };
+            let spread = published.std.map_or(String::new(), |std| format!(" ± {std:.0}"));
+            let label = format!("{label} ({}: {:.0}{spread})", table.name, published.mean);
+            panel.lines.push(Line { label, colour, points: vec![(f64::NAN, published.mean, 0.0)], runs: Vec::new(), reference: true });
+        }
+    }
 }
 
 /// The lambda ablation figure, if any run comes from a sweep with an `agent.lambda` axis: a panel
@@ -427,7 +453,7 @@ fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figur
         let xs = curves().flat_map(|l| l.points.iter().map(|p| p.0).chain(l.runs.iter().flatten().map(|p| p.0)));
         let (x_low, x_high) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)));
         // The band's extent, or with every run drawn, the runs' (the band is not drawn then).
-        let spread = |line: &Line, p: &(f64, f64, f64)| if line.runs.is_empty() { p.2 } else { 0.0 };
+        let spread = |line: &Line, p: &(f64, f64, f64)| if line.runs.is_empty() && !line.reference { p.2 } else { 0.0 };
         let extent = panel.lines.iter().flat_map(|l| l.points.iter().map(move |p| (p.1 - spread(l, p), p.1 + spread(l, p))));
         let run_points = panel.lines.iter().flat_map(|l| l.runs.iter().flatten()).map(|p| (p.1, p.1));
         let (y_low, y_high) = extent.chain(run_points).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.1)));
@@ -455,10 +481,13 @@ fn draw_curves<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, figure: &Figur
             if line.reference {
                 let (low, high) = (chart.x_range().start, chart.x_range().end);
                 let level = line.points[0].1;
-                chart
-                    .draw_series(DashedLineSeries::new([(low, level), (high, level)], 8, 5, colour.stroke_width(2)))?
-                    .label(&line.label)
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+                chart.draw_series(DashedLineSeries::new([(low, level), (high, level)], 8, 5, colour.stroke_width(2)))?.label(&line.label).legend(
+                    move |(x, y)| {
+                        EmptyElement::at((x, y))
+                            + PathElement::new(vec![(0, 0), (8, 0)], colour.stroke_width(2))
+                            + PathElement::new(vec![(12, 0), (20, 0)], colour.stroke_width(2))
+                    },
+                );
                 continue;
             }
             // Between lambdas there is nothing to interpolate: a bar of ± std at each point.
@@ -561,6 +590,31 @@ mod tests {
         // TD3 has no lambda: a level to compare with, not a point at some lambda.
         let levels: Vec<(&str, f64)> = references.iter().map(|l| (l.label.as_str(), l.points[0].1)).collect();
         assert_eq!(levels, vec![("td3 (n=1)", 4.0)]);
+    }
+
+    #[test]
+    fn published_levels_join_the_panels_of_their_algorithms_in_their_colours() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("paper.toml");
+        std::fs::write(&path, "name = \"paper\"\nsource = \"Table 1\"\nseeds = 5\n[max_average_return.td3]\nHopper = [3223.75, 514.2]\nAnt = 4373.44\n")
+            .unwrap();
+        let table = PublishedTable::read(&path).unwrap();
+        let run = |algo: &str| {
+            let config = d2q_framework::config::RunConfig { algo: algo.into(), ..Default::default() };
+            let record = crate::run_record::RunRecord { dir: PathBuf::from(algo), config, curve: vec![(0, 1.0), (5, 2.0)], machines: Vec::new() };
+            crate::run_set::LabelledRun { record, label: algo.into(), point: Vec::new(), pooled: Vec::new() }
+        };
+        let cell = |label: &str, env: &str| Cell { label: label.into(), env: env.into(), runs: vec![run(label)] };
+        let cells = vec![cell("d2q", "Hopper-v5"), cell("td3", "Hopper-v5"), cell("d2q", "Ant-v5")];
+        let set = RunSet { labels: vec!["d2q".into(), "td3".into()], envs: vec!["Hopper-v5".into(), "Ant-v5".into()], cells, ..RunSet::default() };
+        let mut figure = learning_curves(&set, 1, false);
+        add_published_levels(&mut figure, &set, &table);
+        let levels = |panel: usize| -> Vec<(String, usize, f64)> {
+            figure.panels[panel].lines.iter().filter(|l| l.reference).map(|l| (l.label.clone(), l.colour, l.points[0].1)).collect()
+        };
+        assert_eq!(levels(0), vec![("td3 (paper: 3224 ± 514)".to_owned(), 1, 3223.75)], "TD3's colour, on Hopper");
+        assert!(levels(1).is_empty(), "no TD3 runs on Ant: its published Ant result is not drawn");
+        assert_eq!(figure.panels[0].lines.iter().filter(|l| !l.reference).count(), 2, "the curves stay");
     }
 
     #[test]

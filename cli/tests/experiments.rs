@@ -933,6 +933,16 @@ fn report_sets_a_published_table_beside_its_rows_and_tests_each_against_its_algo
     let d2q_hopper = csv.lines().find(|l| l.starts_with("d2q,Hopper-v5,")).unwrap();
     assert!(d2q_hopper.ends_with(",paper,,,,,"), "{d2q_hopper}");
 
+    // `d2q plot` draws the same table's levels on the curves.
+    let mut plot: Vec<&str> = vec!["plot"];
+    plot.extend(runs.iter().map(String::as_str));
+    plot.extend(["--reference", "paper.toml", "--out", "curves"]);
+    assert!(stdout(&d2q(&plot, dir.path())).contains("curves.png"));
+    let (_, _, colours, _) = png_facts(&dir.path().join("curves.png"), [31, 119, 180]);
+    assert!(colours > 20, "a figure is drawn");
+    plot.extend(["--metric", "return_std"]);
+    assert_one_line_error(&d2q(&plot, dir.path()), &["--reference draws published max average returns on the learning curves"]);
+
     // Bad input: one line, nothing written.
     let mut bad = args.clone();
     bad.pop();
