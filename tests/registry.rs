@@ -31,9 +31,10 @@ fn unknown_names_list_the_known_ones() {
 fn every_shipped_config_resolves() {
     d2q_cli::link_plugins();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
-    // configs/ and the folders in it (configs/results/).
+    // configs/ and the folders in it (configs/results/), but for configs/references/: published
+    // tables for `d2q report --reference`, not run configs (published_results.rs reads them).
     let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
-    let folders: Vec<_> = files.iter().filter(|p| p.is_dir()).cloned().collect();
+    let folders: Vec<_> = files.iter().filter(|p| p.is_dir() && !p.ends_with("references")).cloned().collect();
     files.retain(|p| p.is_file());
     for folder in folders {
         files.extend(std::fs::read_dir(folder).unwrap().map(|e| e.unwrap().path()));
