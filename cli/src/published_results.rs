@@ -6,6 +6,7 @@
 //! name = "paper"                       # rows read `td3 (paper)`
 //! source = "the D2Q paper's Table 1: max average return over 5 trials of 1M samples, Gym v2"
 //! seeds = 5                            # the runs behind each published mean
+//! steps = 1000000                      # optional: the budget of each run, which the report checks
 //!
 //! [max_average_return.td3]             # an algorithm, as the report's row labels name it
 //! HalfCheetah = [9636.95, 859.06]      # a task (matches the column HalfCheetah-v5): [mean, std]
@@ -27,6 +28,8 @@ pub struct PublishedTable {
     pub source: String,
     /// Runs (seeds) behind each published mean.
     pub seeds: usize,
+    /// Environment steps of each published run, when the file says.
+    pub steps: Option<u64>,
     /// Its numbers, by algorithm then task, in the file's order of algorithms (sorted by name).
     pub rows: Vec<PublishedResult>,
 }
@@ -82,8 +85,8 @@ impl PublishedTable {
         let table: toml::Table = text.parse().map_err(|e: toml::de::Error| anyhow::anyhow!("--reference {shown}: not TOML: {}", e.message()))?;
         for key in table.keys() {
             anyhow::ensure!(
-                matches!(key.as_str(), "name" | "source" | "seeds" | "max_average_return"),
-                "--reference {shown}: unknown key `{key}`; a reference file has name, source, seeds and [max_average_return.ALGO] tables"
+                matches!(key.as_str(), "name" | "source" | "seeds" | "steps" | "max_average_return"),
+                "--reference {shown}: unknown key `{key}`; a reference file has name, source, seeds, steps (optional) and [max_average_return.ALGO] tables"
             );
         }
         let text_of = |key: &str| match table.get(key) {
@@ -94,6 +97,11 @@ impl PublishedTable {
         let seeds = match table.get("seeds") {
             Some(toml::Value::Integer(n)) if *n >= 1 => *n as usize,
             _ => anyhow::bail!("--reference {shown}: `seeds` must be the number of runs behind each published mean, 1 or more"),
+        };
+        let steps = match table.get("steps") {
+            None => None,
+            Some(toml::Value::Integer(n)) if *n >= 1 => Some(*n as u64),
+            Some(_) => anyhow::bail!("--reference {shown}: `steps` must be the environment steps of each published run, 1 or more"),
         };
         let Some(toml::Value::Table(algos)) = table.get("max_average_return") else {
             anyhow::bail!("--reference {shown}: no [max_average_return.ALGO] table; add one per algorithm, a `Task = [mean, std]` line per task");
@@ -115,7 +123,7 @@ impl PublishedTable {
                 rows.push(PublishedResult { algo: algo.clone(), task: task.clone(), mean, std });
             }
         }
-        Ok(PublishedTable { name, source, seeds, rows })
+        Ok(PublishedTable { name, source, seeds, steps, rows })
     }
 
     /// The published result of `algo` on `env`'s task, if the table has one.
@@ -184,7 +192,7 @@ mod tests {
         let (_dir, path) =
             write("name = \"paper\"\nsource = \"Table 1\"\nseeds = 5\n\n[max_average_return.td3]\nHalfCheetah = [9636.95, 859.06]\nReacher = -3.6\nInvertedPendulum = [1000, 0]\n");
         let table = PublishedTable::read(&path).unwrap();
-        assert_eq!((table.name.as_str(), table.source.as_str(), table.seeds), ("paper", "Table 1", 5));
+        assert_eq!((table.name.as_str(), table.source.as_str(), table.seeds, table.steps), ("paper", "Table 1", 5, None));
         assert_eq!(
             table.find("TD3", "HalfCheetah-v5"),
             Some(&PublishedResult { algo: "td3".into(), task: "HalfCheetah".into(), mean: 9636.95, std: Some(859.06) })
@@ -198,7 +206,7 @@ mod tests {
     #[test]
     fn the_shipped_table_1_reads_with_every_task_of_the_paper() {
         let table = PublishedTable::read(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/references/paper-table1.toml"))).unwrap();
-        assert_eq!(table.seeds, 5);
+        assert_eq!((table.seeds, table.steps), (5, Some(1_000_000)));
         let tasks = |algo: &str| table.rows.iter().filter(|r| r.algo == algo).count();
         assert_eq!([tasks("d2q"), tasks("td3"), tasks("ddpg"), tasks("ppo"), tasks("sac")], [7, 7, 7, 7, 4], "SAC: NA on three tasks");
         let envs: Vec<String> =
@@ -221,6 +229,7 @@ mod tests {
             (base.to_owned(), "no [max_average_return.ALGO] table"),
             ("name = \"paper\"\nseeds = 5\n".to_owned(), "`source` must be a non-empty string"),
             (base.replace("seeds = 5", "seeds = 0"), "`seeds` must be the number of runs"),
+            (format!("{base}steps = \"1M\"\n[max_average_return.td3]\nHopper = 1\n"), "`steps` must be the environment steps"),
             ("name = \n".to_owned(), "not TOML"),
         ] {
             let (_dir, path) = write(&text);

@@ -13,12 +13,17 @@
 //!
 //! - **against a baseline**, with `--baseline LABEL`: each row's difference in mean max average
 //!   return from the baseline row, the two-sided permutation test of that difference and the
-//!   probability of improvement (see [`statistics::permutation_test`]).
+//!   probability of improvement (see [`statistics::permutation_test`]);
+//! - **beside a published table**, with `--reference FILE`: its max average returns, and each
+//!   row of one of its algorithms minus its published mean with Welch's t-test
+//!   (see [`crate::published_results`]).
 //!
 //! The best mean (IQM) per env is bold, as in the paper. With `--by`, a row pools grid points and
 //! its IQM interval resamples within each of them, as rliable resamples within tasks.
 
 use std::path::PathBuf;
+
+use indicatif::HumanCount;
 
 use crate::metric_report;
 use crate::output_file;
@@ -403,11 +408,23 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
 /// each report row of a published algorithm minus its published row, with Welch's test.
 pub fn published_markdown(set: &RunSet, table: &PublishedTable, against: &[AgainstPublished], window: usize) -> String {
     let name = &table.name;
+    // A budget other than the table's is the first difference a reader must know of.
+    let mut budgets: Vec<u64> = set.cells.iter().map(|c| c.runs[0].record.config.steps).collect();
+    budgets.sort_unstable();
+    budgets.dedup();
+    let budget_note = match table.steps {
+        Some(published) if budgets.iter().any(|b| *b != published) => format!(
+            " **Other budgets:** these runs trained {} steps, the published ones {}: the differences are of the budget as much as of the method.",
+            budgets.iter().map(|b| HumanCount(*b).to_string()).collect::<Vec<_>>().join(" and "),
+            HumanCount(published)
+        ),
+        _ => String::new(),
+    };
     let mut out = format!(
         "\n## Beside {name}\n\n{} ({name}: mean ± std over {} seeds, as published; tasks matched by name whatever their version), beside this \
          report's max average return (window {window}). Minus {name}: a row's mean minus the published mean of its label's algorithm; p: \
          Welch's two-sided t-test from the two means, sample stds and seed counts (this report's population std taken to the sample std); \
-         none where either side has one seed or no std.\n\n| | {} |\n|---|{}\n",
+         none where either side has one seed or no std.{budget_note}\n\n| | {} |\n|---|{}\n",
         table.source,
         table.seeds,
         set.envs.join(" | "),
@@ -430,6 +447,7 @@ pub fn published_markdown(set: &RunSet, table: &PublishedTable, against: &[Again
             .envs
             .iter()
             .map(|env| match against.iter().find(|a| a.label == *label && a.env == *env) {
+                Some(AgainstPublished { difference, test: Some(test), .. }) if test.p_value < 0.001 => format!("{difference:+.2} (p<0.001)"),
                 Some(AgainstPublished { difference, test: Some(test), .. }) => format!("{difference:+.2} (p={:.3})", test.p_value),
                 Some(AgainstPublished { difference, test: None, .. }) => format!("{difference:+.2} (no test)"),
                 None => "–".to_owned(),

@@ -912,6 +912,7 @@ fn report_sets_a_published_table_beside_its_rows_and_tests_each_against_its_algo
     let printed = stdout(&d2q(&args, dir.path()));
     let section = &printed[printed.find("## Beside paper").expect("the section")..];
     assert!(section.contains("A paper's Table 1 (paper: mean ± std over 5 seeds, as published;"), "{section}");
+    assert!(!section.contains("Other budgets"), "the file names no budget: {section}");
     // Published rows on the report's envs only (no Ant column), the mean alone where no std is given.
     assert!(section.contains("| d2q (paper) | – | -3.00 ± 0.50 |") && section.contains("| ppo (paper) | 90.00 | – |"), "{section}");
     assert!(section.contains("| td3 (paper) | 100.00 ± 20.00 | – |"), "{section}");
@@ -942,6 +943,11 @@ fn report_sets_a_published_table_beside_its_rows_and_tests_each_against_its_algo
     assert!(colours > 20, "a figure is drawn");
     plot.extend(["--metric", "return_std"]);
     assert_one_line_error(&d2q(&plot, dir.path()), &["--reference draws published max average returns on the learning curves"]);
+
+    // A table of another budget says so: these runs trained 55 steps.
+    fs::write(dir.path().join("paper.toml"), reference.replace("seeds = 5\n", "seeds = 5\nsteps = 1000000\n")).unwrap();
+    let printed = stdout(&d2q(&args[..args.len() - 1], dir.path()));
+    assert!(printed.contains(" **Other budgets:** these runs trained 55 steps, the published ones 1,000,000: "), "{printed}");
 
     // Bad input: one line, nothing written.
     let mut bad = args.clone();
