@@ -243,10 +243,7 @@ pub fn report(args: &ReportArgs) -> anyhow::Result<()> {
     if recorded > 1 {
         eprintln!("note: the runs trained on {recorded} CPU kinds or d2q builds (machine.log); the report's Machines section says which cells ran where");
     }
-    let mut csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())));
-    if let Some((table, against)) = &against {
-        csv = with_published_columns(&csv, &stats, table, against);
-    }
+    let csv = csv(&stats, versus.as_ref().map(|(b, c)| (*b, c.as_slice())), against.as_ref().map(|(t, a)| (*t, a.as_slice())));
     write_report(args, markdown, csv)
 }
 
@@ -370,11 +367,19 @@ pub fn markdown(set: &RunSet, stats: &[CellStats], window: usize) -> String {
 
 /// One row per cell, every number at full precision; with a baseline and its comparisons, five
 /// more columns: the baseline, the difference, the p-value, whether it is exact, and the
-/// probability of improvement (empty but the first for the baseline's own cells).
-pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String {
+/// probability of improvement (empty but the first for the baseline's own cells); with a
+/// published table (`--reference`), six more: its name, the published mean, std and seeds of the
+/// row's algorithm, the difference and Welch's p (empty but the first where there is none).
+pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>, published: Option<(&PublishedTable, &[AgainstPublished])>) -> String {
     let best = best_per_env(stats, |s| s.max_average.0);
     let mut out = "label,env,seeds,max_average_mean,max_average_std,final_mean,final_std,iqm,iqm_low,iqm_high,best,fail_below,failures".to_owned();
-    out += if versus.is_some() { ",baseline,difference,p_value,p_exact,probability_of_improvement,p_holm\n" } else { "\n" };
+    if versus.is_some() {
+        out += ",baseline,difference,p_value,p_exact,probability_of_improvement,p_holm";
+    }
+    if published.is_some() {
+        out += ",published,published_mean,published_std,published_seeds,published_difference,published_p";
+    }
+    out.push('\n');
     for s in stats {
         let is_best = best.iter().any(|(e, v)| *e == s.env && *v == s.max_average.0);
         let (below, failures) = s.failures.map_or((String::new(), String::new()), |(below, n)| (below.to_string(), n.to_string()));
@@ -397,6 +402,20 @@ pub fn csv(stats: &[CellStats], versus: Option<(&str, &[Comparison])>) -> String
                     format!(",{},{},{},{},{},{}", csv_field(baseline), c.test.difference, c.test.p_value, c.test.exact, c.probability_of_improvement, c.p_holm)
                 }
                 None => format!(",{},,,,,", csv_field(baseline)),
+            };
+        }
+        if let Some((table, against)) = published {
+            out += &match against.iter().find(|a| a.label == s.label && a.env == s.env) {
+                Some(a) => format!(
+                    ",{},{},{},{},{},{}",
+                    csv_field(&table.name),
+                    a.published.mean,
+                    a.published.std.map_or(String::new(), |std| std.to_string()),
+                    table.seeds,
+                    a.difference,
+                    a.test.map_or(String::new(), |t| t.p_value.to_string())
+                ),
+                None => format!(",{},,,,,", csv_field(&table.name)),
             };
         }
         out.push('\n');
@@ -454,29 +473,6 @@ pub fn published_markdown(set: &RunSet, table: &PublishedTable, against: &[Again
             })
             .collect();
         out += &format!("| {label} minus {name} | {} |\n", cells.join(" | "));
-    }
-    out
-}
-
-/// The report's CSV with five more columns for `--reference`: the published mean, std and seeds
-/// of the row's algorithm, the difference and Welch's p (empty where there is none).
-fn with_published_columns(csv: &str, stats: &[CellStats], table: &PublishedTable, against: &[AgainstPublished]) -> String {
-    let mut lines = csv.lines();
-    let mut out = format!("{},published,published_mean,published_std,published_seeds,published_difference,published_p\n", lines.next().unwrap_or_default());
-    for (line, cell) in lines.zip(stats) {
-        let extra = match against.iter().find(|a| a.label == cell.label && a.env == cell.env) {
-            Some(a) => format!(
-                "{},{},{},{},{},{}",
-                csv_field(&table.name),
-                a.published.mean,
-                a.published.std.map_or(String::new(), |s| s.to_string()),
-                table.seeds,
-                a.difference,
-                a.test.map_or(String::new(), |t| t.p_value.to_string())
-            ),
-            None => format!("{},,,,,", csv_field(&table.name)),
-        };
-        out += &format!("{line},{extra}\n");
     }
     out
 }
@@ -625,10 +621,10 @@ mod tests {
     fn csv_quotes_labels_with_commas() {
         assert_eq!(csv_field("lambda=2, beta=corr"), "\"lambda=2, beta=corr\"");
         assert_eq!(csv_field("d2q"), "d2q");
-        let text = csv(&[cell("d2q", "Hopper-v5", 2.5)], None);
+        let text = csv(&[cell("d2q", "Hopper-v5", 2.5)], None, None);
         assert_eq!(text.lines().nth(1), Some("d2q,Hopper-v5,5,2.5,1,2.5,2,2.5,1.5,3.5,true,,"));
         let failed = CellStats { failures: Some((1000.0, 2)), ..cell("d2q", "Hopper-v5", 2.5) };
-        assert!(csv(&[failed], None).lines().nth(1).unwrap().ends_with(",true,1000,2"));
+        assert!(csv(&[failed], None, None).lines().nth(1).unwrap().ends_with(",true,1000,2"));
     }
 
     #[test]
